@@ -1,0 +1,211 @@
+"""One typed, frozen training config; the CLI is built from its fields.
+
+Flag names and defaults follow Monodepth2/DNet (``options.py``) so their users switch without
+relearning. Flags new here are marked "new" in their help. ``Config.from_args(argv)`` parses and
+validates; ``ConfigError`` carries one line that names the flag and the bad value.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+DEFAULT_DATA_ROOT = Path(os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic"))
+IMAGENET_ENV = "DNET_JAX_IMAGENET_WEIGHTS"
+MODEL_PARTS = ("encoder", "depth", "pose_encoder", "pose")
+
+
+class ConfigError(ValueError):
+    """A bad flag value; the message is one line naming the flag."""
+
+
+def _f(default, help: str, **kw) -> Any:
+    meta = {"help": help, **kw}
+    if isinstance(default, (list, tuple)):
+        return dataclasses.field(default=tuple(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    # --- data and run -------------------------------------------------------------------------
+    data_path: str = _f("", "dataset root (default: the synthetic set under $DNET_JAX_DATA or "
+                            "~/.cache/dnet_jax/synthetic, generated when absent)")
+    log_dir: str = _f(str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>")
+    model_name: str = _f("mdp", "the name of the folder to save the model in")
+    split: str = _f("", "training split (default: 'synthetic' for --dataset synthetic, else eigen_zhou)",
+                    choices=["", "eigen_zhou", "eigen_full", "odom", "benchmark", "synthetic"])
+    splits_dir: str = _f("", "new: folder of split files (default: <data_path>/splits for synthetic, "
+                             "else ./splits as fetched by `python -m dnet_jax.data.splits --download`)")
+    dataset: str = _f("synthetic", "dataset to train on", choices=["synthetic", "kitti", "kitti_odom"])
+    png: bool = _f(False, "if set, trains from raw KITTI png files (instead of jpgs)")
+    height: int = _f(192, "input image height (multiple of 32)")
+    width: int = _f(640, "input image width (multiple of 32)")
+    use_calib_intrinsics: bool = _f(False, "new: use each drive's P_rect instead of the average KITTI K")
+    # --- model --------------------------------------------------------------------------------
+    num_layers: int = _f(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
+    weights_init: str = _f("pretrained", "pretrained (ImageNet, from --imagenet_weights) or scratch",
+                           choices=["pretrained", "scratch"])
+    imagenet_weights: str = _f("", f"new: local torchvision resnet*.pth for --weights_init pretrained "
+                                   f"(or ${IMAGENET_ENV}); without one, training starts from scratch")
+    baseline_multiscale: bool = _f(False, "use Monodepth2's baseline multi-scale decoder instead of DCP")
+    pose_model_type: str = _f("separate_resnet", "normal or shared",
+                              choices=["posecnn", "separate_resnet", "shared"])
+    pose_model_input: str = _f("pairs", "how many images the pose network gets", choices=["pairs", "all"])
+    # --- loss ---------------------------------------------------------------------------------
+    disparity_smoothness: float = _f(1e-3, "disparity smoothness weight λ")
+    scales: tuple = _f((0, 1, 2, 3), "scales used in the loss", nargs="+", type=int)
+    min_depth: float = _f(0.1, "minimum depth")
+    max_depth: float = _f(100.0, "maximum depth")
+    frame_ids: tuple = _f((0, -1, 1), "frames to load", nargs="+", type=int)
+    use_stereo: bool = _f(False, "if set, uses stereo pair for training")
+    avg_reprojection: bool = _f(False, "if set, uses average reprojection loss")
+    disable_automasking: bool = _f(False, "if set, doesn't do auto-masking")
+    no_ssim: bool = _f(False, "if set, disables ssim in the loss")
+    full_res_multiscale: bool = _f(False, "new: Monodepth2's loss on disparities upsampled to full "
+                                          "resolution (default: DNet's per-scale loss weighted v_s=1/2^s)")
+    dgc_loss_weight: float = _f(0.0, "new: weight of the DGC metric-scale loss (0 = off)")
+    cam_height: float = _f(1.65, "new: real camera height h_R in metres, for the DGC loss")
+    # --- optimisation -------------------------------------------------------------------------
+    batch_size: int = _f(12, "batch size (global, over all devices and hosts)")
+    learning_rate: float = _f(1e-4, "learning rate")
+    num_epochs: int = _f(20, "number of epochs")
+    scheduler_step_size: int = _f(15, "step size of the scheduler (epochs)")
+    steps: int = _f(0, "new: total optimisation steps, overriding --num_epochs (0 = use epochs)")
+    seed: int = _f(0, "new: seed of every random choice (init, data order, augmentation, auto-mask noise)")
+    precision: str = _f("f32", "new: compute precision (bf16: bf16 compute, f32 params and loss)",
+                        choices=["f32", "bf16"])
+    # --- loading, logging, workers ------------------------------------------------------------
+    load_weights_folder: str = _f("", "orbax checkpoint or folder of reference .pth files to load")
+    models_to_load: tuple = _f(MODEL_PARTS, "models to load", nargs="+")
+    log_frequency: int = _f(250, "number of steps between each tensorboard log and validation")
+    save_frequency: int = _f(1, "number of epochs between each save")
+    save_step_frequency: int = _f(0, "new: also save every N steps (0 = off)")
+    keep_checkpoints: int = _f(3, "new: checkpoints kept (the last k)")
+    num_workers: int = _f(12, "number of dataloader workers (threads)")
+    no_progress: bool = _f(False, "new: disable the progress bar")
+    # --- distributed --------------------------------------------------------------------------
+    coordinator_address: str = _f("", "new: host:port of process 0 for jax.distributed (multi-host)")
+    num_processes: int = _f(1, "new: number of processes for jax.distributed")
+    process_id: int = _f(0, "new: this process's id for jax.distributed")
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def log_path(self) -> Path:
+        return Path(self.log_dir).expanduser() / self.model_name
+
+    @property
+    def dcp(self) -> bool:
+        return not self.baseline_multiscale
+
+    @property
+    def num_scales(self) -> int:
+        return len(self.scales)
+
+    @property
+    def resolved_split(self) -> str:
+        if self.split:
+            return self.split
+        return {"synthetic": "synthetic", "kitti": "eigen_zhou", "kitti_odom": "odom"}[self.dataset]
+
+    @property
+    def resolved_data_path(self) -> Path:
+        return Path(self.data_path).expanduser() if self.data_path else DEFAULT_DATA_ROOT
+
+    @property
+    def resolved_splits_dir(self) -> Path:
+        if self.splits_dir:
+            return Path(self.splits_dir).expanduser()
+        if self.dataset == "synthetic":
+            return self.resolved_data_path / "splits"
+        return Path("splits")
+
+    @property
+    def num_pose_frames(self) -> int:
+        return 2 if self.pose_model_input == "pairs" else len(self.frame_ids)
+
+    @property
+    def loader_frame_ids(self) -> tuple:
+        """Frames the data pipeline loads: ``frame_ids`` plus ``'s'`` with --use_stereo."""
+        return tuple(self.frame_ids) + (("s",) if self.use_stereo else ())
+
+    def validate(self) -> "Config":
+        """Raise ``ConfigError`` with one line naming the flag, or return self."""
+        for name in ("height", "width"):
+            v = getattr(self, name)
+            if v <= 0 or v % 32:
+                lo, hi = max(32, v // 32 * 32), (v // 32 + 1) * 32
+                raise ConfigError(f"--{name} {v} is not a positive multiple of 32 (nearest: {lo} or {hi})")
+        if not self.frame_ids or self.frame_ids[0] != 0:
+            raise ConfigError(f"--frame_ids {' '.join(map(str, self.frame_ids))} must start with 0 "
+                              "(the target frame)")
+        if len(set(self.frame_ids)) != len(self.frame_ids):
+            raise ConfigError(f"--frame_ids {' '.join(map(str, self.frame_ids))} has duplicates")
+        if len(self.frame_ids) == 1 and not self.use_stereo:
+            raise ConfigError("--frame_ids 0 without --use_stereo leaves no source frame to warp from")
+        if not self.scales or any(s not in (0, 1, 2, 3) for s in self.scales) or 0 not in self.scales:
+            raise ConfigError(f"--scales {' '.join(map(str, self.scales))} must be a subset of 0 1 2 3 "
+                              "that includes 0")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ConfigError(f"--min_depth {self.min_depth} / --max_depth {self.max_depth}: need "
+                              "0 < min_depth < max_depth")
+        if self.batch_size <= 0:
+            raise ConfigError(f"--batch_size {self.batch_size} must be positive")
+        if self.learning_rate <= 0:
+            raise ConfigError(f"--learning_rate {self.learning_rate} must be positive")
+        if self.cam_height <= 0:
+            raise ConfigError(f"--cam_height {self.cam_height} must be > 0 (metres)")
+        if self.dgc_loss_weight < 0:
+            raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
+        if self.steps < 0 or self.num_epochs <= 0:
+            raise ConfigError("--steps must be >= 0 and --num_epochs > 0")
+        if self.pose_model_type == "shared" and self.pose_model_input == "all":
+            raise ConfigError("--pose_model_type shared works with --pose_model_input pairs only")
+        if self.num_processes < 1 or not 0 <= self.process_id < self.num_processes:
+            raise ConfigError(f"--process_id {self.process_id} must be in [0, --num_processes "
+                              f"{self.num_processes})")
+        if self.num_processes > 1 and not self.coordinator_address and "SLURM_JOB_ID" not in os.environ:
+            raise ConfigError("--num_processes > 1 needs --coordinator_address host:port (or SLURM)")
+        bad = [m for m in self.models_to_load if m not in MODEL_PARTS]
+        if bad:
+            raise ConfigError(f"--models_to_load {bad[0]!r} is not one of {' '.join(MODEL_PARTS)}")
+        for name in ("log_frequency", "save_frequency", "keep_checkpoints"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"--{name} {getattr(self, name)} must be positive")
+        return self
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def parser(cls) -> argparse.ArgumentParser:
+        p = argparse.ArgumentParser(prog="python -m dnet_jax.train",
+                                    description="Train DNet (self-supervised monocular depth).")
+        for f in dataclasses.fields(cls):
+            meta = dict(f.metadata)
+            flag = "--" + f.name
+            if isinstance(f.default, bool):
+                p.add_argument(flag, action="store_true", help=meta["help"])
+                continue
+            kw = {"help": meta["help"], "default": f.default}
+            if "choices" in meta:
+                kw["choices"] = meta["choices"]
+            if "nargs" in meta:
+                kw["nargs"] = meta["nargs"]
+                kw["type"] = meta.get("type", str)
+            else:
+                kw["type"] = type(f.default)
+            p.add_argument(flag, **kw)
+        return p
+
+    @classmethod
+    def from_args(cls, argv=None) -> "Config":
+        ns = cls.parser().parse_args(argv)
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(ns).items()}
+        return cls(**values).validate()
+
+    def replace(self, **kw) -> "Config":
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

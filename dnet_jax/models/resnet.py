@@ -1,0 +1,113 @@
+"""ResNet encoder (He et al. 2016, torchvision layout) returning Monodepth2's five feature maps.
+
+Input ``x``: (B, H, W, 3·n) in [0, 1], n = ``num_input_images`` (n > 1 for the pose encoder, whose
+frames are concatenated on channels). It is normalised as (x − 0.45) / 0.225, then
+
+    f0 = ReLU(BN(conv7x7/2(x)))                         (B, H/2,  W/2,  64)
+    f1 = layer1(maxpool3x3/2(f0))                       (B, H/4,  W/4,  c1)
+    f2 = layer2(f1), f3 = layer3(f2), f4 = layer4(f3)   strides 8, 16, 32
+
+with (c0..c4) = :func:`num_ch_enc` (64, 64, 128, 256, 512) for ResNet-18/34, ×4 after f0 for 50+.
+All paddings are explicit, as in torch (``padding=k//2``), so stride-2 layers sample the same
+pixels as the reference; max-pool padding is −∞.
+
+BatchNorm uses batch statistics when ``train`` and running statistics otherwise
+(torch momentum 0.1 ≡ flax momentum 0.9, eps 1e-5).
+
+Flax names mirror torch's: ``conv1``, ``bn1``, ``layer{L}_{B}`` with ``conv{1,2[,3]}``, ``bn{..}``,
+``downsample_conv``, ``downsample_bn`` (torch ``layerL.B.downsample.{0,1}``).
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+__all__ = ["ResnetEncoder", "num_ch_enc", "BLOCKS", "BOTTLENECK"]
+
+# Blocks per stage (layer1..layer4) for each supported depth.
+BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3), 50: (3, 4, 6, 3), 101: (3, 4, 23, 3), 152: (3, 8, 36, 3)}
+BOTTLENECK = {18: False, 34: False, 50: True, 101: True, 152: True}
+IMAGE_MEAN, IMAGE_STD = 0.45, 0.225
+
+
+def num_ch_enc(num_layers: int) -> tuple[int, ...]:
+    """Channels of the five encoder features: (64, 64, 128, 256, 512), ×4 after f0 for ResNet-50+."""
+    _check_layers(num_layers)
+    mult = 4 if BOTTLENECK[num_layers] else 1
+    return (64,) + tuple(c * mult for c in (64, 128, 256, 512))
+
+
+def _check_layers(num_layers: int) -> None:
+    if num_layers not in BLOCKS:
+        raise ValueError(f"num_layers={num_layers} is not a valid ResNet depth; choose one of {sorted(BLOCKS)}")
+
+
+def _conv(features: int, k: int, stride: int = 1, name: str | None = None) -> nn.Conv:
+    p = k // 2
+    return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
+                   use_bias=False, name=name)
+
+
+def _bn(train: bool, name: str) -> nn.BatchNorm:
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+
+
+class BasicBlock(nn.Module):
+    """y = ReLU(BN(conv3x3(ReLU(BN(conv3x3/s(x))))) + shortcut(x)); shortcut = BN(conv1x1/s) if shape changes."""
+    planes: int
+    stride: int = 1
+
+    expansion = 1
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        y = nn.relu(_bn(train, "bn1")(_conv(self.planes, 3, self.stride, "conv1")(x)))
+        y = _bn(train, "bn2")(_conv(self.planes, 3, 1, "conv2")(y))
+        if self.stride != 1 or x.shape[-1] != self.planes:
+            x = _bn(train, "downsample_bn")(_conv(self.planes, 1, self.stride, "downsample_conv")(x))
+        return nn.relu(y + x)
+
+
+class Bottleneck(nn.Module):
+    """torchvision v1.5 bottleneck: 1x1 → 3x3/s → 1x1 (×4 channels), stride on the 3x3."""
+    planes: int
+    stride: int = 1
+
+    expansion = 4
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        out = self.planes * 4
+        y = nn.relu(_bn(train, "bn1")(_conv(self.planes, 1, 1, "conv1")(x)))
+        y = nn.relu(_bn(train, "bn2")(_conv(self.planes, 3, self.stride, "conv2")(y)))
+        y = _bn(train, "bn3")(_conv(out, 1, 1, "conv3")(y))
+        if self.stride != 1 or x.shape[-1] != out:
+            x = _bn(train, "downsample_bn")(_conv(out, 1, self.stride, "downsample_conv")(x))
+        return nn.relu(y + x)
+
+
+class ResnetEncoder(nn.Module):
+    """ResNet-{18,34,50,101,152} feature pyramid for depth (n=1) or pose (n frames) input.
+
+    ``__call__(x: (B,H,W,3n), train) -> [f0, f1, f2, f3, f4]`` (see module docstring).
+    """
+    num_layers: int = 18
+    num_input_images: int = 1
+
+    @nn.compact
+    def __call__(self, x, train: bool = False) -> list[jnp.ndarray]:
+        _check_layers(self.num_layers)
+        if x.shape[-1] != 3 * self.num_input_images:
+            raise ValueError(f"ResnetEncoder(num_input_images={self.num_input_images}) expects "
+                             f"{3 * self.num_input_images} input channels, got input shape {x.shape}")
+        block = Bottleneck if BOTTLENECK[self.num_layers] else BasicBlock
+        x = (x - IMAGE_MEAN) / IMAGE_STD
+        x = nn.relu(_bn(train, "bn1")(_conv(64, 7, 2, "conv1")(x)))
+        features = [x]
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        for stage, (n_blocks, planes) in enumerate(zip(BLOCKS[self.num_layers], (64, 128, 256, 512))):
+            for b in range(n_blocks):
+                stride = 2 if (stage > 0 and b == 0) else 1
+                x = block(planes, stride, name=f"layer{stage + 1}_{b}")(x, train)
+            features.append(x)
+        return features
