@@ -1,0 +1,120 @@
+"""The importable, jitted inference function: images -> disparity, relative depth, metric depth.
+
+    predict = make_predictor("~/tmp/mdp/weights")          # or a weights dict / .pth folder
+    out = predict(images, K=K, cam_height=1.65)            # uint8 or float, (H,W,3) or (B,H,W,3)
+    out["disp"], out["depth"]                              # (B,H,W,1): σ disparity, D_rel
+    out["depth_metric"], out["dgc"]                        # D_abs = f_t·D_rel, DGCResult
+
+``D_rel`` is Monodepth2's ``1 / (1/max + (1/min − 1/max)·σ)``; with ``K`` (3×3 or 4×4 in pixels of
+the input size) DGC gives ``f_t = h_R / h_M`` and ``D_abs = f_t · D_rel`` where ``dgc.valid``.
+Compilation happens once per input shape; later calls of the same shape reuse it.
+``export_predictor`` serialises the function with ``jax.export`` (StableHLO, weights embedded)
+and ``load_exported`` reads it back.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import dgc
+from .geometry import disp_to_depth
+from .models import DepthNet
+
+
+def check_size(height: int, width: int) -> None:
+    """Raise ValueError naming the nearest valid sizes when H or W is not a multiple of 32."""
+    bad = [(n, v) for n, v in (("height", height), ("width", width)) if v % 32 or v <= 0]
+    if bad:
+        def near(v):
+            lo = max(32, v // 32 * 32)
+            return f"{lo} or {lo + 32}" if lo < v else f"{lo}"
+        msg = "; ".join(f"{n} {v} is not a multiple of 32 (nearest: {near(v)})" for n, v in bad)
+        raise ValueError(f"image size {height}x{width}: {msg}")
+
+
+def to_float_images(images) -> np.ndarray:
+    """uint8 [0, 255] or float [0, 1], (H,W,3) or (B,H,W,3) -> float32 (B,H,W,3)."""
+    x = np.asarray(images)
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"images must be (H, W, 3) or (B, H, W, 3) RGB, got shape {x.shape}")
+    if x.dtype == np.uint8:
+        return x.astype(np.float32) / 255.0
+    if not np.issubdtype(x.dtype, np.floating):
+        raise ValueError(f"images must be uint8 or float in [0, 1], got dtype {x.dtype}")
+    return x.astype(np.float32)
+
+
+class Predictor:
+    """Callable holding the depth-net variables and the jitted inference functions."""
+
+    def __init__(self, depth_variables: dict, num_layers: int = 18, dcp: bool = True,
+                 min_depth: float = 0.1, max_depth: float = 100.0, s_max_deg: float = 5.0):
+        self.variables = jax.tree_util.tree_map(jnp.asarray, depth_variables)
+        self.net = DepthNet(num_layers, dcp)
+        self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
+        self.traces = 0  # number of times the functions were traced (for the no-recompile check)
+        self._relative = jax.jit(self._relative_impl)
+        self._metric = jax.jit(self._metric_impl)
+
+    def _relative_impl(self, variables, images):
+        self.traces += 1
+        disps, _ = self.net.apply(variables, images, train=False)
+        disp = disps[0]
+        return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]
+
+    def _metric_impl(self, variables, images, K, cam_height):
+        disp, depth = self._relative_impl(variables, images)
+        res = dgc.dgc_scale(depth, K, cam_height, s_max_deg=self.s_max_deg, return_normals=True)
+        metric = dgc.apply_scale(depth, res.scale)
+        return disp, depth, metric, res
+
+    def __call__(self, images, K=None, cam_height: float = 1.65) -> dict[str, Any]:
+        x = to_float_images(images)
+        check_size(x.shape[1], x.shape[2])
+        if K is None:
+            disp, depth = self._relative(self.variables, x)
+            return {"disp": disp, "depth": depth}
+        K = np.asarray(K, np.float32)
+        if K.shape[-2:] not in ((3, 3), (4, 4)):
+            raise ValueError(f"K must be 3x3 or 4x4 (pixels of the {x.shape[1]}x{x.shape[2]} input), "
+                             f"got shape {K.shape}")
+        if not np.isfinite(cam_height) or cam_height <= 0:
+            raise ValueError(f"cam_height must be a positive number of metres, got {cam_height}")
+        disp, depth, metric, res = self._metric(self.variables, x, K, jnp.float32(cam_height))
+        return {"disp": disp, "depth": depth, "depth_metric": metric, "dgc": res}
+
+
+def make_predictor(weights, **kw) -> Predictor:
+    """``Predictor`` from a weights dict (``weights.load_weights`` layout), a bare DepthNet
+    variables dict, or a path (DNet checkpoint directory or folder of reference .pth files)."""
+    if isinstance(weights, (str, Path)):
+        from .weights import load_weights
+        weights = load_weights(weights)
+    if "depth" in weights:
+        meta = weights.get("meta", {})
+        kw.setdefault("num_layers", meta.get("num_layers", 18))
+        kw.setdefault("dcp", meta.get("dcp", True))
+        weights = weights["depth"]
+    return Predictor(weights, **kw)
+
+
+def export_predictor(predictor: Predictor, batch: int, height: int, width: int) -> bytes:
+    """Serialise ``images (batch,H,W,3) float32 -> (disp, depth)`` with ``jax.export`` (weights
+    embedded as constants). Returns the bytes of the StableHLO artifact."""
+    check_size(height, width)
+    variables = predictor.variables
+    fn = jax.jit(lambda images: predictor._relative_impl(variables, images))
+    exp = jax.export.export(fn)(jax.ShapeDtypeStruct((batch, height, width, 3), jnp.float32))
+    return bytes(exp.serialize())
+
+
+def load_exported(blob: bytes):
+    """Deserialise ``export_predictor`` output; returns ``f(images) -> (disp, depth)``."""
+    exp = jax.export.deserialize(bytearray(blob))
+    return exp.call

@@ -1,0 +1,318 @@
+"""``python -m dnet_jax.train``: train DNet (depth + pose) self-supervised, data-parallel.
+
+With no arguments it trains on the embedded synthetic KITTI-format dataset (generated on first
+use). ``--dataset kitti --data_path <KITTI raw> --split eigen_zhou`` trains the real thing with
+Monodepth2's flags. Rerunning the same command resumes from ``<log_dir>/<model_name>/models``:
+step, optimiser state, RNG and data order are restored.
+
+Multi-host: start one process per host with ``--num_processes N --process_id i
+--coordinator_address host:port`` (or under SLURM with ``--num_processes N`` alone); every
+process loads its own slice of each global batch, only process 0 writes checkpoints and logs.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config, ConfigError, IMAGENET_ENV
+
+
+class TrainError(RuntimeError):
+    """A fatal training condition with a one-line explanation (no traceback at the CLI)."""
+
+
+# ----------------------------------------------------------------------------------------------
+def init_distributed(cfg: Config) -> None:
+    import jax
+    if cfg.num_processes > 1:
+        kw = {}
+        if cfg.coordinator_address:
+            kw = dict(coordinator_address=cfg.coordinator_address, num_processes=cfg.num_processes,
+                      process_id=cfg.process_id)
+        jax.distributed.initialize(**kw)
+
+
+def check_log_dir(path: Path) -> None:
+    """Fail at start-up, naming the folder, when the log dir cannot be written."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write_probe_{os.getpid()}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise TrainError(f"--log_dir: cannot write to {path} ({e.strerror or e})") from e
+
+
+def build_datasets(cfg: Config):
+    """Train and val datasets of ``cfg`` (the synthetic set is generated when absent)."""
+    from .data import kitti, splits
+    root = cfg.resolved_data_path
+    if cfg.dataset == "synthetic":
+        from .data import synthetic
+        synthetic.ensure_dataset(root)
+    if not root.exists():
+        raise TrainError(f"--data_path {root} does not exist")
+    split_dir = cfg.resolved_splits_dir / cfg.resolved_split
+    train_files = splits.read_split_file(split_dir / "train_files.txt")
+    val_files = splits.read_split_file(split_dir / "val_files.txt")
+    if cfg.use_stereo:
+        folder = train_files[0].split()[0]
+        if cfg.dataset != "kitti_odom" and not (root / folder / "image_03").exists():
+            raise TrainError(f"--use_stereo: {root / folder} has no right camera (image_03)")
+    ext = ".png" if cfg.png else ".jpg"
+    cls = kitti.KITTIOdomDataset if cfg.dataset == "kitti_odom" else kitti.KITTIRAWDataset
+    common = dict(height=cfg.height, width=cfg.width, frame_ids=cfg.loader_frame_ids, num_scales=4,
+                  img_ext=ext, use_calib_intrinsics=cfg.use_calib_intrinsics)
+    train = cls(str(root), train_files, is_train=True, load_depth=False, **common)
+    val = cls(str(root), val_files, is_train=False, load_depth=True, **common)
+    return train, val
+
+
+def initial_variables(cfg: Config, nets, key):
+    """Network variables: random, with ImageNet encoders (``--weights_init pretrained``) and
+    ``--load_weights_folder`` parts laid over them."""
+    import jax
+    variables = nets.init(key)
+    if cfg.weights_init == "pretrained":
+        path = cfg.imagenet_weights or os.environ.get(IMAGENET_ENV, "")
+        if path:
+            from . import convert, torch_pickle
+            state = torch_pickle.load(path)
+            enc = convert.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
+            variables["params"]["depth"]["encoder"] = enc["params"]
+            variables["batch_stats"]["depth"]["encoder"] = enc["batch_stats"]
+            if nets.pose is not None and cfg.pose_model_type == "separate_resnet":
+                penc = convert.imagenet_encoder_variables(state, cfg.num_layers, cfg.num_pose_frames,
+                                                          source=path)
+                variables["params"]["pose"]["encoder"] = penc["params"]
+                variables["batch_stats"]["pose"]["encoder"] = penc["batch_stats"]
+            print(f"ImageNet weights loaded from {path}")
+        else:
+            print(f"warning: --weights_init pretrained but no ImageNet file (--imagenet_weights or "
+                  f"${IMAGENET_ENV}); the encoders start from scratch", file=sys.stderr)
+    if cfg.load_weights_folder:
+        variables = load_parts(cfg, variables)
+    return jax.tree_util.tree_map(np.asarray, variables)
+
+
+def load_parts(cfg: Config, variables: dict) -> dict:
+    """Lay the ``--models_to_load`` parts of ``--load_weights_folder`` over ``variables``."""
+    from .weights import load_weights
+    loaded = load_weights(cfg.load_weights_folder)
+    depth = loaded.get("depth")
+    pose = loaded.get("pose")
+    p, s = variables["params"], variables["batch_stats"]
+    got = []
+    for part in cfg.models_to_load:
+        if part == "encoder" and depth is not None:
+            p["depth"]["encoder"] = depth["params"]["encoder"]
+            s["depth"]["encoder"] = depth["batch_stats"]["encoder"]
+        elif part == "depth" and depth is not None:
+            p["depth"]["decoder"] = depth["params"]["decoder"]
+        elif part == "pose_encoder" and pose is not None and "encoder" in pose["params"]:
+            p["pose"]["encoder"] = pose["params"]["encoder"]
+            s["pose"]["encoder"] = pose.get("batch_stats", {}).get("encoder", s["pose"].get("encoder"))
+        elif part == "pose" and pose is not None:
+            for k, v in pose["params"].items():
+                if k != "encoder":
+                    p["pose"][k] = v
+        else:
+            continue
+        got.append(part)
+    _check_same_shapes(variables, cfg)
+    print(f"loaded {', '.join(got) or 'nothing'} from {cfg.load_weights_folder}")
+    return variables
+
+
+def _check_same_shapes(variables, cfg):
+    import jax
+    from .networks import Networks
+    ref = jax.eval_shape(lambda: Networks(cfg).init(jax.random.PRNGKey(0)))
+    flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
+    for path, a in jax.tree_util.tree_flatten_with_path(variables)[0]:
+        r = flat_ref.get(path)
+        if r is None or tuple(r.shape) != tuple(np.shape(a)):
+            name = "/".join(str(getattr(k, "key", k)) for k in path)
+            raise TrainError(f"--load_weights_folder {cfg.load_weights_folder}: {name} has shape "
+                             f"{np.shape(a)}, the --num_layers {cfg.num_layers} model needs "
+                             f"{None if r is None else tuple(r.shape)}")
+
+
+# ----------------------------------------------------------------------------------------------
+def validation_metrics(disp0: np.ndarray, depth_gt: np.ndarray, cfg: Config) -> dict:
+    """Monodepth2's training-time depth metrics: median-scaled, cropped, clamped to [1e-3, 80]."""
+    import cv2
+    from . import metrics
+    from .geometry import disp_to_depth
+    out = []
+    for j in range(depth_gt.shape[0]):
+        gt = np.asarray(depth_gt[j])
+        h, w = gt.shape
+        pred = cv2.resize(np.asarray(disp0[j, ..., 0], np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        pred = np.asarray(disp_to_depth(pred, cfg.min_depth, cfg.max_depth)[1])
+        mask = metrics.valid_mask(gt, use_crop=True)
+        if mask.sum() < 10:
+            continue
+        g, p = gt[mask], pred[mask]
+        p = metrics.clip_depth(p * metrics.median_scale(g, p))
+        out.append(metrics.compute_errors(g, p))
+    if not out:
+        return {}
+    return {f"de/{k}": v for k, v in metrics.metrics_dict(np.mean(out, axis=0)).items()}
+
+
+def run(cfg: Config) -> dict:
+    """Train according to ``cfg``; returns a summary dict (final step, last loss, paths)."""
+    import jax
+    from tqdm import tqdm
+
+    from .checkpoint import Checkpointer, CheckpointError, abstract_like
+    from .data.pipeline import Loader
+    from .networks import Networks
+    from .run_log import RunLog
+    from .train_state import create_state, make_optimizer
+    from .train_step import compile_eval_step, compile_train_step, make_mesh, replicate, shard_batch
+
+    init_distributed(cfg)
+    pid, nproc = jax.process_index(), jax.process_count()
+    primary = pid == 0
+    log_path = cfg.log_path
+    if primary:
+        check_log_dir(log_path)
+    if cfg.batch_size % jax.device_count() or cfg.batch_size % nproc:
+        raise TrainError(f"--batch_size {cfg.batch_size} must be divisible by the number of devices "
+                         f"({jax.device_count()}) and of processes ({nproc})")
+    train_set, val_set = build_datasets(cfg)
+    local_bs = cfg.batch_size // nproc
+    steps_per_epoch = len(train_set) // cfg.batch_size
+    if steps_per_epoch == 0:
+        raise TrainError(f"--batch_size {cfg.batch_size} is larger than the {len(train_set)} "
+                         f"training samples of split {cfg.resolved_split}")
+    total_steps = cfg.steps or cfg.num_epochs * steps_per_epoch
+
+    nets = Networks(cfg)
+    tx = make_optimizer(cfg, steps_per_epoch)
+    mesh = make_mesh()
+    variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed))
+    state = replicate(create_state(variables, tx, cfg.seed), mesh)
+    ckpt = Checkpointer(log_path / "models", keep=cfg.keep_checkpoints)
+    restored = ckpt.restore_latest(abstract_like(state))
+    start = 0
+    if restored is not None:
+        state, meta, start = restored
+        print(f"resuming from step {start} ({ckpt.directory})")
+    elif primary:
+        (log_path / "opt.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
+    step_fn = compile_train_step(nets, tx, mesh)
+    eval_fn = compile_eval_step(nets, mesh)
+    log = RunLog(log_path, enabled=primary)
+
+    def save(step, epoch):
+        try:
+            ckpt.save(step, state, {"step": step, "epoch": epoch, "steps_per_epoch": steps_per_epoch,
+                                    "config": cfg.to_dict()})
+        except CheckpointError as e:
+            raise TrainError(str(e) + " (the previous checkpoint is kept)") from e
+
+    val_iter = None
+    last_loss = float("nan")
+    bar = tqdm(total=total_steps, initial=start, disable=(not primary) or cfg.no_progress,
+               dynamic_ncols=True, desc="train")
+    step = start
+    t_last, n_last = time.time(), 0
+    try:
+        while step < total_steps:
+            epoch = step // steps_per_epoch
+            loader = Loader(train_set, batch_size=local_bs, shuffle=True, seed=cfg.seed, epoch=epoch,
+                            num_workers=cfg.num_workers, drop_last=True, process_index=pid,
+                            process_count=nproc, start_step=step % steps_per_epoch)
+            for batch in loader:
+                if step >= total_steps:
+                    break
+                key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
+                gb = shard_batch(batch, mesh)
+                state, m = step_fn(state, gb, key)
+                step += 1
+                loss = float(m["loss"])
+                if not bool(m["finite"]):
+                    raise TrainError(f"non-finite loss ({loss}) at step {step}: the update was not "
+                                     f"applied; the last good checkpoint under {ckpt.directory} is intact")
+                last_loss = loss
+                n_last += cfg.batch_size
+                bar.update(1)
+                if step % 10 == 0 or step == total_steps:
+                    bar.set_postfix(loss=f"{loss:.4f}", sps=f"{n_last / max(time.time() - t_last, 1e-9):.1f}")
+                if step % cfg.log_frequency == 0 or step == total_steps:
+                    sps = n_last / max(time.time() - t_last, 1e-9)
+                    t_last, n_last = time.time(), 0
+                    vals = {"loss": loss, "samples_per_sec": sps,
+                            "learning_rate": float(tx_lr(cfg, steps_per_epoch, step))}
+                    for i, s in enumerate(cfg.scales):
+                        vals[f"loss/scale_{s}"] = float(m["per_scale"][i])
+                    if "dgc_loss" in m:
+                        vals["dgc_loss"] = float(m["dgc_loss"])
+                    log.scalars("train", step, vals)
+                    if val_iter is None:
+                        val_iter = iter(_cycle(val_set, local_bs, cfg, pid, nproc))
+                    vb = next(val_iter)
+                    out = eval_fn(state, shard_batch(vb, mesh), key)
+                    disp0 = np.asarray(jax.device_get(out["disp_0"]))
+                    vvals = {"loss": float(out["loss"])}
+                    if "depth_gt" in vb and primary:
+                        vvals.update(validation_metrics(disp0[:len(vb["depth_gt"])], vb["depth_gt"], cfg))
+                    log.scalars("val", step, vvals)
+                    log.images("val", step, vb, disp0, out.get("automask"))
+                    log.flush()
+                end_of_epoch = step % steps_per_epoch == 0
+                if (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0) or \
+                        (cfg.save_step_frequency and step % cfg.save_step_frequency == 0) or \
+                        step == total_steps:
+                    save(step, step // steps_per_epoch)
+    finally:
+        bar.close()
+        log.close()
+        ckpt.close()
+    return {"step": step, "loss": last_loss, "log_path": str(log_path),
+            "checkpoints": str(log_path / "models")}
+
+
+def tx_lr(cfg: Config, steps_per_epoch: int, step: int) -> float:
+    from .train_state import learning_rate_schedule
+    return learning_rate_schedule(cfg, steps_per_epoch)(step)
+
+
+def _cycle(dataset, bs, cfg, pid, nproc):
+    from .data.pipeline import Loader
+    epoch = 0
+    while True:
+        yield from Loader(dataset, batch_size=bs, shuffle=True, seed=cfg.seed + 1, epoch=epoch,
+                          num_workers=min(cfg.num_workers, 2), drop_last=True, process_index=pid,
+                          process_count=nproc)
+        epoch += 1
+
+
+def main(argv=None) -> int:
+    try:
+        cfg = Config.from_args(argv)
+        summary = run(cfg)
+    except (ConfigError, TrainError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""The pure training step and its data-parallel compilation.
+
+``train_step(state, batch, key) -> (state, metrics)`` computes DNet's objective
+
+    L = Σ_s (v_s · L_p,s + λ · w_s · L_s,s)  [+ β · L_DGC(D_0)]
+
+(``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
+β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
+applies one Adam update. BatchNorm uses batch statistics.
+
+Data parallelism: ``compile_train_step`` jits the step over a 1-D ``jax.sharding.Mesh`` ('data').
+The batch is sharded on its leading axis and the state replicated, so XLA computes the loss over
+the *global* batch: gradients and BatchNorm batch statistics are averaged across devices (and
+hosts after ``jax.distributed.initialize``) exactly as one device would on the whole batch.
+
+NaN guard: when the loss or any gradient is not finite the update is skipped inside the step (the
+state stays the previous, good one) and ``metrics['finite']`` is False; the host loop stops with
+a message naming the step.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from . import losses
+from .config import Config
+from .dgc import dgc_scale_loss
+from .geometry import disp_to_depth
+from .networks import Networks
+from .train_state import TrainState
+
+DEVICE_KEYS_PREFIX = ("color", "K_", "stereo_T")
+
+
+def loss_config(cfg: Config) -> "losses.LossConfig":
+    return losses.LossConfig(
+        frame_ids=cfg.loader_frame_ids, scales=tuple(cfg.scales), min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth, disparity_smoothness=cfg.disparity_smoothness, no_ssim=cfg.no_ssim,
+        avg_reprojection=cfg.avg_reprojection, disable_automasking=cfg.disable_automasking,
+        full_res_multiscale=cfg.full_res_multiscale)
+
+
+def objective(nets: Networks, params, stats, batch, key, train: bool = True):
+    """Total loss of one batch; returns ``(loss, (aux, new_stats))``."""
+    cfg = nets.cfg
+    disps, poses, new_stats = nets.forward(params, stats, batch, train)
+    scales = tuple(cfg.scales)
+    colors = {s: batch[f"color_{s}"] for s in scales}
+    Ks = {s: batch[f"K_{s}"] for s in scales}
+    loss, aux = losses.total_loss({s: disps[s] for s in scales}, colors, poses, Ks, key,
+                                  loss_config(cfg))
+    aux = dict(aux)
+    if cfg.dgc_loss_weight > 0:
+        _, depth0 = disp_to_depth(disps[0], cfg.min_depth, cfg.max_depth)
+        l_dgc, _ = dgc_scale_loss(depth0, batch["K_0"], cfg.cam_height)
+        aux["dgc_loss"] = l_dgc
+        loss = loss + cfg.dgc_loss_weight * l_dgc
+    aux["disp_0"] = disps[0]
+    return loss, (aux, new_stats)
+
+
+def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
+    """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
+    grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
+    (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key)
+    finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
+        [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
+    updates, new_opt = tx.update(grads, state.opt_state, state.params)
+    new_params = jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates)
+    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
+    new_state = state.replace(step=state.step + 1,
+                              params=keep(new_params, state.params),
+                              batch_stats=keep(new_stats, state.batch_stats),
+                              opt_state=keep(new_opt, state.opt_state))
+    metrics = {"loss": loss, "finite": finite, "per_scale": aux["per_scale"],
+               "photometric": aux["photometric"], "smoothness": aux["smoothness"]}
+    if "dgc_loss" in aux:
+        metrics["dgc_loss"] = aux["dgc_loss"]
+    return new_state, metrics
+
+
+def eval_step(state: TrainState, batch: dict, key, *, nets: Networks):
+    """Validation loss and scale-0 disparity with BatchNorm in inference mode."""
+    loss, (aux, _) = objective(nets, state.params, state.batch_stats, batch, key, train=False)
+    out = {"loss": loss, "disp_0": aux["disp_0"]}
+    if "automask" in aux:
+        out["automask"] = aux["automask"]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+def make_mesh(devices=None) -> Mesh:
+    """1-D data-parallel mesh over ``devices`` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def device_batch(batch: dict) -> dict:
+    """The arrays the step consumes (images, intrinsics, stereo pose), as float32."""
+    return {k: np.asarray(v, np.float32) for k, v in batch.items() if k.startswith(DEVICE_KEYS_PREFIX)}
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Per-process numpy batch -> global arrays sharded over the mesh's 'data' axis."""
+    sharding = NamedSharding(mesh, P("data"))
+    return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in device_batch(batch).items()}
+
+
+def compile_train_step(nets: Networks, tx, mesh: Mesh):
+    """jit of ``train_step`` with the state donated, state replicated and batch sharded."""
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    fn = functools.partial(train_step, nets=nets, tx=tx)
+    return jax.jit(fn, in_shardings=(repl, data, repl), out_shardings=(repl, repl), donate_argnums=0)
+
+
+def compile_eval_step(nets: Networks, mesh: Mesh):
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    fn = functools.partial(eval_step, nets=nets)
+    return jax.jit(fn, in_shardings=(repl, data, repl))
+
+
+def replicate(tree, mesh: Mesh):
+    """Place a host pytree on every device of the mesh (fully replicated)."""
+    repl = NamedSharding(mesh, P())
+    return jax.tree_util.tree_map(
+        lambda a: jax.make_array_from_callback(np.shape(a), repl, lambda idx: np.asarray(a)[idx]), tree)
