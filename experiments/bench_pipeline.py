@@ -1,0 +1,88 @@
+"""Input-pipeline throughput: samples/s at 192x640, frames (0, -1, 1), 4 scales, training augmentation.
+
+    python experiments/bench_pipeline.py [--workers 2 4 8 16] [--batches 20]
+        [--data_path KITTI --split eigen_zhou --splits_dir DIR] [--load_depth]
+
+Without ``--data_path`` it generates (once, cached) a synthetic drive at KITTI's native
+375x1242 so decoding and resizing cost what they cost on KITTI jpgs. Prints one JSON object:
+samples/s per worker count (threads) and the single-thread CPU milliseconds per sample
+(``1000 / cpu_ms_per_sample`` samples/s per core is the ceiling for perfect thread scaling).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from dnet_jax.data.kitti import KITTIRAWDataset
+from dnet_jax.data.pipeline import Loader
+from dnet_jax.data.splits import read_split
+from dnet_jax.data.synthetic import ensure_dataset
+
+
+def _epochs(loader):
+    epoch = 0
+    while True:
+        loader.set_epoch(epoch)
+        yield from loader
+        epoch += 1
+
+
+def measure(ds, batch_size: int, workers: int, batches: int, warmup: int = 2) -> float:
+    """Samples per second over ``batches`` batches after ``warmup`` (epochs chained)."""
+    loader = Loader(ds, batch_size, shuffle=True, seed=0, num_workers=workers, prefetch=max(2, workers // 2))
+    it = _epochs(loader)
+    for _ in range(warmup):
+        next(it)
+    t = time.perf_counter()
+    n = sum(len(next(it)["index"]) for _ in range(batches))
+    return n / (time.perf_counter() - t)
+
+
+def cpu_ms_per_sample(ds, n: int = 24) -> float:
+    """Single-thread CPU time per sample (robust to other load on the machine)."""
+    import numpy as np
+
+    t = time.process_time()
+    for i in range(n):
+        ds.__getitem__(i % len(ds), np.random.default_rng(i))
+    return 1000 * (time.process_time() - t) / n
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--workers", type=int, nargs="+", default=[os.cpu_count() or 1])
+    ap.add_argument("--batch_size", type=int, default=12)
+    ap.add_argument("--batches", type=int, default=20)
+    ap.add_argument("--height", type=int, default=192)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--data_path", default=None, help="KITTI raw root (default: a cached synthetic drive)")
+    ap.add_argument("--split", default="eigen_zhou")
+    ap.add_argument("--splits_dir", default=None)
+    ap.add_argument("--png", action="store_true")
+    ap.add_argument("--load_depth", action="store_true", help="also build depth_gt per sample")
+    ap.add_argument("--cache", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "dnet_jax_bench_synthetic"))
+    a = ap.parse_args(argv)
+    if a.data_path is None:
+        root = ensure_dataset(a.cache, drives=2, frames=20, height=375, width=1242, seed=0)
+        lines = read_split(root / "splits", "synthetic", "train")
+        data, source = root, "synthetic 375x1242 jpg"
+    else:
+        data = Path(a.data_path)
+        lines = read_split(a.splits_dir or data / "splits", a.split, "train")
+        source = f"KITTI {a.split}"
+    ds = KITTIRAWDataset(data, lines, a.height, a.width, frame_ids=(0, -1, 1), num_scales=4, is_train=True,
+                         img_ext=".png" if a.png else ".jpg", load_depth=a.load_depth, skip_bad=True)
+    cpu_ms = cpu_ms_per_sample(ds)
+    results = [dict(num_workers=w, samples_per_s=round(measure(ds, a.batch_size, w, a.batches), 2)) for w in a.workers]
+    print(json.dumps(dict(height=a.height, width=a.width, frames=3, scales=4, batch_size=a.batch_size,
+                          load_depth=a.load_depth, source=source, samples=len(ds), cpu_count=os.cpu_count(),
+                          cpu_ms_per_sample=round(cpu_ms, 2), results=results)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
