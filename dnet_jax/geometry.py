@@ -116,7 +116,9 @@ def rot_from_axisangle(vec):
     ``R = cos θ · I + (1 − cos θ) a aᵀ + sin θ [a]×``.
     """
     vec = jnp.asarray(vec)
-    angle = jnp.linalg.norm(vec, axis=-1, keepdims=True)
+    sq = jnp.sum(vec * vec, axis=-1, keepdims=True)
+    # safe norm: the gradient at θ = 0 is 0 (as the reference's), not NaN
+    angle = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
     axis = vec / (angle + 1e-7)
     ca, sa = jnp.cos(angle)[..., 0], jnp.sin(angle)[..., 0]
     c1 = 1.0 - ca
