@@ -55,12 +55,13 @@ def build_datasets(cfg: Config):
     root = cfg.resolved_data_path
     if cfg.dataset == "synthetic":
         from .data import synthetic
-        synthetic.ensure_dataset(root)
+        if synthetic.read_marker(root) is None:  # absent or interrupted: (re)generate the default set
+            print(f"generating the synthetic dataset under {root} ...", file=sys.stderr)
+            synthetic.generate(root)
     if not root.exists():
         raise TrainError(f"--data_path {root} does not exist")
-    split_dir = cfg.resolved_splits_dir / cfg.resolved_split
-    train_files = splits.read_split_file(split_dir / "train_files.txt")
-    val_files = splits.read_split_file(split_dir / "val_files.txt")
+    train_files = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")
+    val_files = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "val")
     if cfg.use_stereo:
         folder = train_files[0].split()[0]
         if cfg.dataset != "kitti_odom" and not (root / folder / "image_03").exists():
@@ -217,7 +218,9 @@ def run(cfg: Config) -> dict:
         try:
             ckpt.save(step, state, {"step": step, "epoch": epoch, "steps_per_epoch": steps_per_epoch,
                                     "config": cfg.to_dict()})
-        except CheckpointError as e:
+            if primary:
+                export_weights(cfg, state, log_path / "weights")
+        except (CheckpointError, OSError) as e:
             raise TrainError(str(e) + " (the previous checkpoint is kept)") from e
 
     val_iter = None
@@ -274,12 +277,59 @@ def run(cfg: Config) -> dict:
                         (cfg.save_step_frequency and step % cfg.save_step_frequency == 0) or \
                         step == total_steps:
                     save(step, step // steps_per_epoch)
+        if primary and _exported_step(log_path / "weights") != step:
+            # e.g. killed between the checkpoint and the weights export: export what was restored
+            export_weights(cfg, state, log_path / "weights")
     finally:
         bar.close()
         log.close()
         ckpt.close()
     return {"step": step, "loss": last_loss, "log_path": str(log_path),
             "checkpoints": str(log_path / "models")}
+
+
+def export_weights(cfg: Config, state, dest: Path) -> None:
+    """Write the current networks as a ``weights.save_weights`` checkpoint at ``dest`` (what
+    predict / evaluate / convert users load), replacing the previous export atomically."""
+    import shutil
+
+    import jax
+    from .weights import save_weights
+    params = jax.device_get(state.params)
+    stats = jax.device_get(state.batch_stats)
+    depth = {"params": params["depth"], "batch_stats": stats["depth"]}
+    pose = None
+    if params["pose"]:
+        pose = {"params": params["pose"]}
+        if stats["pose"]:
+            pose["batch_stats"] = stats["pose"]
+    n = cfg.num_pose_frames
+    meta = {"num_layers": cfg.num_layers, "dcp": cfg.dcp, "height": cfg.height, "width": cfg.width,
+            "use_stereo": cfg.use_stereo, "step": int(jax.device_get(state.step)),
+            "pose": None if pose is None else {
+                "pose_model_type": cfg.pose_model_type, "num_layers": cfg.num_layers,
+                "num_input_frames": n,
+                "num_frames_to_predict_for": 2 if cfg.pose_model_type == "separate_resnet" and n == 2 else n - 1},
+            "source": str(cfg.log_path)}
+    tmp = dest.with_name(dest.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    save_weights(tmp, {"depth": depth, "pose": pose, "meta": meta})
+    old = dest.with_name(dest.name + ".old")
+    if dest.exists():
+        if old.exists():
+            shutil.rmtree(old)
+        dest.rename(old)
+    tmp.rename(dest)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _exported_step(dest: Path):
+    try:
+        return json.loads((dest / "dnet_weights.json").read_text()).get("step")
+    except (OSError, ValueError):
+        return None
 
 
 def tx_lr(cfg: Config, steps_per_epoch: int, step: int) -> float:

@@ -19,48 +19,71 @@ H, W, B = 64, 192, 2
 
 TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
-    import json, sys
+    import functools, json, sys
     import jax, numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec as P
     sys.path.insert(0, "tests")
     from _train_helpers import random_batch
     from dnet_jax.config import Config
     from dnet_jax.networks import Networks
     from dnet_jax.train_state import create_state, make_optimizer
-    from dnet_jax.train_step import compile_train_step, make_mesh, replicate, shard_batch
+    from dnet_jax.train_step import compile_train_step, make_mesh, objective, replicate, shard_batch
     assert jax.device_count() == 2, jax.devices()
-    cfg = Config(height=64, width=192, batch_size=4, weights_init="scratch")
+    cfg = Config(height=64, width=192, batch_size=4, weights_init="scratch", disable_automasking=True)
     nets = Networks(cfg)
     tx = make_optimizer(cfg, 10)
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     batch = random_batch(4, 64, 192, seed=1)
+    key = jax.random.PRNGKey(3)
+    flat = lambda t: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree_util.tree_leaves(t)])
     out = {}
     for n in (1, 2):
         mesh = make_mesh(jax.devices()[:n])
+        repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+        gb = shard_batch(batch, mesh)
+        grad_fn = jax.jit(jax.value_and_grad(functools.partial(objective, nets), has_aux=True),
+                          in_shardings=(repl, repl, data, repl))
+        (_, (_, stats)), grads = grad_fn(replicate(variables["params"], mesh),
+                                         replicate(variables["batch_stats"], mesh), gb, key)
         state = replicate(create_state(variables, tx, 0), mesh)
-        step = compile_train_step(nets, tx, mesh)
-        state, m = step(state, shard_batch(batch, mesh), jax.random.PRNGKey(3))
-        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
-        stats = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.batch_stats)]
-        out[n] = (float(m["loss"]), leaves, stats)
-    l1, p1, s1 = out[1]
-    l2, p2, s2 = out[2]
-    dp = max(float(np.max(np.abs(a - b))) for a, b in zip(p1, p2))
-    ds = max(float(np.max(np.abs(a - b))) for a, b in zip(s1, s2))
-    print(json.dumps({"loss1": l1, "loss2": l2, "max_param_diff": dp, "max_stat_diff": ds}))
+        state, m = compile_train_step(nets, tx, mesh)(state, gb, key)
+        out[n] = dict(loss=float(m["loss"]), grads=flat(grads), params=flat(state.params),
+                      stats=flat(state.batch_stats))
+    a, b = out[1], out[2]
+    g_scale = float(np.max(np.abs(a["grads"])))
+    signal = np.abs(a["grads"]) > 1e-6 * g_scale   # Adam's first step is sign(g)·lr: skip noise-level g
+    print(json.dumps({
+        "loss1": a["loss"], "loss2": b["loss"],
+        "grad_rel_diff": float(np.max(np.abs(a["grads"] - b["grads"]))) / g_scale,
+        "param_diff": float(np.max(np.abs(a["params"] - b["params"])[signal])),
+        "signal_fraction": float(signal.mean()),
+        "stat_diff": float(np.max(np.abs(a["stats"] - b["stats"]))),
+    }))
     """
 )
 
 
 def test_two_devices_equal_one_device(tmp_path):
-    """One step on 2 CPU devices == the same global batch on 1 device (loss, params, BN stats)."""
+    """One step on 2 CPU devices == the same global batch on 1 device.
+
+    Loss, gradients and BatchNorm statistics are compared directly. Auto-masking is off here: at
+    initialisation the predicted poses are ~0, so every warped image ties with its identity
+    candidate to within the 1e-5 auto-mask noise, and float summation order alone decides the
+    per-pixel minimum (a discontinuous gradient), on one device as on two. Updated parameters are
+    compared where the gradient is above float32 reduction noise: Adam's first update is
+    lr·g/|g|, so a gradient that is zero in exact arithmetic (a bias before BatchNorm) takes a
+    random sign ±lr from summation order alone, on one device as on two.
+    """
     env = env_with_cache(tmp_path / "xla", XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = run_module(["-c", TWO_DEVICE_SCRIPT], env, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert np.isfinite(res["loss1"])
     assert abs(res["loss1"] - res["loss2"]) <= 1e-5 * max(1.0, abs(res["loss1"]))
-    assert res["max_param_diff"] <= 1e-5
-    assert res["max_stat_diff"] <= 1e-5
+    assert res["grad_rel_diff"] <= 1e-4, res
+    assert res["signal_fraction"] > 0.9, res
+    assert res["param_diff"] <= 1e-5, res
+    assert res["stat_diff"] <= 1e-5, res
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,116 @@
+"""Does it learn? Train from scratch on the synthetic train drives, evaluate on the held-out drive.
+
+    python experiments/learn_synthetic.py [--steps 600 --height 64 --width 192 --batch_size 4]
+        [--dgc_loss_weight 0.1] [--also_baseline] [--out_dir experiments/results/learn_synthetic]
+
+Prints (and writes ``results.json``) the steps and wall time of training, and on the held-out
+test drive abs_rel, sq_rel, rmse, rmse_log and δ<1.25 with median (gt) scaling and with DGC
+scaling, next to a constant-depth predictor scaled by the median. With ``--dgc_loss_weight > 0``
+it also reports the median of gt/pred of the raw, unscaled depth (1.0 = metric). The trained
+weights are left in ``<out_dir>/weights`` (and ``weights_baseline`` with ``--also_baseline``),
+where the other experiments look for them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dnet_jax import evaluate as ev
+from dnet_jax import train
+from dnet_jax.config import DEFAULT_DATA_ROOT, Config
+
+KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
+
+
+def _train(args, name: str, baseline: bool, out: Path) -> dict:
+    cfg = Config(data_path=str(args.data_path), height=args.height, width=args.width,
+                 batch_size=args.batch_size, steps=args.steps, weights_init="scratch",
+                 learning_rate=args.learning_rate, log_dir=str(out / "runs"), model_name=name,
+                 log_frequency=max(args.steps // 4, 1), save_step_frequency=max(args.steps // 4, 1),
+                 num_workers=args.num_workers, seed=args.seed, baseline_multiscale=baseline,
+                 dgc_loss_weight=args.dgc_loss_weight, no_progress=args.no_progress,
+                 scheduler_step_size=10 ** 6).validate()
+    t0 = time.time()
+    summary = train.run(cfg)
+    wall = time.time() - t0
+    dest = out / ("weights_baseline" if baseline else "weights")
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(cfg.log_path / "weights", dest)
+    return {"steps": summary["step"], "wall_s": wall, "final_loss": summary["loss"], "weights": str(dest),
+            "train_samples_per_s": summary["step"] * cfg.batch_size / wall}
+
+
+def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None) -> dict:
+    cfg = ev.EvalConfig(load_weights_folder=str(weights or ""), data_path=str(args.data_path),
+                        eval_split="synthetic", scaling=scaling, ext_disp_to_eval=str(ext or ""),
+                        out_dir=str(args.out_dir / f"eval_{scaling}_{'const' if ext else 'model'}"),
+                        quiet=True, batch_size=8)
+    res = ev.evaluate(cfg, log=lambda s: None)
+    out = {k: res["metrics"][k] for k in KEYS}
+    out["gt_scale_median"] = res.get("gt_scale_ratios", {}).get("median")
+    if res.get("dgc"):
+        out["dgc"] = {k: v for k, v in res["dgc"].items() if not isinstance(v, (list, dict))}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data_path", type=Path, default=DEFAULT_DATA_ROOT)
+    p.add_argument("--out_dir", type=Path, default=Path(__file__).resolve().parent / "results" / "learn_synthetic")
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--height", type=int, default=64)
+    p.add_argument("--width", type=int, default=192)
+    p.add_argument("--batch_size", type=int, default=4)
+    p.add_argument("--learning_rate", type=float, default=1e-4)
+    p.add_argument("--num_workers", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dgc_loss_weight", type=float, default=0.0)
+    p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")
+    p.add_argument("--no_progress", action="store_true")
+    args = p.parse_args(argv)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    from dnet_jax.data import synthetic
+    if synthetic.read_marker(args.data_path) is None:
+        synthetic.generate(args.data_path)
+
+    result = {"settings": {k: str(v) for k, v in vars(args).items()}}
+    result["train"] = _train(args, "learn_synthetic", False, args.out_dir)
+    weights = Path(result["train"]["weights"])
+    result["median_scaled"] = _eval(weights, args, "gt")
+    result["dgc_scaled"] = _eval(weights, args, "dgc")
+    result["unscaled"] = _eval(weights, args, "disable")
+
+    # constant-depth predictor: one disparity everywhere, median-scaled per frame
+    n = len(ev._readlines(Path(args.data_path) / "splits" / "synthetic" / "test_files.txt"))
+    with tempfile.TemporaryDirectory() as tmp:
+        const = Path(tmp) / "const.npy"
+        np.save(const, np.full((n, args.height, args.width), 0.5, np.float32))
+        result["constant_median_scaled"] = _eval(None, args, "gt", ext=const)
+
+    if args.also_baseline:
+        result["train_baseline"] = _train(args, "learn_synthetic_baseline", True, args.out_dir)
+        result["baseline_median_scaled"] = _eval(Path(result["train_baseline"]["weights"]), args, "gt")
+
+    ms, dg, cst = result["median_scaled"], result["dgc_scaled"], result["constant_median_scaled"]
+    result["targets"] = {
+        "abs_rel_vs_constant": ms["abs_rel"] / cst["abs_rel"],
+        "abs_rel_le_half_constant": ms["abs_rel"] <= 0.5 * cst["abs_rel"],
+        "dgc_vs_median_abs_rel": dg["abs_rel"] / ms["abs_rel"],
+        "dgc_within_10pct_of_median": abs(dg["abs_rel"] / ms["abs_rel"] - 1) <= 0.10,
+        "raw_median_gt_over_pred": result["unscaled"]["gt_scale_median"],
+    }
+    (args.out_dir / "results.json").write_text(json.dumps(result, indent=1, default=str))
+    print(json.dumps(result, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
