@@ -1,0 +1,29 @@
+"""DNet networks (flax.linen, NHWC): ResNet encoder, DCP / baseline depth decoder, pose networks.
+
+``DepthNet(num_layers, dcp)(image (B,H,W,3) in [0,1], train) -> (disps, features)`` with
+``disps = (disp_0..disp_3)``, disp_s (B, H/2^s, W/2^s, 1) sigmoid, and the 5 encoder features.
+Submodules are named ``encoder`` and ``decoder``, so variables are
+``{'params': {'encoder': …, 'decoder': …}, 'batch_stats': {'encoder': …}}``.
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+
+from .depth_decoder import DepthDecoder
+from .pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
+from .resnet import ResnetEncoder, num_ch_enc
+
+__all__ = ["DepthNet", "DepthDecoder", "ResnetEncoder", "num_ch_enc", "PoseDecoder", "PoseCNN",
+           "PoseNet", "num_pose_frames"]
+
+
+class DepthNet(nn.Module):
+    """ResnetEncoder(num_layers) followed by DepthDecoder(num_ch_enc(num_layers), dcp)."""
+    num_layers: int = 18
+    dcp: bool = True
+
+    @nn.compact
+    def __call__(self, image, train: bool = False):
+        features = ResnetEncoder(self.num_layers, 1, name="encoder")(image, train)
+        disps = DepthDecoder(num_ch_enc(self.num_layers), self.dcp, name="decoder")(features)
+        return disps, features

@@ -22,7 +22,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-__all__ = ["ResnetEncoder", "num_ch_enc", "BLOCKS", "BOTTLENECK"]
+__all__ = ["ResnetEncoder", "num_ch_enc", "max_pool_3x3_s2", "BLOCKS", "BOTTLENECK"]
 
 # Blocks per stage (layer1..layer4) for each supported depth.
 BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3), 50: (3, 4, 6, 3), 101: (3, 4, 23, 3), 152: (3, 8, 36, 3)}
@@ -50,6 +50,23 @@ def _conv(features: int, k: int, stride: int = 1, name: str | None = None) -> nn
 
 def _bn(train: bool, name: str) -> nn.BatchNorm:
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+
+
+def max_pool_3x3_s2(x: jnp.ndarray) -> jnp.ndarray:
+    """torch MaxPool2d(3, stride=2, padding=1): y[i,j] = max_{u,v<3} x_pad[2i+u, 2j+v], x_pad padded by −∞.
+
+    Written as the maximum of nine strided slices, which XLA:CPU fuses into one loop (faster than
+    reduce_window). (B,H,W,C) → (B, ⌈H/2⌉, ⌈W/2⌉, C).
+    """
+    b, h, w, c = x.shape
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    out = None
+    for u in range(3):
+        for v in range(3):
+            s = xp[:, u:u + 2 * ho - 1:2, v:v + 2 * wo - 1:2, :]
+            out = s if out is None else jnp.maximum(out, s)
+    return out
 
 
 class BasicBlock(nn.Module):
@@ -104,7 +121,7 @@ class ResnetEncoder(nn.Module):
         x = (x - IMAGE_MEAN) / IMAGE_STD
         x = nn.relu(_bn(train, "bn1")(_conv(64, 7, 2, "conv1")(x)))
         features = [x]
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool_3x3_s2(x)
         for stage, (n_blocks, planes) in enumerate(zip(BLOCKS[self.num_layers], (64, 128, 256, 512))):
             for b in range(n_blocks):
                 stride = 2 if (stage > 0 and b == 0) else 1

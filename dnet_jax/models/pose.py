@@ -1,0 +1,117 @@
+"""Pose networks (Monodepth2's three variants) predicting axis-angle + translation per frame pair.
+
+PoseDecoder, for F = ``num_frames_to_predict_for`` and the last encoder features of N frames:
+
+    s_k = ReLU(conv1x1_256(f4_k))                       k = 1..N  (shared squeeze)
+    y   = conv1x1_{6F}(ReLU(conv3x3_256(ReLU(conv3x3_256(concat_k s_k)))))
+    p   = 0.01 · mean_{H,W}(y)  reshaped (B, F, 6);  axisangle = p[..., :3], translation = p[..., 3:]
+
+PoseCNN: seven stride-2 ReLU convs (16, 32, 64, 128, 256, 256, 256; kernels 7, 5, 3, …, 3), a 1x1
+conv to 6(N − 1), spatial mean, × 0.01.
+
+PoseNet wraps the three ``pose_model_type``s:
+
+* ``separate_resnet`` (default): its own ResnetEncoder(num_input_images=N) on the frames
+  concatenated on channels, then PoseDecoder(num_input_features=1, F=2 by default, as Monodepth2).
+  ``__call__(images (B,H,W,3N), train) -> (axisangle, translation)``.
+* ``shared``: no encoder; PoseDecoder(num_input_features=N) on the depth encoder's features of each
+  frame. ``__call__(features_of_each_frame, train)`` where the argument is a list over frames of
+  either the 5-feature list or the last feature map alone.
+* ``posecnn``: ``__call__(images (B,H,W,3N), train)``.
+
+Outputs are (B, F, 3) each. ``pose_model_input`` = ``pairs`` | ``all`` only chooses N
+(see :func:`num_pose_frames`); the training loop decides which frames it concatenates.
+Flax names: PoseDecoder ``squeeze``, ``pose_0``, ``pose_1``, ``pose_2`` (torch ``net.0..3``);
+PoseCNN ``conv_0..6``, ``pose_conv`` (torch ``net.0..6``, ``pose_conv``).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from .resnet import ResnetEncoder
+
+__all__ = ["PoseDecoder", "PoseCNN", "PoseNet", "num_pose_frames", "POSE_MODEL_TYPES"]
+
+POSE_MODEL_TYPES = ("separate_resnet", "shared", "posecnn")
+POSECNN_CHANNELS = (16, 32, 64, 128, 256, 256, 256)
+POSECNN_KERNELS = (7, 5, 3, 3, 3, 3, 3)
+
+
+def num_pose_frames(pose_model_input: str, frame_ids: Sequence[int] = (0, -1, 1)) -> int:
+    """N frames the pose net sees at once: 2 for ``pairs``, len(frame_ids) for ``all``."""
+    if pose_model_input == "pairs":
+        return 2
+    if pose_model_input == "all":
+        return len([f for f in frame_ids if f != "s"])
+    raise ValueError(f"pose_model_input={pose_model_input!r}; expected 'pairs' or 'all'")
+
+
+def _split_pose(y: jnp.ndarray, frames: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(B, h, w, 6F) → 0.01·mean over h,w → axisangle (B,F,3), translation (B,F,3)."""
+    p = 0.01 * jnp.mean(y, axis=(1, 2)).reshape(y.shape[0], frames, 6)
+    return p[..., :3], p[..., 3:]
+
+
+class PoseDecoder(nn.Module):
+    """``__call__(last_features: list over N inputs of (B,h,w,C)) -> (axisangle, translation)``."""
+    num_input_features: int
+    num_frames_to_predict_for: int | None = None
+
+    @nn.compact
+    def __call__(self, last_features: Sequence[jnp.ndarray]):
+        if len(last_features) != self.num_input_features:
+            raise ValueError(f"PoseDecoder(num_input_features={self.num_input_features}) got "
+                             f"{len(last_features)} feature maps")
+        frames = self.num_frames_to_predict_for or self.num_input_features - 1
+        squeeze = nn.Conv(256, (1, 1), name="squeeze")
+        x = jnp.concatenate([nn.relu(squeeze(f)) for f in last_features], axis=-1)
+        x = nn.relu(nn.Conv(256, (3, 3), padding=((1, 1), (1, 1)), name="pose_0")(x))
+        x = nn.relu(nn.Conv(256, (3, 3), padding=((1, 1), (1, 1)), name="pose_1")(x))
+        x = nn.Conv(6 * frames, (1, 1), name="pose_2")(x)
+        return _split_pose(x, frames)
+
+
+class PoseCNN(nn.Module):
+    """``__call__(images (B,H,W,3N)) -> (axisangle, translation)`` each (B, N−1, 3)."""
+    num_input_frames: int
+
+    @nn.compact
+    def __call__(self, x):
+        for i, (c, k) in enumerate(zip(POSECNN_CHANNELS, POSECNN_KERNELS)):
+            p = k // 2
+            x = nn.relu(nn.Conv(c, (k, k), strides=(2, 2), padding=((p, p), (p, p)), name=f"conv_{i}")(x))
+        x = nn.Conv(6 * (self.num_input_frames - 1), (1, 1), name="pose_conv")(x)
+        return _split_pose(x, self.num_input_frames - 1)
+
+
+class PoseNet(nn.Module):
+    """Pose network of type ``pose_model_type`` over ``num_input_frames`` frames (see module doc)."""
+    pose_model_type: str = "separate_resnet"
+    num_layers: int = 18
+    num_input_frames: int = 2
+    num_frames_to_predict_for: int | None = None
+
+    def frames_out(self) -> int:
+        """F: 2 for separate_resnet (Monodepth2 convention), N − 1 otherwise, unless given."""
+        if self.num_frames_to_predict_for is not None:
+            return self.num_frames_to_predict_for
+        return 2 if self.pose_model_type == "separate_resnet" else self.num_input_frames - 1
+
+    @nn.compact
+    def __call__(self, inputs, train: bool = False):
+        t = self.pose_model_type
+        if t == "separate_resnet":
+            feats = ResnetEncoder(self.num_layers, self.num_input_frames, name="encoder")(inputs, train)
+            return PoseDecoder(1, self.frames_out(), name="decoder")([feats[-1]])
+        if t == "shared":
+            last = [f[-1] if isinstance(f, (list, tuple)) else f for f in inputs]
+            return PoseDecoder(self.num_input_frames, self.frames_out(), name="decoder")(last)
+        if t == "posecnn":
+            if self.frames_out() != self.num_input_frames - 1:
+                raise ValueError("posecnn predicts num_input_frames - 1 poses; "
+                                 f"num_frames_to_predict_for={self.num_frames_to_predict_for} is invalid")
+            return PoseCNN(self.num_input_frames, name="posecnn")(inputs)
+        raise ValueError(f"pose_model_type={t!r}; expected one of {POSE_MODEL_TYPES}")
