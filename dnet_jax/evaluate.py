@@ -301,6 +301,14 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
     for i, d in enumerate(pred_disps[:1]):
         if np.asarray(d).ndim != 2:
             raise EvalError(f"predicted disparities must be (N, h, w), got frames of shape {np.shape(d)}")
+    for i, d in enumerate(pred_disps):  # a NaN / negative prediction must not turn into a silent NaN table
+        d = np.asarray(d)
+        bad = int(np.sum(~np.isfinite(d) | (d < 0)))
+        if bad or not np.any(d > 0):
+            what = f"{bad} NaN, inf or negative values" if bad else "no positive value"
+            name = f" ({frame_names[i]})" if frame_names is not None else ""
+            raise EvalError(f"predicted disparity of frame {i}{name} has {what}: disparities must be "
+                            f"finite and >= 0")
     if object_masks is not None:
         object_masks = _as_list(object_masks, n, "object_masks")
         for i, m in enumerate(object_masks):
@@ -452,7 +460,12 @@ def _readlines(path: Path) -> list[str]:
     if not path.is_file():
         raise EvalError(f"split file {path} does not exist (check --splits_dir / --eval_split; KITTI "
                         f"splits: python -m dnet_jax.data.splits --download {path.parent.parent})")
-    return [line.rstrip("\n") for line in path.read_text().splitlines() if line.strip()]
+    lines = [line.rstrip("\n") for line in path.read_text().splitlines() if line.strip()]
+    for i, line in enumerate(lines, 1):  # 'folder frame [side]' (benchmark: 'image N')
+        parts = line.split()
+        if len(parts) < 2 or not parts[1].lstrip("-").isdigit():
+            raise EvalError(f"{path}: line {i} {line!r}: expected 'folder frame [side]'")
+    return lines
 
 
 def _data_root(cfg: EvalConfig) -> Path:
@@ -498,6 +511,11 @@ def _load_ext_disps(path: Path) -> np.ndarray:
     if disps.ndim != 3 or not np.issubdtype(disps.dtype, np.number):
         raise EvalError(f"--ext_disp_to_eval {path} must hold (N, H, W) disparities, got {disps.dtype} "
                         f"{disps.shape}")
+    bad = ~np.isfinite(disps) | (disps < 0)
+    if bad.any():
+        i = int(np.argmax(bad.any(axis=(1, 2))))
+        raise EvalError(f"--ext_disp_to_eval {path}: frame {i} has {int(bad[i].sum())} NaN, inf or negative "
+                        f"disparities ({int(bad.sum())} in all); disparities must be finite and >= 0")
     return disps.astype(np.float32)
 
 
@@ -709,15 +727,20 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
     else:
         if not cfg.load_weights_folder:
             raise EvalError("give --load_weights_folder (a checkpoint) or --ext_disp_to_eval (a .npy)")
-        from .weights import load_weights
+        from .checkpoint import load_weights_checked
         try:
-            weights = load_weights(cfg.load_weights_folder, cfg.num_layers or None,
-                                   {"dcp": True, "baseline": False}.get(cfg.decoder))
+            weights = load_weights_checked(cfg.load_weights_folder, cfg.num_layers or None,
+                                           {"dcp": True, "baseline": False}.get(cfg.decoder))
         except (FileNotFoundError, ValueError) as exc:
             raise EvalError(str(exc)) from None
         meta = weights["meta"]
         height = cfg.height or meta.get("height") or 192
         width = cfg.width or meta.get("width") or 640
+        from .inference import check_size
+        try:
+            check_size(height, width)
+        except ValueError as exc:
+            raise EvalError(f"--height/--width: {exc}") from None
         log(f"-> Loading weights from {cfg.load_weights_folder}")
         dataset = _make_dataset(cfg, root, lines, height, width)
         log(f"-> Computing predictions with size {width}x{height}")

@@ -47,7 +47,14 @@ def to_float_images(images) -> np.ndarray:
         return x.astype(np.float32) / 255.0
     if not np.issubdtype(x.dtype, np.floating):
         raise ValueError(f"images must be uint8 or float in [0, 1], got dtype {x.dtype}")
-    return x.astype(np.float32)
+    x = x.astype(np.float32)
+    if not np.isfinite(x).all():  # would come out as a silent NaN depth map
+        raise ValueError(f"images hold {int(np.sum(~np.isfinite(x)))} NaN or inf values")
+    lo, hi = float(x.min()), float(x.max())
+    if lo < -1e-3 or hi > 1 + 1e-3:
+        raise ValueError(f"float images must be in [0, 1], got values in [{lo:g}, {hi:g}]"
+                         + (" (uint8-range data: pass it as uint8, or divide by 255)" if hi > 2 else ""))
+    return x
 
 
 class Predictor:
@@ -94,8 +101,8 @@ def make_predictor(weights, **kw) -> Predictor:
     """``Predictor`` from a weights dict (``weights.load_weights`` layout), a bare DepthNet
     variables dict, or a path (DNet checkpoint directory or folder of reference .pth files)."""
     if isinstance(weights, (str, Path)):
-        from .weights import load_weights
-        weights = load_weights(weights)
+        from .checkpoint import load_weights_checked
+        weights = load_weights_checked(weights, flag="weights")
     if "depth" in weights:
         meta = weights.get("meta", {})
         kw.setdefault("num_layers", meta.get("num_layers", 18))

@@ -78,15 +78,19 @@ def iter_frames(path: Path, skip_bad: bool, counter: dict):
         return
     else:
         files = [path]
+    from .data.kitti import read_image
+    from .data.pipeline import BadSampleError
     for f in files:
-        bgr = cv2.imread(str(f), cv2.IMREAD_COLOR) if f.stat().st_size > 0 else None
-        if bgr is None:
+        try:  # read_image also catches truncated JPEGs, which cv2.imread fills with grey silently
+            rgb = read_image(f)
+        except BadSampleError as e:
             if skip_bad:
                 counter["skipped"] += 1
-                print(f"skipped unreadable image {f}", file=sys.stderr)
+                print(f"skipped unreadable image {f} ({e})", file=sys.stderr)
                 continue
-            raise PredictError(f"cannot read image {f} (missing, empty or corrupt; --skip_bad skips it)")
-        yield f.stem, bgr[..., ::-1].copy()
+            detail = str(e).split(f"{f} ", 1)[-1]  # read_image says "image <path> is empty" etc.
+            raise PredictError(f"cannot read image {f}: it {detail}; --skip_bad skips it") from None
+        yield f.stem, rgb
 
 
 def count_frames(path: Path) -> int | None:
@@ -120,8 +124,8 @@ def run(args) -> int:
     if args.cam_height <= 0:
         raise PredictError(f"--cam_height {args.cam_height} must be > 0 (metres)")
     if args.load_weights_folder:
-        from .weights import load_weights
-        weights = load_weights(args.load_weights_folder)
+        from .checkpoint import load_weights_checked
+        weights = load_weights_checked(args.load_weights_folder)
         meta = weights.get("meta", {})
     else:
         print("warning: no --load_weights_folder: the network has random weights", file=sys.stderr)

@@ -70,21 +70,42 @@ def build_datasets(cfg: Config):
     cls = kitti.KITTIOdomDataset if cfg.dataset == "kitti_odom" else kitti.KITTIRAWDataset
     common = dict(height=cfg.height, width=cfg.width, frame_ids=cfg.loader_frame_ids, num_scales=4,
                   img_ext=ext, use_calib_intrinsics=cfg.use_calib_intrinsics)
-    train = cls(str(root), train_files, is_train=True, load_depth=False, **common)
-    val = cls(str(root), val_files, is_train=False, load_depth=True, **common)
+    made = []
+    for name, files, kw in (("train", train_files, dict(is_train=True, load_depth=False)),
+                            ("val", val_files, dict(is_train=False, load_depth=True))):
+        try:
+            made.append(cls(str(root), files, **kw, **common))
+        except ValueError as e:  # a malformed split line: say which split file it came from
+            path = splits.split_file(cfg.resolved_splits_dir, cfg.resolved_split, name)
+            raise TrainError(f"{path}: {e}") from None
+    train, val = made
     return train, val
+
+
+def check_first_samples(*datasets) -> None:
+    """Load sample 0 of each dataset now, so that an unreadable image, calibration or depth file
+    fails at start-up with one line naming it, not after the networks are built and compiled."""
+    for ds in datasets:
+        if len(ds):
+            ds.get(0)
 
 
 def initial_variables(cfg: Config, nets, key):
     """Network variables: random, with ImageNet encoders (``--weights_init pretrained``) and
     ``--load_weights_folder`` parts laid over them."""
     import jax
+    loaded = ref = None
+    if cfg.load_weights_folder:  # read and check it first: a wrong file fails before the slow init
+        from .checkpoint import load_weights_checked
+        loaded = load_weights_checked(cfg.load_weights_folder)
+        ref = jax.eval_shape(lambda: nets.init(key))
+        load_parts(cfg, jax.tree_util.tree_map(lambda a: a, ref), loaded, ref=ref, quiet=True)
     variables = nets.init(key)
     if cfg.weights_init == "pretrained":
-        path = cfg.imagenet_weights or os.environ.get(IMAGENET_ENV, "")
-        if path:
+        if cfg.imagenet_weights or os.environ.get(IMAGENET_ENV):
             from . import convert, torch_pickle
-            state = torch_pickle.load(path)
+            path = str(convert.resolve_imagenet_weights(cfg.imagenet_weights or None, cfg.num_layers))
+            state = torch_pickle.load_state_dict(path)
             enc = convert.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
             variables["params"]["depth"]["encoder"] = enc["params"]
             variables["batch_stats"]["depth"]["encoder"] = enc["batch_stats"]
@@ -97,15 +118,19 @@ def initial_variables(cfg: Config, nets, key):
         else:
             print(f"warning: --weights_init pretrained but no ImageNet file (--imagenet_weights or "
                   f"${IMAGENET_ENV}); the encoders start from scratch", file=sys.stderr)
-    if cfg.load_weights_folder:
-        variables = load_parts(cfg, variables)
+    if loaded is not None:
+        variables = load_parts(cfg, variables, loaded, ref=ref)
     return jax.tree_util.tree_map(np.asarray, variables)
 
 
-def load_parts(cfg: Config, variables: dict) -> dict:
-    """Lay the ``--models_to_load`` parts of ``--load_weights_folder`` over ``variables``."""
-    from .weights import load_weights
-    loaded = load_weights(cfg.load_weights_folder)
+def load_parts(cfg: Config, variables: dict, loaded: dict | None = None, ref=None,
+               quiet: bool = False) -> dict:
+    """Lay the ``--models_to_load`` parts of ``--load_weights_folder`` (``loaded``: its
+    ``weights.load_weights`` dict, read when None) over ``variables``; ``ref``: the model's
+    abstract variables, for the shape check."""
+    if loaded is None:
+        from .checkpoint import load_weights_checked
+        loaded = load_weights_checked(cfg.load_weights_folder)
     depth = loaded.get("depth")
     pose = loaded.get("pose")
     p, s = variables["params"], variables["batch_stats"]
@@ -126,15 +151,17 @@ def load_parts(cfg: Config, variables: dict) -> dict:
         else:
             continue
         got.append(part)
-    _check_same_shapes(variables, cfg)
-    print(f"loaded {', '.join(got) or 'nothing'} from {cfg.load_weights_folder}")
+    _check_same_shapes(variables, cfg, ref)
+    if not quiet:
+        print(f"loaded {', '.join(got) or 'nothing'} from {cfg.load_weights_folder}")
     return variables
 
 
-def _check_same_shapes(variables, cfg):
+def _check_same_shapes(variables, cfg, ref=None):
     import jax
     from .networks import Networks
-    ref = jax.eval_shape(lambda: Networks(cfg).init(jax.random.PRNGKey(0)))
+    if ref is None:
+        ref = jax.eval_shape(lambda: Networks(cfg).init(jax.random.PRNGKey(0)))
     flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
     for path, a in jax.tree_util.tree_flatten_with_path(variables)[0]:
         r = flat_ref.get(path)
@@ -190,6 +217,7 @@ def run(cfg: Config) -> dict:
         raise TrainError(f"--batch_size {cfg.batch_size} must be divisible by the number of devices "
                          f"({jax.device_count()}) and of processes ({nproc})")
     train_set, val_set = build_datasets(cfg)
+    check_first_samples(train_set, val_set)
     local_bs = cfg.batch_size // nproc
     steps_per_epoch = len(train_set) // cfg.batch_size
     if steps_per_epoch == 0:
@@ -354,7 +382,7 @@ def main(argv=None) -> int:
     except (ConfigError, TrainError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, ValueError) as e:
+    except (OSError, ValueError) as e:  # FileNotFoundError, disk full, bad data: one line, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
