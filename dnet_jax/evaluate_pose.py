@@ -446,9 +446,9 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
             synthetic.ensure_dataset(root)
     lines = _read_lines(_split_file(cfg, root))
 
-    from .weights import load_weights
+    from .checkpoint import load_weights_checked
     try:
-        weights = load_weights(cfg.load_weights_folder)
+        weights = load_weights_checked(cfg.load_weights_folder)
     except (FileNotFoundError, ValueError) as exc:
         raise PoseEvalError(str(exc).splitlines()[0]) from None
     meta = weights["meta"]
