@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 from dnet_jax import dgc, geometry
 
@@ -260,7 +260,11 @@ def test_weighted_quantile_matches_numpy(values, weights, q):
         return
     order = np.argsort(x, kind="stable")
     cum = np.cumsum(w[order].astype(np.float64))
-    assert got == x[order][np.argmax(cum > q * w.sum())]
+    thr = q * float(w.sum())
+    # A cumulative sum exactly equal to q·Σw (0.9·650 = 585) is a tie that float32 rounding
+    # inside XLA's fused jit decides either way; the selection is exact everywhere else.
+    assume(np.min(np.abs(cum - thr)) > 1e-3)
+    assert got == x[order][np.argmax(cum > thr)]
 
 
 def test_compiled_dgc_has_no_sort():
