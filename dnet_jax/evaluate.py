@@ -50,6 +50,8 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
+from .cli import parser_from_dataclass
+
 from . import metrics as M
 
 STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stereo training
@@ -144,25 +146,11 @@ HELP = {
 }
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m dnet_jax.evaluate", description=__doc__.splitlines()[0])
     choices = {"eval_split": SPLITS, "scaling": ("gt", "dgc", "disable"),
                "dgc_intrinsics": ("average", "calib"), "decoder": ("", "dcp", "baseline"),
                "num_layers": (0, 18, 34, 50, 101, 152)}
-    for f in dataclasses.fields(EvalConfig):
-        flag = "--" + f.name
-        if isinstance(f.default, bool):
-            p.add_argument(flag, action="store_true", help=HELP[f.name])
-        else:
-            p.add_argument(flag, type=type(f.default), default=f.default, help=HELP[f.name],
-                           choices=choices.get(f.name))
-    return p
+    return parser_from_dataclass(EvalConfig, "python -m dnet_jax.evaluate", __doc__.splitlines()[0], HELP, choices)
 
 
 def parse_args(argv=None) -> EvalConfig:

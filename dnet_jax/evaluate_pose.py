@@ -41,6 +41,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .cli import parser_from_dataclass
+
 TRACK_LENGTH = 5
 SPLITS = ("synthetic", "odom_9", "odom_10")
 
@@ -225,23 +227,9 @@ HELP = {
 }
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m dnet_jax.evaluate_pose", description=__doc__.splitlines()[0])
     choices = {"eval_split": SPLITS, "dgc_intrinsics": ("average", "calib")}
-    for f in dataclasses.fields(PoseEvalConfig):
-        flag = "--" + f.name
-        if isinstance(f.default, bool):
-            p.add_argument(flag, action="store_true", help=HELP[f.name])
-        else:
-            p.add_argument(flag, type=type(f.default), default=f.default, help=HELP[f.name],
-                           choices=choices.get(f.name))
-    return p
+    return parser_from_dataclass(PoseEvalConfig, "python -m dnet_jax.evaluate_pose", __doc__.splitlines()[0], HELP, choices)
 
 
 def parse_args(argv=None) -> PoseEvalConfig:
