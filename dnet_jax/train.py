@@ -29,13 +29,10 @@ class TrainError(RuntimeError):
 
 # ----------------------------------------------------------------------------------------------
 def init_distributed(cfg: Config) -> None:
-    import jax
-    if cfg.num_processes > 1:
-        kw = {}
-        if cfg.coordinator_address:
-            kw = dict(coordinator_address=cfg.coordinator_address, num_processes=cfg.num_processes,
-                      process_id=cfg.process_id)
-        jax.distributed.initialize(**kw)
+    """``jax.distributed`` for ``--num_processes > 1`` (gloo collectives on CPU): see
+    :func:`dnet_jax.distributed.initialize`."""
+    from .distributed import initialize
+    initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
 
 
 def check_log_dir(path: Path) -> None:

@@ -4,8 +4,9 @@
         [--data_path KITTI --split eigen_zhou --splits_dir DIR] [--load_depth]
 
 Without ``--data_path`` it generates (once, cached) a synthetic drive at KITTI's native
-375x1242 so decoding and resizing cost what they cost on KITTI jpgs. Prints one JSON object:
-samples/s per worker count (threads) and the single-thread CPU milliseconds per sample
+375x1242 so decoding and resizing cost what they cost on KITTI jpgs. The measuring functions live
+in ``dnet_jax.bench`` (one place); this script keeps its CLI. Prints one JSON object: samples/s per
+worker count (threads) and the single-thread CPU milliseconds per sample
 (``1000 / cpu_ms_per_sample`` samples/s per core is the ceiling for perfect thread scaling).
 """
 from __future__ import annotations
@@ -14,42 +15,17 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
+from dnet_jax.bench import cpu_ms_per_sample, loader_samples_per_s
 from dnet_jax.data.kitti import KITTIRAWDataset
-from dnet_jax.data.pipeline import Loader
 from dnet_jax.data.splits import read_split
 from dnet_jax.data.synthetic import ensure_dataset
 
 
-def _epochs(loader):
-    epoch = 0
-    while True:
-        loader.set_epoch(epoch)
-        yield from loader
-        epoch += 1
-
-
 def measure(ds, batch_size: int, workers: int, batches: int, warmup: int = 2) -> float:
     """Samples per second over ``batches`` batches after ``warmup`` (epochs chained)."""
-    loader = Loader(ds, batch_size, shuffle=True, seed=0, num_workers=workers, prefetch=max(2, workers // 2))
-    it = _epochs(loader)
-    for _ in range(warmup):
-        next(it)
-    t = time.perf_counter()
-    n = sum(len(next(it)["index"]) for _ in range(batches))
-    return n / (time.perf_counter() - t)
-
-
-def cpu_ms_per_sample(ds, n: int = 24) -> float:
-    """Single-thread CPU time per sample (robust to other load on the machine)."""
-    import numpy as np
-
-    t = time.process_time()
-    for i in range(n):
-        ds.__getitem__(i % len(ds), np.random.default_rng(i))
-    return 1000 * (time.process_time() - t) / n
+    return loader_samples_per_s(ds, batch_size, workers, batches, warmup)
 
 
 def main(argv=None) -> int:

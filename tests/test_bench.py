@@ -1,0 +1,94 @@
+"""``dnet_jax.bench``: its pieces at tiny sizes, and the CLI's one-JSON-object contract."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from _train_helpers import REPO, env_with_cache
+from dnet_jax import bench
+
+HLO = """HloModule m
+
+%fused_computation (p: f32[2,2]) -> f32[4,2] {
+  %p = f32[2,2]{1,0} parameter(0)
+  %transpose.0 = f32[2,2]{0,1} transpose(%p), dimensions={1,0}
+  %pad.1 = f32[4,2]{1,0} pad(%p, %c), padding=1_1x0_0
+  ROOT %concatenate.0 = f32[4,2]{1,0} concatenate(%transpose.0, %p), dimensions={0}
+}
+
+ENTRY %main.2 (x.1: f32[2,2]) -> f32[4,2] {
+  %x.1 = f32[2,2]{1,0} parameter(0)
+  %copy.3 = f32[2,2]{0,1} copy(%x.1)
+  %transpose.9 = f32[2,2]{1,0} transpose(%copy.3), dimensions={1,0}
+  ROOT %f = f32[4,2]{1,0} fusion(%transpose.9), kind=kLoop, calls=%fused_computation
+}
+"""
+
+
+def test_hlo_census_counts_fused_and_unfused():
+    c = bench.hlo_census(HLO)
+    assert c["total"] == {"transpose": 2, "pad": 1, "concatenate": 1, "copy": 1, "fusion": 1}
+    assert c["unfused"] == {"transpose": 1, "copy": 1, "fusion": 1}
+
+
+def test_naive_decoder_equals_shipped_decoder():
+    """The literal reference form (materialised up2 + concat + reflect pad + VALID conv) and the
+    shipped polyphase / border-corrected decoder agree on the same weights."""
+    nets, variables = bench.depth_model()
+    x = jnp.asarray(np.random.default_rng(0).uniform(size=(1, 64, 96, 3)), jnp.float32)
+    enc = {"params": variables["params"]["depth"]["encoder"],
+           "batch_stats": variables["batch_stats"]["depth"]["encoder"]}
+    feats = nets.encoder.apply(enc, x, train=False)
+    dec = variables["params"]["depth"]["decoder"]
+    shipped = jax.jit(lambda p, f: nets.decoder.apply({"params": p}, f))(dec, feats)
+    naive = jax.jit(bench.naive_decoder)(dec, feats)
+    for s, (a, b) in enumerate(zip(shipped, naive)):
+        assert a.shape == b.shape == (1, 64 >> s, 96 >> s, 1)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
+
+
+def test_memory_and_flops_of_a_matmul():
+    n = 256
+    a = jnp.ones((n, n), jnp.float32)
+    compiled = jax.jit(jnp.matmul).lower(a, a).compile()
+    assert bench.flops_of(compiled) == pytest.approx(2 * n ** 3, rel=0.01)
+    mem = bench.memory_of(compiled)
+    assert mem["argument_mib"] == pytest.approx(2 * n * n * 4 / 2 ** 20, rel=0.01)
+    assert mem["output_mib"] == pytest.approx(n * n * 4 / 2 ** 20, rel=0.01)
+    assert mem["buffers_mib"] >= mem["argument_mib"] + mem["output_mib"] - 0.01
+    assert mem["peak_mib"] >= mem["buffers_mib"]
+
+
+def test_road_depth_puts_the_ground_165m_below():
+    d, K = bench.road_depth(48, 160, seed=0)
+    v = 40  # a row below the horizon (cy = 24): depth · (v − cy) / fy is the camera height
+    y = d[0, v] * (v - K[1, 2]) / K[1, 1]
+    y = y[d[0, v] < 40.0]
+    assert y.size and np.allclose(y, 1.65, rtol=0.03)
+
+
+def test_cli_quick_dgc_prints_one_json_object(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "dgc"], cwd=REPO,
+                       env=env_with_cache(tmp_path / "xla"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)
+    assert res["machine"]["jax"] == jax.__version__ and res["machine"]["device_kind"]
+    assert res["config"]["quick"] is True
+    for size in ("375x1242", "192x640"):
+        rec = res["dgc"][size]
+        assert rec["median_ms"] > 0 and rec["runs"] == res["config"]["dgc_repeats"]
+        assert abs(rec["scale"] - 1.0) < 0.05  # the scene's camera is 1.65 m up: f_t ≈ 1
+    assert res["summary"]["dgc_375x1242_ms"] == res["dgc"]["375x1242"]["median_ms"]
+
+
+def test_cli_bad_flag_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dnet_jax.bench", "--workers", "-1"], cwd=REPO,
+                       env=env_with_cache(tmp_path / "xla"), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "--workers -1" in r.stderr
