@@ -11,8 +11,9 @@
 
 Every subprocess runs under a wall-clock bound; on timeout both are killed.
 """
-from __future__ import os
-import annotations
+from __future__ import annotations
+
+import os
 
 import json
 import signal
