@@ -25,6 +25,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from .integrity import verify_readable
+
 
 class CheckpointError(RuntimeError):
     """A checkpoint directory that cannot be used; the message names it."""
@@ -150,6 +152,7 @@ class Checkpointer:
         """``(state, meta, step)`` of the newest readable step, or ``None`` when there is none."""
         for step in reversed(self.steps()):
             try:
+                verify_readable(self.directory / str(step) / "state")
                 out = self.manager.restore(step, args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()))
                 return out["state"], dict(out["meta"]), step

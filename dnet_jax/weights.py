@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .integrity import verify_readable
+
 __all__ = ["load_weights", "save_weights", "infer_meta", "META_FILE", "FORMAT_VERSION"]
 
 META_FILE = "dnet_weights.json"
@@ -96,6 +98,7 @@ def _load_orbax(path: Path) -> dict[str, Any]:
     ckpt = _checkpointer()
     if not (path / "depth").is_dir():
         raise FileNotFoundError(f"{path / 'depth'} missing: incomplete checkpoint")
+    verify_readable(path / "depth")
     depth = ckpt.restore(path / "depth")
     net = DepthNet(meta["num_layers"], meta["dcp"])
     _check_against_model(depth, jax.eval_shape(net.init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))),
@@ -104,6 +107,7 @@ def _load_orbax(path: Path) -> dict[str, Any]:
     if meta.get("pose") is not None:
         if not (path / "pose").is_dir():
             raise FileNotFoundError(f"{path / 'pose'} missing though {META_FILE} describes a pose network")
+        verify_readable(path / "pose")
         pose = ckpt.restore(path / "pose")
         _check_against_model(pose, _pose_abstract(meta["pose"], meta["num_layers"]), "pose", path)
     return {"depth": depth, "pose": pose, "meta": meta}
@@ -172,6 +176,7 @@ def _training_step_dirs(path: Path) -> list[Path]:
 def _load_training(step_dir: Path) -> dict[str, Any]:
     """Depth/pose variables out of a training checkpoint step (TrainState with params/batch_stats
     {'depth', 'pose'}); the architecture is inferred from the variables, height/width from its meta."""
+    verify_readable(step_dir / "state")
     state = _checkpointer().restore(step_dir / "state")
     get = (lambda k: state[k]) if isinstance(state, dict) else (lambda k: getattr(state, k))
     params, stats = get("params"), get("batch_stats")
