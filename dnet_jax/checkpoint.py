@@ -123,7 +123,13 @@ class Checkpointer:
                 if TMP_MARK in p.name:
                     shutil.rmtree(p, ignore_errors=True)
         logging.getLogger("absl").addFilter(_THREAD_ERRORS)  # idempotent (same object)
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+        # Every process restores (each reads the whole replicated state as host numpy); only
+        # process 0 writes, from a host copy, so orbax neither shards the save nor waits on peers.
+        pid = jax.process_index()
+        self.writer = pid == 0
+        mp = ocp.options.MultiprocessingOptions(primary_host=pid, active_processes={pid})
+        options = ocp.CheckpointManagerOptions(multiprocessing_options=mp, read_only=not self.writer,
+                                               max_to_keep=keep, create=self.writer,
                                                enable_async_checkpointing=False,
                                                todelete_subdir=TRASH_SUBDIR)
         self.manager = ocp.CheckpointManager(self.directory, options=options,
@@ -135,6 +141,9 @@ class Checkpointer:
 
     def save(self, step: int, state, meta: dict) -> None:
         """Save ``state`` at ``step``; a failed save raises CheckpointError, older steps intact."""
+        if not self.writer:
+            return
+        state = jax.device_get(state)
         before = set(threading.enumerate())
         try:
             self.manager.save(int(step), args=ocp.args.Composite(
@@ -167,8 +176,6 @@ class Checkpointer:
 
 
 def abstract_like(tree):
-    """ShapeDtypeStructs (with shardings, when present) describing ``tree`` for restore."""
-    def one(a):
-        sharding = getattr(a, "sharding", None)
-        return jax.ShapeDtypeStruct(np.shape(a), a.dtype, sharding=sharding)
-    return jax.tree_util.tree_map(one, tree)
+    """Host (numpy) templates of ``tree`` for restore: every process reads the whole state, which
+    the caller then places with ``train_step.replicate``."""
+    return jax.tree_util.tree_map(lambda a: np.zeros(np.shape(a), a.dtype), tree)

@@ -203,6 +203,7 @@ def run(cfg: Config) -> dict:
     from .run_log import RunLog
     from .train_state import create_state, make_optimizer
     from .train_step import compile_eval_step, compile_train_step, make_mesh, replicate, shard_batch
+    from .distributed import process_local
 
     init_distributed(cfg)
     pid, nproc = jax.process_index(), jax.process_count()
@@ -232,6 +233,7 @@ def run(cfg: Config) -> dict:
     start = 0
     if restored is not None:
         state, meta, start = restored
+        state = replicate(state, mesh)  # restored as host numpy on every process
         print(f"resuming from step {start} ({ckpt.directory})")
     elif primary:
         (log_path / "opt.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
@@ -290,12 +292,13 @@ def run(cfg: Config) -> dict:
                         val_iter = iter(_cycle(val_set, local_bs, cfg, pid, nproc))
                     vb = next(val_iter)
                     out = eval_fn(state, shard_batch(vb, mesh), key)
-                    disp0 = np.asarray(jax.device_get(out["disp_0"]))
+                    disp0 = process_local(out["disp_0"])
                     vvals = {"loss": float(out["loss"])}
                     if "depth_gt" in vb and primary:
                         vvals.update(validation_metrics(disp0[:len(vb["depth_gt"])], vb["depth_gt"], cfg))
                     log.scalars("val", step, vvals)
-                    log.images("val", step, vb, disp0, out.get("automask"))
+                    automask = out.get("automask")
+                    log.images("val", step, vb, disp0, None if automask is None else process_local(automask))
                     log.flush()
                 end_of_epoch = step % steps_per_epoch == 0
                 if (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0) or \

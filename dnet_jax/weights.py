@@ -39,7 +39,9 @@ FORMAT_VERSION = 1
 
 def _checkpointer():
     import orbax.checkpoint as ocp
-    return ocp.StandardCheckpointer()
+    pid = jax.process_index()  # process-local: only process 0 exports, so no cross-process barrier
+    return ocp.StandardCheckpointer(multiprocessing_options=ocp.options.MultiprocessingOptions(
+        primary_host=pid, active_processes={pid}))
 
 
 def save_weights(path: str | Path, weights: dict[str, Any], overwrite: bool = False) -> Path:

@@ -168,9 +168,6 @@ def writes_under(trace: Path, root: Path) -> list[str]:
     return bad
 
 
-@pytest.mark.skipif(not os.environ.get("DNET_JAX_RUN_MULTIHOST_CLI"),
-                    reason="2-process train CLI run: not yet timed inside CI's budget (session 1); "
-                           "set DNET_JAX_RUN_MULTIHOST_CLI=1 to run it")
 def test_train_cli_two_processes_only_process0_writes(env, tmp_path):
     """Both processes get the same (shared) --log_dir, as on a cluster. Process 1 runs under
     strace where available: it must create, write, rename or delete nothing under the log dir.

@@ -31,6 +31,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 from jax import lax
 
+from .torch_init import torch_conv_bias, torch_conv_kernel
+
 __all__ = ["DepthDecoder", "ReflectConv3x3", "NUM_CH_DEC", "DCP_CHANNELS", "upsample_nearest2x", "reflect_pad1",
            "reflect_conv3x3", "upsampled_reflect_conv3x3", "conv3x3_by_taps"]
 
@@ -138,8 +140,9 @@ class ReflectConv3x3(nn.Module):
     def __call__(self, fine=None, coarse=None):
         c_coarse = 0 if coarse is None else coarse.shape[-1]
         c_fine = 0 if fine is None else fine.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, c_coarse + c_fine, self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        c_in = c_coarse + c_fine
+        kernel = self.param("kernel", torch_conv_kernel, (3, 3, c_in, self.features))
+        bias = self.param("bias", torch_conv_bias(9 * c_in), (self.features,))
         dtype = (fine if fine is not None else coarse).dtype
         kernel, bias = kernel.astype(dtype), bias.astype(dtype)
         y = bias

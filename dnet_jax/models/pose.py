@@ -32,6 +32,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from .resnet import ResnetEncoder
+from .torch_init import torch_conv_bias, torch_conv_kernel
 
 __all__ = ["PoseDecoder", "PoseCNN", "PoseNet", "num_pose_frames", "POSE_MODEL_TYPES"]
 
@@ -55,6 +56,13 @@ def _split_pose(y: jnp.ndarray, frames: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     return p[..., :3], p[..., 3:]
 
 
+
+def _torch_conv(features: int, k: int, c_in: int, stride: int = 1, name: str | None = None) -> nn.Conv:
+    """``nn.Conv2d(c_in, features, k, stride, padding=k // 2)`` with torch's default initialisation."""
+    p = k // 2
+    return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
+                   kernel_init=torch_conv_kernel, bias_init=torch_conv_bias(k * k * c_in), name=name)
+
 class PoseDecoder(nn.Module):
     """``__call__(last_features: list over N inputs of (B,h,w,C)) -> (axisangle, translation)``."""
     num_input_features: int
@@ -66,11 +74,11 @@ class PoseDecoder(nn.Module):
             raise ValueError(f"PoseDecoder(num_input_features={self.num_input_features}) got "
                              f"{len(last_features)} feature maps")
         frames = self.num_frames_to_predict_for or self.num_input_features - 1
-        squeeze = nn.Conv(256, (1, 1), name="squeeze")
+        squeeze = _torch_conv(256, 1, last_features[0].shape[-1], name="squeeze")
         x = jnp.concatenate([nn.relu(squeeze(f)) for f in last_features], axis=-1)
-        x = nn.relu(nn.Conv(256, (3, 3), padding=((1, 1), (1, 1)), name="pose_0")(x))
-        x = nn.relu(nn.Conv(256, (3, 3), padding=((1, 1), (1, 1)), name="pose_1")(x))
-        x = nn.Conv(6 * frames, (1, 1), name="pose_2")(x)
+        x = nn.relu(_torch_conv(256, 3, x.shape[-1], name="pose_0")(x))
+        x = nn.relu(_torch_conv(256, 3, 256, name="pose_1")(x))
+        x = _torch_conv(6 * frames, 1, 256, name="pose_2")(x)
         return _split_pose(x, frames)
 
 
@@ -81,9 +89,8 @@ class PoseCNN(nn.Module):
     @nn.compact
     def __call__(self, x):
         for i, (c, k) in enumerate(zip(POSECNN_CHANNELS, POSECNN_KERNELS)):
-            p = k // 2
-            x = nn.relu(nn.Conv(c, (k, k), strides=(2, 2), padding=((p, p), (p, p)), name=f"conv_{i}")(x))
-        x = nn.Conv(6 * (self.num_input_frames - 1), (1, 1), name="pose_conv")(x)
+            x = nn.relu(_torch_conv(c, k, x.shape[-1], stride=2, name=f"conv_{i}")(x))
+        x = _torch_conv(6 * (self.num_input_frames - 1), 1, x.shape[-1], name="pose_conv")(x)
         return _split_pose(x, self.num_input_frames - 1)
 
 

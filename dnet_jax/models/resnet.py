@@ -22,6 +22,8 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from .torch_init import resnet_conv_kernel
+
 __all__ = ["ResnetEncoder", "num_ch_enc", "max_pool_3x3_s2", "BLOCKS", "BOTTLENECK"]
 
 # Blocks per stage (layer1..layer4) for each supported depth.
@@ -45,7 +47,7 @@ def _check_layers(num_layers: int) -> None:
 def _conv(features: int, k: int, stride: int = 1, name: str | None = None) -> nn.Conv:
     p = k // 2
     return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
-                   use_bias=False, name=name)
+                   use_bias=False, kernel_init=resnet_conv_kernel, name=name)
 
 
 def _bn(train: bool, name: str) -> nn.BatchNorm:
