@@ -50,21 +50,25 @@ HLO_OPS = ("transpose", "pad", "concatenate", "copy", "reverse", "slice", "dynam
 
 
 def timed(fn, repeats: int, warmup: int = 2) -> dict:
-    """Median / min wall time (ms) of ``fn()`` (blocked on) over ``repeats`` calls after ``warmup``."""
+    """Wall time (ms) of ``fn()`` (blocked on) over ``repeats`` calls after ``warmup``: median, min,
+    90th percentile, and the median process CPU time (all threads; on a shared machine
+    ``cpu_ms / cores`` estimates the unloaded latency better than wall time)."""
     import jax
     for _ in range(warmup):
         jax.block_until_ready(fn())
-    ts = []
+    ts, cs = [], []
     for _ in range(max(1, repeats)):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
     ms = np.asarray(ts) * 1e3
     return {"median_ms": round(float(np.median(ms)), 3), "min_ms": round(float(ms.min()), 3),
-            "runs": len(ts)}
+            "p90_ms": round(float(np.percentile(ms, 90)), 3),
+            "cpu_ms": round(float(np.median(cs)) * 1e3, 3), "runs": len(ts)}
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
@@ -79,7 +83,7 @@ def machine_info() -> dict:
     import jax
     d = jax.devices()[0]
     return {"backend": jax.default_backend(), "device_kind": d.device_kind, "device_count": jax.device_count(),
-            "jax": jax.__version__, "cpu": _cpu_model(), "cores": os.cpu_count(),
+            "jax": jax.__version__, "cpu": cpu_model(), "cores": os.cpu_count(),
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "load_average_before": [round(v, 2) for v in os.getloadavg()]}
 
@@ -274,13 +278,14 @@ def layout_comparison(height: int, width: int, repeats: int) -> dict:
 # DGC
 
 
-def road_depth(height: int, width: int, seed: int = 0):
-    """KITTI-like K at (height, width) and a noisy depth map: ground 1.65 m below, a wall at 40 m."""
+def road_depth(height: int, width: int, seed: int = 0, batch: int = 1):
+    """KITTI-like K at (height, width) and ``batch`` noisy depth maps (B, H, W): ground 1.65 m
+    below the camera, a wall at 40 m, multiplicative noise N(1, 0.005)."""
     K = np.array([[0.58 * width, 0, 0.5 * width], [0, 1.92 * height, 0.5 * height], [0, 0, 1]], np.float32)
     v = np.arange(height, dtype=np.float64)[:, None] * np.ones((1, width))
     ray = (v - K[1, 2]) / K[1, 1]
     depth = np.minimum(np.where(ray > 0, 1.65 / np.maximum(ray, 1e-9), np.inf), 40.0)
-    noise = np.random.default_rng(seed).normal(1.0, 0.005, (1, height, width))
+    noise = np.random.default_rng(seed).normal(1.0, 0.005, (batch, height, width))
     return (depth[None] * noise).astype(np.float32), K
 
 

@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from dnet_jax.bench import road_depth, timed
+
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:
     sizes = []
@@ -32,41 +34,13 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
     return sizes
 
 
-def road_scene(height: int, width: int, batch: int, seed: int = 0):
-    """KITTI-like intrinsics scaled to (height, width) and a noisy ground + wall depth map."""
-    fx, fy = 0.58 * width, 1.92 * height  # Monodepth2's normalised KITTI K times the size
-    cx, cy = 0.5 * width, 0.5 * height
-    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float32)
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    ray_y = (v - cy) / fy
-    with np.errstate(divide="ignore"):
-        t = np.where(ray_y > 0, 1.65 / np.where(ray_y > 0, ray_y, 1.0), np.inf)
-    depth = np.minimum(t, 40.0)
-    rng = np.random.default_rng(seed)
-    noise = rng.normal(1.0, 0.005, (batch, height, width))
-    return (depth[None] * noise).astype(np.float32), K
-
-
-def timed(fn, runs: int):
-    import jax
-
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    ms = np.asarray(times) * 1e3
-    return {"median_ms": round(float(np.median(ms)), 3), "min_ms": round(float(ms.min()), 3),
-            "p90_ms": round(float(np.percentile(ms, 90)), 3)}
-
-
 def bench_size(height: int, width: int, batch: int, runs: int) -> dict:
     import jax
     import jax.numpy as jnp
 
     from dnet_jax import dgc
 
-    depth_np, K = road_scene(height, width, batch)
+    depth_np, K = road_depth(height, width, batch=batch)
     depth = jax.device_put(depth_np)
     t0 = time.perf_counter()
     result = jax.block_until_ready(dgc.dgc_scale(depth, K, 1.65))
@@ -86,8 +60,8 @@ def bench_size(height: int, width: int, batch: int, runs: int) -> dict:
     jax.block_until_ready(median(hs, ms))
 
     out = {"size": f"{height}x{width}", "batch": batch, "runs": runs, "compile_s": round(compile_s, 2)}
-    out["dgc_scale"] = timed(lambda: dgc.dgc_scale(depth, K, 1.65), runs)
-    out["median_selection_only"] = timed(lambda: median(hs, ms), runs)
+    out["dgc_scale"] = timed(lambda: dgc.dgc_scale(depth, K, 1.65), runs, warmup=0)
+    out["median_selection_only"] = timed(lambda: median(hs, ms), runs, warmup=0)
     out["hlo_has_sort"] = bool(re.search(r"\bsort\(", hlo))
     out["scale"] = round(float(result.scale[0]), 5)
     out["ground_ratio"] = round(float(result.ground_ratio[0]), 4)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -30,48 +29,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dnet_jax.bench import cpu_model, flops_of, matmul_peak, timed
+
 REFERENCE_PYTORCH_MS = 224.0  # reference PyTorch DNet, batch 1, 192x640, this 2-core CPU (issue 3)
 TARGET_MS = 93.0
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _time(fn, *args, repeats: int, warmup: int = 2, cpu: list | None = None) -> list[float]:
-    """Wall times of ``repeats`` calls; process CPU times appended to ``cpu`` if given."""
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    out = []
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn(*args))
-        out.append(time.perf_counter() - t)
-        if cpu is not None:
-            cpu.append(time.process_time() - c)
-    return out
-
-
-def _flops(compiled) -> float:
-    cost = compiled.cost_analysis()
-    if isinstance(cost, (list, tuple)):  # older jax returns one dict per computation
-        cost = cost[0]
-    return float(cost.get("flops", float("nan")))
-
-
 def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
-    """Best f32 (n×n)@(n×n) rate over ``repeats`` runs, GFLOP/s."""
-    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), jnp.float32)
-    b = jnp.asarray(np.random.default_rng(1).standard_normal((n, n)), jnp.float32)
-    f = jax.jit(jnp.matmul).lower(a, b).compile()
-    return 2 * n ** 3 / min(_time(f, a, b, repeats=repeats)) / 1e9
+    """Best f32 (n×n)@(n×n) rate over ``repeats`` runs, GFLOP/s (``dnet_jax.bench.matmul_peak``)."""
+    return matmul_peak(n, repeats)["peak_gflops"]
 
 
 def depth_variables(args):
@@ -99,7 +65,7 @@ def main(argv=None) -> int:
     peak_before = matmul_peak_gflops()
     variables, net = depth_variables(args)
     forward = jax.jit(lambda v, x: net.apply(v, x, False)[0])
-    result = {"backend": jax.default_backend(), "cpu": _cpu_model(), "cores": os.cpu_count(),
+    result = {"backend": jax.default_backend(), "cpu": cpu_model(), "cores": os.cpu_count(),
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "height": args.height, "width": args.width,
               "model": f"ResNet-{net.num_layers} {'DCP' if net.dcp else 'baseline'}",
               "latency_ms": {}, "min_ms": {}, "cpu_ms": {}, "ms_per_image": {}, "achieved_gflops": {}, "compile_s": {}}
@@ -110,13 +76,12 @@ def main(argv=None) -> int:
         compiled = forward.lower(variables, x).compile()
         result["compile_s"][b] = round(time.perf_counter() - t0, 2)
         if b == args.batches[0]:
-            result["flops_per_image"] = _flops(compiled) / b
-        cpu: list[float] = []
-        ts = _time(compiled, variables, x, repeats=max(3, args.repeats // b), cpu=cpu)
-        med = float(np.median(ts))
-        result["cpu_ms"][b] = round(float(np.median(cpu)) * 1e3, 2)
+            result["flops_per_image"] = flops_of(compiled) / b
+        t = timed(lambda: compiled(variables, x), repeats=max(3, args.repeats // b))
+        med = t["median_ms"] / 1e3
+        result["cpu_ms"][b] = round(t["cpu_ms"], 2)
         result["latency_ms"][b] = round(med * 1e3, 2)
-        result["min_ms"][b] = round(min(ts) * 1e3, 2)
+        result["min_ms"][b] = round(t["min_ms"], 2)
         result["ms_per_image"][b] = round(med * 1e3 / b, 2)
         result["achieved_gflops"][b] = round(result["flops_per_image"] * b / med / 1e9, 1)
     peak = max(peak_before, matmul_peak_gflops())  # before and after: the less disturbed of the two

@@ -1,6 +1,7 @@
 """Does it learn? Train from scratch on the synthetic train drives, evaluate on the held-out drive.
 
     python experiments/learn_synthetic.py [--steps 600 --height 64 --width 192 --batch_size 4]
+        [--learning_rate 1e-4 --lr_drop 0.75]
         [--dgc_loss_weight 0.1] [--also_baseline] [--out_dir experiments/results/learn_synthetic]
 
 Prints (and writes ``results.json``) the steps and wall time of training, and on the held-out
@@ -36,7 +37,7 @@ def _train(args, name: str, baseline: bool, out: Path) -> dict:
                  log_frequency=max(args.steps // 4, 1), save_step_frequency=max(args.steps // 4, 1),
                  num_workers=args.num_workers, seed=args.seed, baseline_multiscale=baseline,
                  dgc_loss_weight=args.dgc_loss_weight, no_progress=args.no_progress,
-                 scheduler_step_size=10 ** 6).validate()
+                 scheduler_step_size=_lr_drop_epoch(args)).validate()
     t0 = time.time()
     summary = train.run(cfg)
     wall = time.time() - t0
@@ -46,6 +47,15 @@ def _train(args, name: str, baseline: bool, out: Path) -> dict:
     shutil.copytree(cfg.log_path / "weights", dest)
     return {"steps": summary["step"], "wall_s": wall, "final_loss": summary["loss"], "weights": str(dest),
             "train_samples_per_s": summary["step"] * cfg.batch_size / wall}
+
+
+def _lr_drop_epoch(args) -> int:
+    """Monodepth2's schedule shape: lr ×0.1 after 15 of 20 epochs, i.e. at ``--lr_drop`` (0.75) of
+    the step budget, in epochs of the train split (``--lr_drop 1`` keeps the rate constant)."""
+    from dnet_jax.data import splits
+    n = len(splits.read_split(Path(args.data_path) / "splits", "synthetic", "train"))
+    steps_per_epoch = max(n // args.batch_size, 1)
+    return max(1, int(np.ceil(args.lr_drop * args.steps / steps_per_epoch))) if args.lr_drop < 1 else 10 ** 6
 
 
 def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None) -> dict:
@@ -70,6 +80,8 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=192)
     p.add_argument("--batch_size", type=int, default=4)
     p.add_argument("--learning_rate", type=float, default=1e-4)
+    p.add_argument("--lr_drop", type=float, default=0.75,
+                   help="fraction of --steps after which the learning rate drops ×0.1 (1 = never)")
     p.add_argument("--num_workers", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dgc_loss_weight", type=float, default=0.0)

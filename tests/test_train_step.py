@@ -58,7 +58,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
         "loss1": a["loss"], "loss2": b["loss"],
         "grad_rel_diff": float(np.max(np.abs(a["grads"] - b["grads"]))) / g_scale,
         "param_diff": float(np.max(np.abs(a["params"] - b["params"])[signal])),
-        "signal_fraction": float(signal.mean()),
+        "signal_fraction": float(signal.mean()), "signal_count": int(signal.sum()),
         "stat_diff": float(np.max(np.abs(a["stats"] - b["stats"]))),
     }))
     """
@@ -83,7 +83,7 @@ def test_two_devices_equal_one_device(tmp_path):
     assert np.isfinite(res["loss1"])
     assert abs(res["loss1"] - res["loss2"]) <= 1e-5 * max(1.0, abs(res["loss1"]))
     assert res["grad_rel_diff"] <= 1e-4, res
-    assert res["signal_fraction"] > 0.1, res
+    assert res["signal_count"] > 100_000, res  # the parameter comparison is not vacuous
     assert res["param_diff"] <= 1e-5, res
     assert res["stat_diff"] <= 1e-5, res
 
