@@ -1,7 +1,7 @@
 """Does it learn? Train from scratch on the synthetic train drives, evaluate on the held-out drive.
 
     python experiments/learn_synthetic.py [--steps 600 --height 64 --width 192 --batch_size 4]
-        [--learning_rate 1e-4 --lr_drop 0.75]
+        [--learning_rate 1e-4 --lr_drop 0.75] [--use_stereo]
         [--dgc_loss_weight 0.1] [--also_baseline] [--out_dir experiments/results/learn_synthetic]
 
 Prints (and writes ``results.json``) the steps and wall time of training, and on the held-out
@@ -37,6 +37,7 @@ def _train(args, name: str, baseline: bool, out: Path) -> dict:
                  log_frequency=max(args.steps // 4, 1), save_step_frequency=max(args.steps // 4, 1),
                  num_workers=args.num_workers, seed=args.seed, baseline_multiscale=baseline,
                  dgc_loss_weight=args.dgc_loss_weight, no_progress=args.no_progress,
+                 use_stereo=args.use_stereo,
                  scheduler_step_size=_lr_drop_epoch(args)).validate()
     t0 = time.time()
     summary = train.run(cfg)
@@ -85,6 +86,8 @@ def main(argv=None) -> int:
     p.add_argument("--num_workers", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dgc_loss_weight", type=float, default=0.0)
+    p.add_argument("--use_stereo", action="store_true",
+                   help="Monodepth2's M+S: the right image is one more source with the known stereo pose")
     p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)

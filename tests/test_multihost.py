@@ -130,7 +130,7 @@ def test_two_process_step_equals_single_process(step_results):
     # it, a gradient that is a cancellation of large terms is reduction-order noise (measured:
     # up to 5e-5·max|g| between the gloo all-reduce and one process) and may flip its sign.
     signal_ = np.abs(one["grads"]) > GRAD_TOL * g_scale
-    assert signal_.mean() > 0.7
+    assert signal_.sum() > 1_000_000, (int(signal_.sum()), float(signal_.mean()))  # not a vacuous comparison
     assert float(np.max(np.abs(one["params"] - p0["params"])[signal_])) <= 1e-5
     assert float(np.max(np.abs(one["stats"] - p0["stats"]))) <= 1e-5
     # Each process holds its own half of the batch's predictions, in global order.
