@@ -41,6 +41,9 @@ def test_intact_item_passes_and_restores(saved, tmp_path):
     np.testing.assert_array_equal(out["kernel"], TREE["kernel"])
 
 
+# orbax's own failing restore (the truth compared against) leaves abandoned tensorstore reads
+# whose callbacks report "Event loop is closed" as unraisable exceptions: expected here
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("how", ["truncate", "empty"])
 def test_every_damage_orbax_trips_on_is_found_first(saved, tmp_path, how):
     """Damage each data file in turn; wherever orbax's restore fails (the independent truth),
