@@ -42,6 +42,46 @@ def _mean_pool3(xp):
     return (rows[:, :, 0:w] + rows[:, :, 1:w + 1] + rows[:, :, 2:w + 2]) / 9.0
 
 
+def _fold_reflection(t, axis: int):
+    """Adjoint of reflect-padding by one along ``axis``: (.., n+2, ..) -> (.., n, ..).
+
+    Padded index i holds x[i−1] for 1 ≤ i ≤ n, x[1] at i = 0 and x[n−2] at i = n+1, so the adjoint adds
+    t[0] onto x[1] and t[n+1] onto x[n−2].
+    """
+    n = t.shape[axis] - 2
+    take = lambda a, b: jax.lax.slice_in_dim(t, a, b, axis=axis)
+    if n < 4:  # the two folded rows meet or touch the ends: add them onto a zero-padded copy
+        pad = lambda a, i: jnp.pad(a, [(i, n - 1 - i) if d == axis else (0, 0) for d in range(t.ndim)])
+        return take(1, n + 1) + pad(take(0, 1), 1) + pad(take(n + 1, n + 2), n - 2)
+    return jnp.concatenate([take(1, 2), take(2, 3) + take(0, 1), take(3, n - 1),
+                            take(n - 1, n) + take(n + 1, n + 2), take(n, n + 1)], axis=axis)
+
+
+@jax.custom_vjp
+def box3_reflect(x):
+    """μ = mean_pool3(reflect_pad1(x)): the 3×3 local mean of SSIM; (B, H, W, C) -> (B, H, W, C), H, W ≥ 2.
+
+    Its VJP is written out (zero-pad the cotangent, the same separable 3×3 sum, then fold the
+    reflected border back, :func:`_fold_reflection`) and reads the cotangent from memory once:
+    differentiating the pad/slice form lets XLA:CPU recompute the whole SSIM derivative inside
+    each of the nine shifted terms.
+    """
+    return _mean_pool3(_reflect_pad1(x))
+
+
+def _box3_reflect_fwd(x):
+    return box3_reflect(x), None
+
+
+def _box3_reflect_bwd(_, g):
+    g = jax.lax.optimization_barrier(g)
+    t = _mean_pool3(jnp.pad(g, ((0, 0), (2, 2), (2, 2), (0, 0))))  # (B, H+2, W+2, C)
+    return (_fold_reflection(_fold_reflection(t, 1), 2),)
+
+
+box3_reflect.defvjp(_box3_reflect_fwd, _box3_reflect_bwd)
+
+
 def ssim(x, y):
     """SSIM dissimilarity ``clamp((1 − SSIM(x, y)) / 2, 0, 1)`` per pixel and channel.
 
@@ -55,9 +95,8 @@ def ssim(x, y):
       (B, H, W, C) loss in [0, 1].
     """
     c = x.shape[-1]
-    xp, yp = _reflect_pad1(x), _reflect_pad1(y)
     # One pooling pass over the five statistics stacked on the channel axis (smaller XLA graph).
-    stats = _mean_pool3(jnp.concatenate([xp, yp, xp * xp, yp * yp, xp * yp], axis=-1))
+    stats = box3_reflect(jnp.concatenate([x, y, x * x, y * y, x * y], axis=-1))
     mu_x, mu_y, e_xx, e_yy, e_xy = (stats[..., i * c:(i + 1) * c] for i in range(5))
     sigma_x = e_xx - mu_x * mu_x
     sigma_y = e_yy - mu_y * mu_y

@@ -69,13 +69,16 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key)
     finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
         [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
-    updates, new_opt = tx.update(grads, state.opt_state, state.params)
-    new_params = jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates)
-    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
-    new_state = state.replace(step=state.step + 1,
-                              params=keep(new_params, state.params),
-                              batch_stats=keep(new_stats, state.batch_stats),
-                              opt_state=keep(new_opt, state.opt_state))
+    def apply(_):
+        updates, new_opt = tx.update(grads, state.opt_state, state.params)
+        return jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates), new_stats, new_opt
+
+    def skip(_):
+        return state.params, state.batch_stats, state.opt_state
+
+    # A branch rather than a select over the whole state: the Adam update only runs when finite.
+    params, stats, opt_state = jax.lax.cond(finite, apply, skip, None)
+    new_state = state.replace(step=state.step + 1, params=params, batch_stats=stats, opt_state=opt_state)
     metrics = {"loss": loss, "finite": finite, "per_scale": aux["per_scale"],
                "photometric": aux["photometric"], "smoothness": aux["smoothness"]}
     if "dgc_loss" in aux:
