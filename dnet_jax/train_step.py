@@ -6,7 +6,8 @@
 
 (``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
 β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
-applies one Adam update. BatchNorm uses batch statistics.
+applies one Adam update. BatchNorm uses batch statistics. With ``--pose_warmup_steps N`` the depth
+network's gradients are zeroed and its statistics kept for steps < N: only the pose network learns.
 
 Data parallelism: ``compile_train_step`` jits the step over a 1-D ``jax.sharding.Mesh`` ('data').
 The batch is sharded on its leading axis and the state replicated, so XLA computes the loss over
@@ -67,6 +68,11 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
     grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
     (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key)
+    if nets.cfg.pose_warmup_steps > 0:  # depth frozen: zero gradients (Adam's moments stay 0), old stats
+        frozen = state.step < nets.cfg.pose_warmup_steps
+        hold = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(frozen, b, a), new, old)
+        grads = {**grads, "depth": hold(grads["depth"], jax.tree_util.tree_map(jnp.zeros_like, grads["depth"]))}
+        new_stats = {**new_stats, "depth": hold(new_stats["depth"], state.batch_stats["depth"])}
     finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
         [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
     def apply(_):

@@ -37,7 +37,8 @@ def _train(args, name: str, baseline: bool, out: Path) -> dict:
                  log_frequency=max(args.steps // 4, 1), save_step_frequency=max(args.steps // 4, 1),
                  num_workers=args.num_workers, seed=args.seed, baseline_multiscale=baseline,
                  dgc_loss_weight=args.dgc_loss_weight, no_progress=args.no_progress,
-                 use_stereo=args.use_stereo,
+                 use_stereo=args.use_stereo, load_weights_folder=str(args.load_weights_folder or ""),
+                 pose_warmup_steps=args.pose_warmup_steps,
                  scheduler_step_size=_lr_drop_epoch(args)).validate()
     t0 = time.time()
     summary = train.run(cfg)
@@ -88,6 +89,11 @@ def main(argv=None) -> int:
     p.add_argument("--dgc_loss_weight", type=float, default=0.0)
     p.add_argument("--use_stereo", action="store_true",
                    help="Monodepth2's M+S: the right image is one more source with the known stereo pose")
+    p.add_argument("--load_weights_folder", type=Path, default=None,
+                   help="start from these weights (e.g. an M+S run's weights/, then train monocular: a "
+                        "stereo warm-up). Default: from scratch")
+    p.add_argument("--pose_warmup_steps", type=int, default=0,
+                   help="first N steps train the pose network only (depth frozen)")
     p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)

@@ -134,3 +134,28 @@ def test_identity_sources_give_zero_photometric(setup):
                                jax.random.PRNGKey(0), train=False)
     assert float(jnp.max(aux["photometric"])) < 1e-4
     assert np.isfinite(float(loss))
+
+
+def test_pose_warmup_freezes_depth_then_releases_it():
+    """--pose_warmup_steps 1: step 0 moves only the pose net (depth params and BN stats bit-equal),
+    step 1 moves the depth net too."""
+    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", pose_warmup_steps=1)
+    nets = Networks(cfg)
+    tx = make_optimizer(cfg, 10)
+    variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
+    mesh = make_mesh(jax.devices()[:1])
+    step = compile_train_step(nets, tx, mesh)
+    state = replicate(create_state(variables, tx, 0), mesh)
+    leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]
+    batch = shard_batch(random_batch(B, H, W), mesh)
+    history = [(leaves(state.params["depth"]), leaves(state.batch_stats["depth"]), leaves(state.params["pose"]))]
+    for i in range(2):
+        state, m = step(state, batch, jax.random.PRNGKey(i))
+        assert bool(m["finite"])
+        history.append((leaves(state.params["depth"]), leaves(state.batch_stats["depth"]),
+                        leaves(state.params["pose"])))
+    changed = lambda a, b: sum(int(not np.array_equal(x, y)) for x, y in zip(a, b))
+    (d0, s0, p0), (d1, s1, p1), (d2, s2, p2) = history
+    assert changed(d0, d1) == 0 and changed(s0, s1) == 0  # frozen during the warm-up
+    assert changed(p0, p1) > len(p0) // 2                  # the pose net learns
+    assert changed(d1, d2) > len(d1) // 2 and changed(s1, s2) > 0  # released afterwards

@@ -31,6 +31,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 from jax import lax
 
+from ..cotangent import materialize_cotangent
 from .torch_init import torch_conv_bias, torch_conv_kernel
 
 __all__ = ["DepthDecoder", "ReflectConv3x3", "NUM_CH_DEC", "DCP_CHANNELS", "upsample_nearest2x", "reflect_pad1",
@@ -69,7 +70,8 @@ def conv3x3_by_taps(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
     z = jnp.einsum("bhwc,cn->bhwn", x, kernel.transpose(2, 0, 1, 3).reshape(c, 9 * o))
     z = z.reshape(b, hp, wp, 3, 3, o)
     h, w = hp - 2, wp - 2
-    return sum(z[:, u:u + h, v:v + w, u, v, :] for u in range(3) for v in range(3))
+    # the cotangent feeds nine shifted pads in the backward pass: read it once (see cotangent.py)
+    return materialize_cotangent(sum(z[:, u:u + h, v:v + w, u, v, :] for u in range(3) for v in range(3)))
 
 
 def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
@@ -125,7 +127,7 @@ def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
         rows = [[_conv(xe[:, a:a + h + 1, cc:cc + w + 1], kp[a, :, cc], "VALID") for cc in range(2)]
                 for a in range(2)]
     y = jnp.stack([jnp.stack(r, axis=3) for r in rows], axis=2)  # (B, H, 2, W, 2, O)
-    return y.reshape(b, 2 * h, 2 * w, o)
+    return materialize_cotangent(y.reshape(b, 2 * h, 2 * w, o))
 
 
 class ReflectConv3x3(nn.Module):
