@@ -68,6 +68,8 @@ class Config:
                                           "resolution (default: DNet's per-scale loss weighted v_s=1/2^s)")
     dgc_loss_weight: float = _f(0.0, "new: weight of the DGC metric-scale loss (0 = off)")
     cam_height: float = _f(1.65, "new: real camera height h_R in metres, for the DGC loss")
+    dgc_loss_s_max_deg: float = _f(5.0, "new: ground-normal angle S_max (degrees) of the DGC loss's soft "
+                                         "ground weight (DGC scale recovery keeps the paper's 5)")
     pose_warmup_steps: int = _f(0, "new: for the first N steps only the pose network learns (depth "
                                    "frozen), e.g. after loading an M+S model's weights")
     # --- optimisation -------------------------------------------------------------------------
@@ -159,6 +161,8 @@ class Config:
             raise ConfigError(f"--learning_rate {self.learning_rate} must be positive")
         if self.cam_height <= 0:
             raise ConfigError(f"--cam_height {self.cam_height} must be > 0 (metres)")
+        if not 0.0 < self.dgc_loss_s_max_deg < 90.0:
+            raise ConfigError(f"--dgc_loss_s_max_deg {self.dgc_loss_s_max_deg} must be in (0, 90) degrees")
         if self.pose_warmup_steps < 0:
             raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
         if self.dgc_loss_weight < 0:

@@ -159,3 +159,11 @@ def test_pose_warmup_freezes_depth_then_releases_it():
     assert changed(d0, d1) == 0 and changed(s0, s1) == 0  # frozen during the warm-up
     assert changed(p0, p1) > len(p0) // 2                  # the pose net learns
     assert changed(d1, d2) > len(d1) // 2 and changed(s1, s2) > 0  # released afterwards
+
+
+@pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("dgc_loss_s_max_deg", 0.0),
+                                        ("dgc_loss_s_max_deg", 90.0)])
+def test_new_step_flags_reject_bad_values_naming_the_flag(flag, value):
+    from dnet_jax.config import ConfigError
+    with pytest.raises(ConfigError, match=f"^--{flag} {value}"):
+        Config(**{flag: value}).validate()
