@@ -70,6 +70,8 @@ class Config:
     cam_height: float = _f(1.65, "new: real camera height h_R in metres, for the DGC loss")
     dgc_loss_s_max_deg: float = _f(5.0, "new: ground-normal angle S_max (degrees) of the DGC loss's soft "
                                          "ground weight (DGC scale recovery keeps the paper's 5)")
+    dgc_loss_scale_only: bool = _f(False, "new: the DGC loss's gradient rescales each frame's whole depth "
+                                          "map (not only its ground pixels)")
     pose_warmup_steps: int = _f(0, "new: for the first N steps only the pose network learns (depth "
                                    "frozen), e.g. after loading an M+S model's weights")
     # --- optimisation -------------------------------------------------------------------------

@@ -539,11 +539,15 @@ def dgc_scale(
 # Training form.
 
 
-@jax.jit(static_argnames=("trim", "weight_grad", "normal_grad", "kind"))
-def _loss_batch(depth, K3, h_real, cos_thr, tau, tau_y, min_ratio, trim, weight_grad, normal_grad, kind):
+@jax.jit(static_argnames=("trim", "weight_grad", "normal_grad", "kind", "scale_only"))
+def _loss_batch(depth, K3, h_real, cos_thr, tau, tau_y, min_ratio, trim, weight_grad, normal_grad, kind,
+                scale_only=False):
     depth = _squeeze_depth(depth)
     inv_K, h_real, reason = _check_frames(depth, K3, h_real)
     depth = jnp.where(jnp.isfinite(depth) & (depth > 0), depth, 1.0)  # finite gradients
+    if scale_only:  # D = c · sg(D / c), log c = mean log D: the same values, gradient along c only
+        log_c = jnp.mean(jnp.log(depth), axis=(1, 2), keepdims=True)
+        depth = jnp.exp(log_c) * lax.stop_gradient(depth * jnp.exp(-log_c))
     X, Y, Z = _backproject_planes(depth, inv_K)
     Nx, Ny, Nz = _normals_planes(X, Y, Z)
     if not normal_grad:
@@ -588,6 +592,7 @@ def dgc_scale_loss(
     weight_grad: bool = False,
     normal_grad: bool = False,
     kind: str = "log_l1",
+    scale_only: bool = False,
 ):
     """Differentiable DGC loss pinning the predicted depth to metric scale.
 
@@ -612,6 +617,11 @@ def dgc_scale_loss(
     with zero gradient (``aux.valid`` False); a batch with no valid frame has loss 0. Shapes and
     a concrete bad ``h_real`` raise ValueError as in ``dgc_scale``.
 
+    ``scale_only=True`` passes the gradient through each frame's global scale alone:
+    ``D = c · sg(D / c)`` with ``log c = mean(log D)``, the same loss value, and ``∂L/∂D_ij =
+    (∂L/∂log c) / (H·W·D_ij)``, a uniform relative rescaling. Otherwise the gradient reaches only
+    the inlier ground pixels, and training can bend the road instead of rescaling the scene.
+
     Returns:
       ``(loss scalar, DGCLossAux)``.
     """
@@ -625,5 +635,5 @@ def dgc_scale_loss(
         raise ValueError(f"dgc_scale_loss: temperatures must be > 0, got {temperature}, {y_temperature}")
     return _loss_batch(
         depth, K3, h_r, _cos_threshold(s_max_deg), temperature, y_temperature, min_ground_ratio, trim, weight_grad,
-        normal_grad, kind,
+        normal_grad, kind, scale_only,
     )

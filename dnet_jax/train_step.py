@@ -57,7 +57,8 @@ def objective(nets: Networks, params, stats, batch, key, train: bool = True):
     aux = dict(aux)
     if cfg.dgc_loss_weight > 0:
         _, depth0 = disp_to_depth(disps[0], cfg.min_depth, cfg.max_depth)
-        l_dgc, _ = dgc_scale_loss(depth0, batch["K_0"], cfg.cam_height, s_max_deg=cfg.dgc_loss_s_max_deg)
+        l_dgc, _ = dgc_scale_loss(depth0, batch["K_0"], cfg.cam_height, s_max_deg=cfg.dgc_loss_s_max_deg,
+                                  scale_only=cfg.dgc_loss_scale_only)
         aux["dgc_loss"] = l_dgc
         loss = loss + cfg.dgc_loss_weight * l_dgc
     aux["disp_0"] = disps[0]

@@ -39,6 +39,7 @@ def _train(args, name: str, baseline: bool, out: Path) -> dict:
                  dgc_loss_weight=args.dgc_loss_weight, no_progress=args.no_progress,
                  use_stereo=args.use_stereo, load_weights_folder=str(args.load_weights_folder or ""),
                  pose_warmup_steps=args.pose_warmup_steps, dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
+                 dgc_loss_scale_only=args.dgc_loss_scale_only,
                  scheduler_step_size=_lr_drop_epoch(args)).validate()
     t0 = time.time()
     summary = train.run(cfg)
@@ -94,6 +95,8 @@ def main(argv=None) -> int:
                         "stereo warm-up). Default: from scratch")
     p.add_argument("--dgc_loss_s_max_deg", type=float, default=5.0,
                    help="ground-normal angle of the DGC loss's soft ground weight")
+    p.add_argument("--dgc_loss_scale_only", action="store_true",
+                   help="the DGC loss rescales each frame's whole depth map")
     p.add_argument("--pose_warmup_steps", type=int, default=0,
                    help="first N steps train the pose network only (depth frozen)")
     p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")

@@ -457,3 +457,21 @@ def test_loss_gradients_finite_on_random_input(weight_grad, normal_grad):
     loss, g = jax.jit(jax.value_and_grad(f))(jnp.asarray(depth))
     assert np.isfinite(float(loss))
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.abs(g).sum()) > 0
+
+
+def test_scale_only_loss_gradient_is_a_uniform_relative_rescaling():
+    """scale_only: same loss; ∂L/∂D = (dL/dlog c)/(H·W·D) with dL/dlog c from central differences
+    of the loss under uniform scaling; the default gradient is concentrated on ground pixels."""
+    rng = np.random.default_rng(4)
+    rel = render_ground(K0, 1.2, 1.0, 0.5)
+    rel = jnp.asarray((rel * np.exp(rng.normal(0, 0.01, rel.shape)))[None].astype(np.float32))
+    loss = lambda d, so: dgc.dgc_scale_loss(d, K0, 1.65, scale_only=so)[0]
+    assert float(loss(rel, True)) == pytest.approx(float(loss(rel, False)), rel=1e-6)
+    eps = 1e-3
+    dl_dlogc = (float(loss(rel * math.exp(eps), False)) - float(loss(rel * math.exp(-eps), False))) / (2 * eps)
+    g = np.asarray(jax.grad(loss)(rel, True))
+    want = dl_dlogc / (rel.size * np.asarray(rel))
+    np.testing.assert_allclose(g, want, rtol=2e-2, atol=1e-12)
+    g_default = np.asarray(jax.grad(loss)(rel, False))
+    assert np.mean(g_default == 0) > 0.2  # the default gradient misses many pixels; scale_only none
+    assert np.all(g != 0)
