@@ -31,8 +31,30 @@ def learning_rate_schedule(cfg: Config, steps_per_epoch: int) -> optax.Schedule:
 
 
 def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
-    """One Adam over the depth and pose parameters together (β = 0.9, 0.999; ε = 1e-8 as torch)."""
-    return optax.adam(learning_rate_schedule(cfg, steps_per_epoch), b1=0.9, b2=0.999, eps=1e-8)
+    """One Adam over the depth and pose parameters together (β = 0.9, 0.999; ε = 1e-8 as torch).
+
+    Per leaf, u = −lr(t) · m̂ / (√v̂ + ε) with m̂ = m / (1 − β₁ᵏ), v̂ = v / (1 − β₂ᵏ) after k updates.
+    With ``--pose_warmup_steps`` the depth and pose networks keep separate Adam states, each with its
+    own k (:func:`hold_depth_optimizer`), so the depth's first update after the warm-up is a fresh
+    Adam's (k = 1); with one shared k its bias correction would be off and its first hundreds of steps
+    2–3× too large. The learning rate lr(t) follows the global step either way.
+    """
+    lr = learning_rate_schedule(cfg, steps_per_epoch)
+    if cfg.pose_warmup_steps <= 0:
+        return optax.adam(lr, b1=0.9, b2=0.999, eps=1e-8)
+    labels = lambda params: {net: jax.tree_util.tree_map(lambda _: net, sub) for net, sub in params.items()}
+    per_net = {net: optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8) for net in ("depth", "pose")}
+    return optax.chain(optax.partition(per_net, labels), optax.scale_by_learning_rate(lr))
+
+
+def hold_depth_optimizer(new: optax.OptState, old: optax.OptState, frozen) -> optax.OptState:
+    """The state of a warm-up optimiser (see :func:`make_optimizer`) with the depth's Adam state —
+    moments and update count — taken from ``old`` where ``frozen`` (a traced bool) holds."""
+    part, rest = new[0], new[1:]
+    inner = dict(part.inner_states)
+    inner["depth"] = jax.tree_util.tree_map(lambda n, o: jnp.where(frozen, o, n), inner["depth"],
+                                            old[0].inner_states["depth"])
+    return (part._replace(inner_states=inner), *rest)
 
 
 def create_state(variables: dict, tx: optax.GradientTransformation, seed: int) -> TrainState:

@@ -7,7 +7,8 @@
 (``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
 β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
 applies one Adam update. BatchNorm uses batch statistics. With ``--pose_warmup_steps N`` the depth
-network's gradients are zeroed and its statistics kept for steps < N: only the pose network learns.
+network's gradients are zeroed and its statistics and Adam state (moments and update count) kept
+for steps < N: only the pose network learns, and the depth's Adam starts fresh at step N.
 
 Data parallelism: ``compile_train_step`` jits the step over a 1-D ``jax.sharding.Mesh`` ('data').
 The batch is sharded on its leading axis and the state replicated, so XLA computes the loss over
@@ -32,7 +33,7 @@ from .config import Config
 from .dgc import dgc_scale_loss
 from .geometry import disp_to_depth
 from .networks import Networks
-from .train_state import TrainState
+from .train_state import TrainState, hold_depth_optimizer
 
 DEVICE_KEYS_PREFIX = ("color", "K_", "stereo_T")
 
@@ -69,15 +70,18 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
     grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
     (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key)
-    if nets.cfg.pose_warmup_steps > 0:  # depth frozen: zero gradients (Adam's moments stay 0), old stats
-        frozen = state.step < nets.cfg.pose_warmup_steps
-        hold = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(frozen, b, a), new, old)
-        grads = {**grads, "depth": hold(grads["depth"], jax.tree_util.tree_map(jnp.zeros_like, grads["depth"]))}
-        new_stats = {**new_stats, "depth": hold(new_stats["depth"], state.batch_stats["depth"])}
     finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
         [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
+    if nets.cfg.pose_warmup_steps > 0:  # depth frozen: zero gradients (Adam's moments stay 0), old stats
+        frozen = state.step < nets.cfg.pose_warmup_steps
+        grads = {**grads, "depth": jax.tree_util.tree_map(lambda g: jnp.where(frozen, 0.0, g), grads["depth"])}
+        new_stats = {**new_stats, "depth": jax.tree_util.tree_map(
+            lambda new, old: jnp.where(frozen, old, new), new_stats["depth"], state.batch_stats["depth"])}
+
     def apply(_):
         updates, new_opt = tx.update(grads, state.opt_state, state.params)
+        if nets.cfg.pose_warmup_steps > 0:  # the depth's Adam count starts after the warm-up
+            new_opt = hold_depth_optimizer(new_opt, state.opt_state, frozen)
         return jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates), new_stats, new_opt
 
     def skip(_):

@@ -31,40 +31,60 @@ KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
 
 def _train(args, name: str, baseline: bool, out: Path) -> dict:
+    """One training run; with ``--stereo_steps N`` two stages: N steps M+S from scratch, then
+    ``--steps`` monocular from those weights (with ``--pose_warmup_steps``)."""
+    if args.stereo_steps > 0:
+        stage1 = _train_stage(args, name + "_stereo", baseline, out, steps=args.stereo_steps,
+                              use_stereo=True, load_weights_folder=args.load_weights_folder,
+                              pose_warmup_steps=0, dgc_loss_weight=0.0, dest_name="weights_stereo")
+        stage2 = _train_stage(args, name, baseline, out, steps=args.steps, use_stereo=False,
+                              load_weights_folder=Path(stage1["weights"]),
+                              pose_warmup_steps=args.pose_warmup_steps, dgc_loss_weight=args.dgc_loss_weight,
+                              dest_name="weights_baseline" if baseline else "weights")
+        return dict(stage2, stereo_stage=stage1, steps=stage1["steps"] + stage2["steps"],
+                    wall_s=stage1["wall_s"] + stage2["wall_s"])
+    return _train_stage(args, name, baseline, out, steps=args.steps, use_stereo=args.use_stereo,
+                        load_weights_folder=args.load_weights_folder, pose_warmup_steps=args.pose_warmup_steps,
+                        dgc_loss_weight=args.dgc_loss_weight, dest_name="weights_baseline" if baseline else "weights")
+
+
+def _train_stage(args, name: str, baseline: bool, out: Path, *, steps: int, use_stereo: bool,
+                 load_weights_folder, pose_warmup_steps: int, dgc_loss_weight: float, dest_name: str) -> dict:
     cfg = Config(data_path=str(args.data_path), height=args.height, width=args.width,
-                 batch_size=args.batch_size, steps=args.steps, weights_init="scratch",
+                 batch_size=args.batch_size, steps=steps, weights_init="scratch",
                  learning_rate=args.learning_rate, log_dir=str(out / "runs"), model_name=name,
-                 log_frequency=max(args.steps // 4, 1), save_step_frequency=max(args.steps // 4, 1),
+                 log_frequency=max(steps // 4, 1), save_step_frequency=max(steps // 4, 1),
                  num_workers=args.num_workers, seed=args.seed, baseline_multiscale=baseline,
-                 dgc_loss_weight=args.dgc_loss_weight, no_progress=args.no_progress,
-                 use_stereo=args.use_stereo, load_weights_folder=str(args.load_weights_folder or ""),
-                 pose_warmup_steps=args.pose_warmup_steps, dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
+                 dgc_loss_weight=dgc_loss_weight, no_progress=args.no_progress,
+                 use_stereo=use_stereo, load_weights_folder=str(load_weights_folder or ""),
+                 pose_warmup_steps=pose_warmup_steps, dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
                  dgc_loss_scale_only=args.dgc_loss_scale_only,
-                 scheduler_step_size=_lr_drop_epoch(args)).validate()
+                 scheduler_step_size=_lr_drop_epoch(args, steps)).validate()
     t0 = time.time()
     summary = train.run(cfg)
     wall = time.time() - t0
-    dest = out / ("weights_baseline" if baseline else "weights")
+    dest = out / dest_name
     if dest.exists():
         shutil.rmtree(dest)
     shutil.copytree(cfg.log_path / "weights", dest)
     return {"steps": summary["step"], "wall_s": wall, "final_loss": summary["loss"], "weights": str(dest),
-            "train_samples_per_s": summary["step"] * cfg.batch_size / wall}
+            "use_stereo": use_stereo, "train_samples_per_s": summary["step"] * cfg.batch_size / wall}
 
 
-def _lr_drop_epoch(args) -> int:
+def _lr_drop_epoch(args, steps: int) -> int:
     """Monodepth2's schedule shape: lr ×0.1 after 15 of 20 epochs, i.e. at ``--lr_drop`` (0.75) of
     the step budget, in epochs of the train split (``--lr_drop 1`` keeps the rate constant)."""
     from dnet_jax.data import splits
     n = len(splits.read_split(Path(args.data_path) / "splits", "synthetic", "train"))
     steps_per_epoch = max(n // args.batch_size, 1)
-    return max(1, int(np.ceil(args.lr_drop * args.steps / steps_per_epoch))) if args.lr_drop < 1 else 10 ** 6
+    return max(1, int(np.ceil(args.lr_drop * steps / steps_per_epoch))) if args.lr_drop < 1 else 10 ** 6
 
 
-def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None) -> dict:
-    cfg = ev.EvalConfig(load_weights_folder=str(weights or ""), data_path=str(args.data_path),
+def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None, data_path: Path | None = None,
+          tag: str = "") -> dict:
+    cfg = ev.EvalConfig(load_weights_folder=str(weights or ""), data_path=str(data_path or args.data_path),
                         eval_split="synthetic", scaling=scaling, ext_disp_to_eval=str(ext or ""),
-                        out_dir=str(args.out_dir / f"eval_{scaling}_{'const' if ext else 'model'}"),
+                        out_dir=str(args.out_dir / f"eval{tag}_{scaling}_{'const' if ext else 'model'}"),
                         quiet=True, batch_size=8)
     res = ev.evaluate(cfg, log=lambda s: None)
     out = {k: res["metrics"][k] for k in KEYS}
@@ -72,6 +92,35 @@ def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None) -> 
     if res.get("dgc"):
         out["dgc"] = {k: v for k, v in res["dgc"].items() if not isinstance(v, (list, dict))}
     return out
+
+
+def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> dict:
+    """Mean abs_rel (median- and DGC-scaled) over the test frames whose *true* ground-pixel ratio is
+    at least ``min_ratio``, and over the rest: DGC assumes visible ground, and a traffic jam frame
+    (a truck filling the view) has none. Read back from the evaluations' per_frame.csv."""
+    import csv
+    from dnet_jax.data import synthetic
+    out = {"min_true_ground_ratio": min_ratio}
+    for scaling in ("gt", "dgc"):
+        rows = list(csv.DictReader(open(args.out_dir / f"eval{tag}_{scaling}_model" / "per_frame.csv")))
+        ratio = np.array([float(synthetic.load_truth(root, *r["name"].split())["ground_ratio"])
+                          for r in rows])
+        absrel = np.array([float(r["abs_rel"]) for r in rows])
+        sel = ratio >= min_ratio
+        out[scaling] = {"frames_with_ground": int(sel.sum()),
+                        "abs_rel_with_ground": float(absrel[sel].mean()) if sel.any() else None,
+                        "frames_without": int((~sel).sum()),
+                        "abs_rel_without": float(absrel[~sel].mean()) if (~sel).any() else None}
+    return out
+
+
+def _constant(args, root: Path, tag: str) -> dict:
+    """A constant-depth predictor (one disparity everywhere), median-scaled per frame."""
+    n = len(ev._readlines(Path(root) / "splits" / "synthetic" / "test_files.txt"))
+    with tempfile.TemporaryDirectory() as tmp:
+        const = Path(tmp) / "const.npy"
+        np.save(const, np.full((n, args.height, args.width), 0.5, np.float32))
+        return _eval(None, args, "gt", ext=const, data_path=root, tag=tag)
 
 
 def main(argv=None) -> int:
@@ -99,13 +148,31 @@ def main(argv=None) -> int:
                    help="the DGC loss rescales each frame's whole depth map")
     p.add_argument("--pose_warmup_steps", type=int, default=0,
                    help="first N steps train the pose network only (depth frozen)")
+    p.add_argument("--stereo_steps", type=int, default=0,
+                   help="two stages in one run: N steps M+S from scratch, then --steps monocular from "
+                        "those weights (use with --pose_warmup_steps)")
+    p.add_argument("--drives", type=int, default=0,
+                   help="train and test on a generated set of this many drives (seed --data_seed), under "
+                        "~/.cache/dnet_jax/synthetic_d<N>_s<S>, instead of --data_path; the default set's "
+                        "test drive is then evaluated too (a held-out drive of another seed)")
+    p.add_argument("--data_seed", type=int, default=1)
     p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)
+    if args.drives and args.drives < 3:
+        p.error(f"--drives must be at least 3 (train, val and test drives), got {args.drives}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
     from dnet_jax.data import synthetic
-    if synthetic.read_marker(args.data_path) is None:
-        synthetic.generate(args.data_path)
+    extra_sets = {}
+    if args.drives:
+        default_set = args.data_path
+        args.data_path = DEFAULT_DATA_ROOT.parent / f"synthetic_d{args.drives}_s{args.data_seed}"
+        synthetic.ensure_dataset(args.data_path, drives=args.drives, seed=args.data_seed)
+        if args.data_seed != 0 or args.drives < 8:  # seed 0's drives would overlap the default set's
+            extra_sets["default_test"] = default_set
+    for root in [args.data_path, *extra_sets.values()]:
+        if synthetic.read_marker(root) is None:
+            synthetic.generate(root)
 
     result = {"settings": {k: str(v) for k, v in vars(args).items()}}
     result["train"] = _train(args, "learn_synthetic", False, args.out_dir)
@@ -114,12 +181,15 @@ def main(argv=None) -> int:
     result["dgc_scaled"] = _eval(weights, args, "dgc")
     result["unscaled"] = _eval(weights, args, "disable")
 
-    # constant-depth predictor: one disparity everywhere, median-scaled per frame
-    n = len(ev._readlines(Path(args.data_path) / "splits" / "synthetic" / "test_files.txt"))
-    with tempfile.TemporaryDirectory() as tmp:
-        const = Path(tmp) / "const.npy"
-        np.save(const, np.full((n, args.height, args.width), 0.5, np.float32))
-        result["constant_median_scaled"] = _eval(None, args, "gt", ext=const)
+    result["constant_median_scaled"] = _constant(args, args.data_path, "")
+    result["by_true_ground"] = _ground_breakdown(args, args.data_path, "")
+    for tag, root in extra_sets.items():  # the same model on another set's held-out test drive
+        result[tag] = {"data_path": str(root),
+                       "median_scaled": _eval(weights, args, "gt", data_path=root, tag="_" + tag),
+                       "dgc_scaled": _eval(weights, args, "dgc", data_path=root, tag="_" + tag),
+                       "unscaled": _eval(weights, args, "disable", data_path=root, tag="_" + tag),
+                       "constant_median_scaled": _constant(args, root, "_" + tag),
+                       "by_true_ground": _ground_breakdown(args, root, "_" + tag)}
 
     if args.also_baseline:
         result["train_baseline"] = _train(args, "learn_synthetic_baseline", True, args.out_dir)

@@ -138,7 +138,9 @@ def test_identity_sources_give_zero_photometric(setup):
 
 def test_pose_warmup_freezes_depth_then_releases_it():
     """--pose_warmup_steps 1: step 0 moves only the pose net (depth params and BN stats bit-equal),
-    step 1 moves the depth net too."""
+    step 1 moves the depth net too, by a fresh Adam's first update: m̂ = g, v̂ = g², so
+    Δ = −lr·g/(|g| + ε), |Δ| = lr wherever |g| ≫ ε (a count shared with the pose net's would give
+    bias-corrected moments of step 2 from one gradient: |Δ| ≈ 0.74·lr)."""
     cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", pose_warmup_steps=1)
     nets = Networks(cfg)
     tx = make_optimizer(cfg, 10)
@@ -150,6 +152,8 @@ def test_pose_warmup_freezes_depth_then_releases_it():
     batch = shard_batch(random_batch(B, H, W), mesh)
     history = [(leaves(state.params["depth"]), leaves(state.batch_stats["depth"]), leaves(state.params["pose"]))]
     for i in range(2):
+        if i == 1:
+            params1, stats1 = state.params, state.batch_stats
         state, m = step(state, batch, jax.random.PRNGKey(i))
         assert bool(m["finite"])
         history.append((leaves(state.params["depth"]), leaves(state.batch_stats["depth"]),
@@ -159,6 +163,15 @@ def test_pose_warmup_freezes_depth_then_releases_it():
     assert changed(d0, d1) == 0 and changed(s0, s1) == 0  # frozen during the warm-up
     assert changed(p0, p1) > len(p0) // 2                  # the pose net learns
     assert changed(d1, d2) > len(d1) // 2 and changed(s1, s2) > 0  # released afterwards
+    # the depth gradient of step 1, recomputed outside the step, and a fresh Adam's first update
+    grad_fn = jax.jit(jax.grad(lambda p: objective(nets, p, stats1, batch, jax.random.PRNGKey(1))[0]))
+    g = leaves(grad_fn(params1)["depth"])
+    actual = np.concatenate([(b - a).ravel() for a, b in zip(d1, d2)])
+    expected = np.concatenate([(-cfg.learning_rate * gi / (np.abs(gi) + 1e-8)).ravel() for gi in g])
+    sel = np.abs(expected) > 0.1 * cfg.learning_rate
+    ratio = actual[sel] / expected[sel]
+    assert abs(np.median(ratio) - 1) < 1e-2 and np.mean(np.abs(ratio - 1) < 0.05) > 0.9, \
+        np.percentile(ratio, [5, 50, 95])
 
 
 @pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("dgc_loss_s_max_deg", 0.0),
