@@ -15,6 +15,13 @@ Protocol, per frame i (Monodepth2 / DNet):
    as DNet; ``calib``: the drive's ``P_rect``); ``disable``: 1;
 4. ``clip(r·D, 1e-3, 80)`` and the seven metrics; the table is their mean over frames.
 
+``--scale_scope drive`` (new; default ``frame``, the protocol above) gives every frame of a drive one
+scale, ``r_d = median_{i in d} r_i`` over the drive's frames (the split line's folder): for ``gt``
+the per-frame median ratios, for ``dgc`` the valid per-frame DGC scales (a drive with none takes
+the fallback below). With ground truth it measures how scale-consistent the depth is across a
+drive; with DGC it is metric scale without ground truth that one bad frame (no visible ground, a
+vehicle filling the view) cannot spoil. ``scale`` in the CSV is the applied one.
+
 The scale is a property of the frame: with ``--eval_object`` it is still computed on the whole
 frame (gt: all valid pixels, as the reference; dgc: the ground), and only the metrics are restricted
 to object pixels (DNet applies the mask in gt mode only; here it applies in every mode).
@@ -58,6 +65,7 @@ STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stere
 # Monodepth2's normalised average KITTI intrinsics: rows 0/1 are multiplied by W/H.
 AVERAGE_K_NORMALISED = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]], np.float64)
 BENCHMARK_SIZE = (352, 1216)
+SCALE_SCOPES = ("frame", "drive")
 DGC_MIN_DEPTH, DGC_MAX_DEPTH = 1e-6, 1e4  # DGC's input depth is clipped to this range  # (H, W) of the KITTI depth-prediction benchmark images
 SPLITS = ("synthetic", "eigen", "eigen_benchmark", "benchmark", "odom_9", "odom_10")
 CROP_SPLITS = ("eigen", "synthetic")  # splits scored with the Eigen protocol (range + Garg crop)
@@ -94,6 +102,7 @@ class EvalConfig:
     dgc_intrinsics: str = "average"
     s_max_deg: float = 5.0
     dgc_min_ground_ratio: float = 0.0
+    scale_scope: str = "frame"
     no_dgc_report: bool = False
     post_process: bool = False
     ext_disp_to_eval: str = ""
@@ -132,6 +141,8 @@ HELP = {
                       "(the drive's P_rect), both at ground-truth resolution",
     "s_max_deg": "new: DGC ground-normal tolerance S_max (degrees)",
     "dgc_min_ground_ratio": "new: DGC frames under this ground-point ratio count as invalid (default 0)",
+    "scale_scope": "new: 'frame' (one scale per frame, the protocol) or 'drive' (each frame takes the "
+                   "median of its drive's per-frame scales)",
     "no_dgc_report": "new: skip DGC when --scaling is not dgc (CSV dgc columns empty)",
     "post_process": "flip post-processing from the original monodepth paper",
     "ext_disp_to_eval": "optional path to a .npy disparities file (N, h, w) to evaluate",
@@ -147,7 +158,7 @@ HELP = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    choices = {"eval_split": SPLITS, "scaling": ("gt", "dgc", "disable"),
+    choices = {"eval_split": SPLITS, "scaling": ("gt", "dgc", "disable"), "scale_scope": SCALE_SCOPES,
                "dgc_intrinsics": ("average", "calib"), "decoder": ("", "dcp", "baseline"),
                "num_layers": (0, 18, 34, 50, 101, 152)}
     return parser_from_dataclass(EvalConfig, "python -m dnet_jax.evaluate", __doc__.splitlines()[0], HELP, choices)
@@ -208,6 +219,19 @@ def ratio_stats(ratios) -> dict[str, float]:
             "min": float(r.min()), "max": float(r.max()), "n": int(r.size)}
 
 
+def drive_medians(scales, names: Sequence[str], fallback: float) -> np.ndarray:
+    """``r_d = median_{i in d} r_i`` for every frame i of drive d (the first word of its split line),
+    over the finite r_i; a drive with none takes ``fallback``. (N,) -> (N,)."""
+    scales = np.asarray(scales, np.float64)
+    drive = np.array([(str(nm).split() or [""])[0] for nm in names])
+    out = np.empty_like(scales)
+    for d in set(drive):
+        sel = drive == d
+        vals = scales[sel][np.isfinite(scales[sel])]
+        out[sel] = float(np.median(vals)) if vals.size else fallback
+    return out
+
+
 def _as_list(x, n: int, what: str) -> list:
     x = list(x)
     if len(x) != n:
@@ -256,7 +280,7 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
                          cam_height: float = 1.65, report_dgc: bool | None = None,
                          s_max_deg: float = 5.0, dgc_min_ground_ratio: float = 0.0,
                          batch_size: int = 16, frame_names: Sequence[str] | None = None,
-                         min_depth: float = M.MIN_DEPTH, max_depth: float = M.MAX_DEPTH) -> dict[str, Any]:
+                         scale_scope: str = "frame", min_depth: float = M.MIN_DEPTH, max_depth: float = M.MAX_DEPTH) -> dict[str, Any]:
     """Score predicted disparities against ground-truth depth (the protocol of the module docstring).
 
     Args:
@@ -268,7 +292,9 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
       object_masks: optional N boolean (H_i, W_i) masks: only their pixels are scored.
       intrinsics: for DGC, None (average K at each gt size), one (3, 3) or N (3, 3) in pixels of the gt.
       report_dgc: run DGC even when ``scaling != "dgc"`` (default: only for dgc), for the CSV.
-      frame_names: optional N names for the per-frame records.
+      frame_names: optional N names for the per-frame records (split lines "folder frame side").
+      scale_scope: "frame", or "drive": each frame takes the median of the per-frame scales of the
+        frames with the same folder (needs ``frame_names``).
     Returns:
       dict with ``metrics`` (name -> mean over scored frames), ``mean_errors`` (7,),
       ``num_frames``, ``num_evaluated``, ``scale_ratios`` (statistics of the applied scales),
@@ -276,6 +302,10 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
     """
     if scaling not in ("gt", "dgc", "disable"):
         raise EvalError(f"--scaling {scaling!r} is not one of gt, dgc, disable")
+    if scale_scope not in SCALE_SCOPES:
+        raise EvalError(f"--scale_scope {scale_scope!r} is not one of {', '.join(SCALE_SCOPES)}")
+    if scale_scope == "drive" and frame_names is None:
+        raise EvalError("--scale_scope drive needs the frames' names (split lines) to group them by drive")
     n = len(pred_disps)
     if n == 0:
         raise EvalError("no predicted frames to evaluate")
@@ -325,22 +355,28 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
         dgc_scale = np.where(dgc_valid, dgc_scale, np.nan)
         fallback = float(np.median(dgc_scale[dgc_valid])) if dgc_valid.any() else 1.0
 
-    records, errors, applied, gt_ratios = [], [], [], []
-    for i in range(n):
+    def depth_and_mask(i):
         gt = np.asarray(gt_depths[i], np.float64)
         disp = resize_disp(pred_disps[i], *gt.shape)
         with np.errstate(divide="ignore"):
             pred = pred_depth_scale_factor / disp.astype(np.float64)
-        mask = M.valid_mask(gt, use_crop, min_depth, max_depth)
-        gt_scale = M.median_scale(gt[mask], pred[mask])
-        gt_ratios.append(gt_scale)
-        if scaling == "gt":
-            scale = gt_scale
-        elif scaling == "dgc":
-            scale = dgc_scale[i] if dgc_valid[i] else fallback
-        else:
-            scale = 1.0
-        applied.append(scale)
+        return gt, pred, M.valid_mask(gt, use_crop, min_depth, max_depth)
+
+    gt_ratios = [M.median_scale(g[m], p[m]) for g, p, m in map(depth_and_mask, range(n))]
+    if scaling == "gt":
+        applied = np.asarray(gt_ratios, np.float64)
+    elif scaling == "dgc":
+        applied = np.where(dgc_valid, dgc_scale, fallback)
+    else:
+        applied = np.ones(n)
+    if scale_scope == "drive" and scaling != "disable":
+        applied = drive_medians(applied if scaling == "gt" else np.where(dgc_valid, dgc_scale, np.nan),
+                                names, fallback)
+
+    records, errors = [], []
+    for i in range(n):
+        gt, pred, mask = depth_and_mask(i)
+        gt_scale, scale = gt_ratios[i], float(applied[i])
         if object_masks is not None:
             mask = mask & np.asarray(object_masks[i], bool)
         npix = int(mask.sum())
@@ -369,7 +405,7 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
         }
     return {
         "metrics": M.metrics_dict(mean), "mean_errors": mean, "num_frames": n,
-        "num_evaluated": len(errors), "scaling": scaling,
+        "num_evaluated": len(errors), "scaling": scaling, "scale_scope": scale_scope,
         "scale_ratios": ratio_stats(applied), "gt_scale_ratios": ratio_stats(gt_ratios),
         "dgc": dgc_summary, "per_frame": records,
     }
@@ -666,6 +702,8 @@ def _check(cfg: EvalConfig) -> EvalConfig:
         raise EvalError("--eval_mono and --eval_stereo are exclusive: choose one")
     if cfg.eval_split not in SPLITS:
         raise EvalError(f"--eval_split {cfg.eval_split!r} is not one of {', '.join(SPLITS)}")
+    if cfg.scale_scope not in SCALE_SCOPES:
+        raise EvalError(f"--scale_scope {cfg.scale_scope!r} is not one of {', '.join(SCALE_SCOPES)}")
     if cfg.batch_size <= 0:
         raise EvalError(f"--batch_size {cfg.batch_size} must be positive")
     if not 0 < cfg.min_depth < cfg.max_depth:
@@ -738,7 +776,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
                                          num_layers=meta["num_layers"], dcp=meta["dcp"])
         default_out = Path(cfg.load_weights_folder).expanduser()
 
-    tag = f"eval_{split_name}_{cfg.scaling}" + ("_object" if cfg.eval_object else "")
+    tag = (f"eval_{split_name}_{cfg.scaling}" + ("_drive" if cfg.scale_scope == "drive" else "")
+           + ("_object" if cfg.eval_object else ""))
     out_dir = Path(cfg.out_dir).expanduser() if cfg.out_dir else default_out / tag
     if len(pred_disps) != len(lines) and cfg.eval_split != "benchmark":
         raise EvalError(f"{len(pred_disps)} predicted frames for {len(lines)} lines of the "
@@ -753,6 +792,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         log("-> Evaluation disabled. Done.")
         return {"pred_disps": pred_disps, "out_dir": out_dir}
     if cfg.eval_split == "benchmark":
+        if cfg.scale_scope == "drive":
+            raise EvalError("--scale_scope drive: the benchmark split's lines name no drive; use frame")
         scale = STEREO_SCALE_FACTOR if cfg.eval_stereo else cfg.pred_depth_scale_factor
         if cfg.scaling == "dgc":
             h, w = BENCHMARK_SIZE
@@ -796,7 +837,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         pred_depth_scale_factor=cfg.pred_depth_scale_factor, object_masks=object_masks,
         intrinsics=intrinsics, cam_height=cfg.cam_height, report_dgc=run_dgc, s_max_deg=cfg.s_max_deg,
         dgc_min_ground_ratio=cfg.dgc_min_ground_ratio, batch_size=cfg.batch_size,
-        frame_names=lines)
+        frame_names=lines, scale_scope=cfg.scale_scope)
     settings = dict(dataclasses.asdict(cfg), data_path=str(root), splits_dir=str(splits),
                     protocol="eigen (1e-3 < D* < 80, Garg crop)" if split_name in CROP_SPLITS else "D* > 0")
     json_path, csv_path = write_results(result, out_dir, settings)

@@ -7,7 +7,12 @@
 Prints (and writes ``results.json``) the steps and wall time of training, and on the held-out
 test drive abs_rel, sq_rel, rmse, rmse_log and δ<1.25 with median (gt) scaling and with DGC
 scaling, next to a constant-depth predictor scaled by the median. With ``--dgc_loss_weight > 0``
-it also reports the median of gt/pred of the raw, unscaled depth (1.0 = metric). The trained
+it also reports the median of gt/pred of the raw, unscaled depth (1.0 = metric). With
+``--drives N --data_seed S`` (S != 0) the model trains on a generated N-drive set and is also
+evaluated on the default set's test drive and on all eight of the default set's drives, with a
+per-drive breakdown and means over the drives with and without a traffic jam
+(``default_test_all_drives``), also with one scale per drive (``--scale_scope drive``: the drive's
+median of the per-frame gt or DGC scales). ``--eval_only --load_weights_folder W`` evaluates W. The trained
 weights are left in ``<out_dir>/weights`` (and ``weights_baseline`` with ``--also_baseline``),
 where the other experiments look for them.
 """
@@ -81,10 +86,12 @@ def _lr_drop_epoch(args, steps: int) -> int:
 
 
 def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None, data_path: Path | None = None,
-          tag: str = "") -> dict:
+          tag: str = "", splits_dir: Path | None = None, scope: str = "frame") -> dict:
+    label = scaling + ("_drive" if scope == "drive" else "")
     cfg = ev.EvalConfig(load_weights_folder=str(weights or ""), data_path=str(data_path or args.data_path),
+                        splits_dir=str(splits_dir or ""), scale_scope=scope,
                         eval_split="synthetic", scaling=scaling, ext_disp_to_eval=str(ext or ""),
-                        out_dir=str(args.out_dir / f"eval{tag}_{scaling}_{'const' if ext else 'model'}"),
+                        out_dir=str(args.out_dir / f"eval{tag}_{label}_{'const' if ext else 'model'}"),
                         quiet=True, batch_size=8)
     res = ev.evaluate(cfg, log=lambda s: None)
     out = {k: res["metrics"][k] for k in KEYS}
@@ -111,6 +118,46 @@ def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> di
                         "abs_rel_with_ground": float(absrel[sel].mean()) if sel.any() else None,
                         "frames_without": int((~sel).sum()),
                         "abs_rel_without": float(absrel[~sel].mean()) if (~sel).any() else None}
+    return out
+
+
+def _all_drives_split(root: Path, out: Path) -> Path:
+    """A splits folder whose ``synthetic/test_files.txt`` lists every frame of every drive of
+    ``root`` (for a model trained on another seed's set, all of them are held out)."""
+    from dnet_jax.data import synthetic
+    marker = synthetic.read_marker(root)
+    d = out / "synthetic"
+    d.mkdir(parents=True, exist_ok=True)
+    lines = [f"{i['folder']} {k} l" for i in marker["drives_info"] for k in range(marker["frames"])]
+    (d / "test_files.txt").write_text("\n".join(lines) + "\n")
+    return out
+
+
+def _drive_breakdown(args, root: Path, tag: str) -> dict:
+    """Mean abs_rel per drive and over the drives with and without a traffic jam (the generator's
+    ``jam`` flag: a truck and a van drive just ahead, at times filling the view), read back from the
+    evaluations' per_frame.csv: ``gt`` median-scaled per frame, ``gt_drive`` one median scale per
+    drive (the best any one-scale-per-drive method can do: it bounds how scale-consistent the
+    depth is), ``dgc`` DGC per frame, ``dgc_drive`` the drive's median DGC scale."""
+    import csv
+    from dnet_jax.data import synthetic
+    jam = {i["folder"]: bool(i["jam"]) for i in synthetic.read_marker(root)["drives_info"]}
+    rows = {s: list(csv.DictReader(open(args.out_dir / f"eval{tag}_{s}_model" / "per_frame.csv")))
+            for s in ("gt", "gt_drive", "dgc", "dgc_drive")}
+    drive = np.array([r["name"].split()[0] for r in rows["gt"]])
+    absrel = {s: np.array([float(r["abs_rel"]) for r in rows[s]]) for s in rows}
+    out = {"drives": {}}
+    for d in sorted(set(drive)):
+        sel = drive == d
+        out["drives"][d] = {"jam": jam[d], "frames": int(sel.sum()),
+                            **{f"abs_rel_{s}": float(absrel[s][sel].mean()) for s in absrel}}
+    for name, want in (("jam_drives", True), ("drives_without_jam", False)):
+        sel = np.array([jam[d] is want for d in drive])
+        out[name] = {"frames": int(sel.sum()),
+                     **{f"abs_rel_{s}": float(absrel[s][sel].mean()) if sel.any() else None for s in absrel}}
+        if sel.any():
+            out[name]["dgc_vs_median"] = out[name]["abs_rel_dgc"] / out[name]["abs_rel_gt"]
+            out[name]["dgc_drive_vs_gt_drive"] = out[name]["abs_rel_dgc_drive"] / out[name]["abs_rel_gt_drive"]
     return out
 
 
@@ -156,9 +203,13 @@ def main(argv=None) -> int:
                         "~/.cache/dnet_jax/synthetic_d<N>_s<S>, instead of --data_path; the default set's "
                         "test drive is then evaluated too (a held-out drive of another seed)")
     p.add_argument("--data_seed", type=int, default=1)
+    p.add_argument("--eval_only", action="store_true",
+                   help="no training: evaluate --load_weights_folder as the trained model")
     p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)
+    if args.eval_only and not args.load_weights_folder:
+        p.error("--eval_only needs --load_weights_folder")
     if args.drives and args.drives < 3:
         p.error(f"--drives must be at least 3 (train, val and test drives), got {args.drives}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -175,7 +226,8 @@ def main(argv=None) -> int:
             synthetic.generate(root)
 
     result = {"settings": {k: str(v) for k, v in vars(args).items()}}
-    result["train"] = _train(args, "learn_synthetic", False, args.out_dir)
+    result["train"] = ({"eval_only": True, "weights": str(args.load_weights_folder)} if args.eval_only
+                       else _train(args, "learn_synthetic", False, args.out_dir))
     weights = Path(result["train"]["weights"])
     result["median_scaled"] = _eval(weights, args, "gt")
     result["dgc_scaled"] = _eval(weights, args, "dgc")
@@ -190,6 +242,21 @@ def main(argv=None) -> int:
                        "unscaled": _eval(weights, args, "disable", data_path=root, tag="_" + tag),
                        "constant_median_scaled": _constant(args, root, "_" + tag),
                        "by_true_ground": _ground_breakdown(args, root, "_" + tag)}
+        if args.data_seed == 0:
+            continue
+        # ... and on all of that set's drives: another seed's, so none of them was trained on
+        sp = _all_drives_split(root, args.out_dir / f"splits_{tag}_all")
+        tag_all = f"_{tag}_all"
+        result[tag + "_all_drives"] = {
+            "data_path": str(root), "split": str(sp / "synthetic" / "test_files.txt"),
+            "median_scaled": _eval(weights, args, "gt", data_path=root, tag=tag_all, splits_dir=sp),
+            "dgc_scaled": _eval(weights, args, "dgc", data_path=root, tag=tag_all, splits_dir=sp),
+            "unscaled": _eval(weights, args, "disable", data_path=root, tag=tag_all, splits_dir=sp),
+            "median_scaled_per_drive": _eval(weights, args, "gt", data_path=root, tag=tag_all, splits_dir=sp,
+                                             scope="drive"),
+            "dgc_scaled_per_drive": _eval(weights, args, "dgc", data_path=root, tag=tag_all, splits_dir=sp,
+                                          scope="drive"),
+            "by_drive": _drive_breakdown(args, root, tag_all)}
 
     if args.also_baseline:
         result["train_baseline"] = _train(args, "learn_synthetic_baseline", True, args.out_dir)

@@ -100,6 +100,33 @@ def test_dgc_with_wrong_camera_height_is_off_by_its_ratio():
     assert res["per_frame"][0]["dgc_scale"] == pytest.approx(2.0, rel=1e-4)
 
 
+def test_drive_scope_gives_each_drive_the_median_of_its_frames_scales():
+    """Drive a: road frames at relative scales 2, 3 and 10 (an outlier frame); drive b: one road
+    frame at 0.5 and a wall (no ground, DGC invalid). With ``scale_scope="drive"`` every frame of
+    a takes median(2, 3, 10) = 3 and both frames of b take 0.5 (its own valid frame, not the
+    median over all frames), under DGC and under gt scaling alike."""
+    road = _road_scene()
+    gt = np.stack([road, road, road, road, np.full((H, W), 20.0)])
+    rel = np.array([2.0, 3.0, 10.0, 0.5, 0.5])
+    disp = rel[:, None, None] / gt
+    names = ["a 0 l", "a 1 l", "a 2 l", "b 0 l", "b 1 l"]
+    dgc = E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="drive")
+    np.testing.assert_allclose([r["scale"] for r in dgc["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4)
+    np.testing.assert_allclose([r["dgc_scale"] for r in dgc["per_frame"][:4]], rel[:4], rtol=1e-4)
+    assert dgc["scale_scope"] == "drive"
+    # the frames scaled by their drive's median are off by rel_i / 3: abs_rel |1 - 3/rel_i|
+    assert dgc["per_frame"][0]["abs_rel"] == pytest.approx(0.5, rel=1e-3)
+    assert dgc["per_frame"][1]["abs_rel"] < 1e-4 and dgc["per_frame"][3]["abs_rel"] < 1e-4
+    gts = E.evaluate_predictions(disp, gt, scaling="gt", frame_names=names, scale_scope="drive")
+    np.testing.assert_allclose([r["scale"] for r in gts["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4)
+    frame = E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names)
+    np.testing.assert_allclose([r["scale"] for r in frame["per_frame"][:4]], rel[:4], rtol=1e-4)
+    with pytest.raises(E.EvalError, match="names"):
+        E.evaluate_predictions(disp, gt, scaling="dgc", scale_scope="drive")
+    with pytest.raises(E.EvalError, match="scale_scope"):
+        E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="sequence")
+
+
 def test_object_masks_restrict_pixels():
     rng = np.random.default_rng(1)
     gt = rng.uniform(2, 60, (2, 32, 48))
