@@ -30,6 +30,24 @@ def random_batch(batch: int, height: int, width: int, frames: int = 3, seed: int
     return out
 
 
+def grad_capturing(tx):
+    """``tx`` whose state also holds the gradients of its last update: ``opt_state[0]``. A test
+    reads the gradients the production train step computed, without compiling a second
+    (value_and_grad) program for them."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    def init(params):
+        return jax.tree_util.tree_map(jnp.zeros_like, params), tx.init(params)
+
+    def update(grads, state, params=None):
+        updates, inner = tx.update(grads, state[1], params)
+        return updates, (grads, inner)
+
+    return optax.GradientTransformation(init, update)
+
+
 def env_with_cache(tmp: Path, **extra) -> dict:
     """Subprocess environment with a persistent XLA compilation cache shared between runs."""
     env = dict(os.environ)

@@ -34,3 +34,15 @@ def fixtures_dir() -> Path:
 @pytest.fixture(scope="session")
 def splits_dir() -> Path:
     return _need(SHARED / "splits")
+
+
+# The modules that take minutes (compilations in subprocesses), longest first. They are collected
+# first, so that under pytest-xdist (``-n 2 --dist loadfile`` in pyproject.toml) the two workers
+# start on them and finish together, instead of one worker taking the last long module alone.
+LONG_MODULES = ("test_train_step.py", "test_multihost.py", "test_reliability_kill.py", "test_precision.py",
+                "test_train_cli.py", "test_reliability_disk.py", "test_inference.py", "test_bench.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONG_MODULES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_MODULES)))  # stable: order kept within

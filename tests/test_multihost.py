@@ -37,40 +37,34 @@ H, W, GLOBAL_B = 64, 192, 4
 
 STEP_SCRIPT = textwrap.dedent(
     """
-    import functools, sys
+    import sys
     pid, nproc, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
     from dnet_jax.distributed import initialize, process_local
     initialize(f"127.0.0.1:{{port}}", nproc, pid)
     import jax, numpy as np
-    from jax.sharding import NamedSharding, PartitionSpec as P
     sys.path.insert(0, "tests")
-    from _train_helpers import random_batch
+    from _train_helpers import grad_capturing, random_batch
     from dnet_jax.config import Config
     from dnet_jax.networks import Networks
     from dnet_jax.train_state import create_state, make_optimizer
-    from dnet_jax.train_step import compile_train_step, make_mesh, objective, replicate, shard_batch
+    from dnet_jax.train_step import compile_eval_step, compile_train_step, make_mesh, replicate, shard_batch
     assert jax.process_count() == nproc and jax.device_count() == nproc, jax.devices()
     cfg = Config(height={H}, width={W}, batch_size={B}, weights_init="scratch", disable_automasking=True)
     nets = Networks(cfg)
-    tx = make_optimizer(cfg, 10)
+    tx = grad_capturing(make_optimizer(cfg, 10))  # the step's own gradients: opt_state[0]
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     batch = random_batch({B}, {H}, {W}, seed=1)
     n = {B} // nproc
     local = {{k: v[pid * n:(pid + 1) * n] for k, v in batch.items()}}
     mesh = make_mesh()
-    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     gb = shard_batch(local, mesh)
     key = jax.random.PRNGKey(3)
-    grad_fn = jax.jit(jax.value_and_grad(functools.partial(objective, nets), has_aux=True),
-                      in_shardings=(repl, repl, data, repl))
-    (loss, (aux, stats)), grads = grad_fn(replicate(variables["params"], mesh),
-                                          replicate(variables["batch_stats"], mesh), gb, key)
     state = replicate(create_state(variables, tx, 0), mesh)
     state, m = compile_train_step(nets, tx, mesh)(state, gb, key)
+    disp0 = compile_eval_step(nets, mesh)(state, gb, key)["disp_0"]  # sharded like the batch
     flat = lambda t: np.concatenate([np.ravel(process_local(x)) for x in jax.tree_util.tree_leaves(t)])
-    np.savez(out, loss=float(process_local(loss)), step_loss=float(process_local(m["loss"])),
-             grads=flat(grads), params=flat(state.params), stats=flat(state.batch_stats),
-             disp0=process_local(aux["disp_0"]), pid=pid)
+    np.savez(out, loss=float(process_local(m["loss"])), grads=flat(state.opt_state[0]),
+             params=flat(state.params), stats=flat(state.batch_stats), disp0=process_local(disp0), pid=pid)
     """
 ).format(H=H, W=W, B=GLOBAL_B)
 
@@ -122,7 +116,6 @@ def test_two_process_step_equals_single_process(step_results):
     one, p0, p1 = step_results
     assert np.isfinite(one["loss"])
     assert abs(float(one["loss"]) - float(p0["loss"])) <= 1e-5 * max(1.0, abs(float(one["loss"])))
-    assert abs(float(one["step_loss"]) - float(p0["step_loss"])) <= 1e-5 * max(1.0, abs(float(one["loss"])))
     g_scale = float(np.max(np.abs(one["grads"])))
     assert float(np.max(np.abs(one["grads"] - p0["grads"]))) <= GRAD_TOL * g_scale
     # Adam's first update is lr·g/(|g| + eps) ≈ lr·sign(g). Where |g| exceeds the gradient
@@ -133,7 +126,8 @@ def test_two_process_step_equals_single_process(step_results):
     assert signal_.sum() > 1_000_000, (int(signal_.sum()), float(signal_.mean()))  # not a vacuous comparison
     assert float(np.max(np.abs(one["params"] - p0["params"])[signal_])) <= 1e-5
     assert float(np.max(np.abs(one["stats"] - p0["stats"]))) <= 1e-5
-    # Each process holds its own half of the batch's predictions, in global order.
+    # Each process holds its own half of the batch's predictions (the eval step after the
+    # update), in global order.
     n = GLOBAL_B // 2
     np.testing.assert_allclose(p0["disp0"], one["disp0"][:n], atol=1e-5)
     np.testing.assert_allclose(p1["disp0"], one["disp0"][n:], atol=1e-5)

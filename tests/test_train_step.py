@@ -19,19 +19,18 @@ H, W, B = 64, 192, 2
 
 TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
-    import functools, json, sys
+    import json, sys
     import jax, numpy as np
-    from jax.sharding import NamedSharding, PartitionSpec as P
     sys.path.insert(0, "tests")
-    from _train_helpers import random_batch
+    from _train_helpers import grad_capturing, random_batch
     from dnet_jax.config import Config
     from dnet_jax.networks import Networks
     from dnet_jax.train_state import create_state, make_optimizer
-    from dnet_jax.train_step import compile_train_step, make_mesh, objective, replicate, shard_batch
+    from dnet_jax.train_step import compile_train_step, make_mesh, replicate, shard_batch
     assert jax.device_count() == 2, jax.devices()
     cfg = Config(height=64, width=192, batch_size=4, weights_init="scratch", disable_automasking=True)
     nets = Networks(cfg)
-    tx = make_optimizer(cfg, 10)
+    tx = grad_capturing(make_optimizer(cfg, 10))  # the step's own gradients: opt_state[0]
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     batch = random_batch(4, 64, 192, seed=1)
     key = jax.random.PRNGKey(3)
@@ -39,15 +38,9 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     out = {}
     for n in (1, 2):
         mesh = make_mesh(jax.devices()[:n])
-        repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-        gb = shard_batch(batch, mesh)
-        grad_fn = jax.jit(jax.value_and_grad(functools.partial(objective, nets), has_aux=True),
-                          in_shardings=(repl, repl, data, repl))
-        (_, (_, stats)), grads = grad_fn(replicate(variables["params"], mesh),
-                                         replicate(variables["batch_stats"], mesh), gb, key)
         state = replicate(create_state(variables, tx, 0), mesh)
-        state, m = compile_train_step(nets, tx, mesh)(state, gb, key)
-        out[n] = dict(loss=float(m["loss"]), grads=flat(grads), params=flat(state.params),
+        state, m = compile_train_step(nets, tx, mesh)(state, shard_batch(batch, mesh), key)
+        out[n] = dict(loss=float(m["loss"]), grads=flat(state.opt_state[0]), params=flat(state.params),
                       stats=flat(state.batch_stats))
     a, b = out[1], out[2]
     g_scale = float(np.max(np.abs(a["grads"])))
