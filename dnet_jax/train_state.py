@@ -31,7 +31,8 @@ def learning_rate_schedule(cfg: Config, steps_per_epoch: int) -> optax.Schedule:
 
 
 def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
-    """One Adam over the depth and pose parameters together (β = 0.9, 0.999; ε = 1e-8 as torch).
+    """Adam over the depth and pose parameters (β = 0.9, 0.999; ε = 1e-8 as torch): one state for
+    both networks, or one per network with ``--pose_warmup_steps``.
 
     Per leaf, u = −lr(t) · m̂ / (√v̂ + ε) with m̂ = m / (1 − β₁ᵏ), v̂ = v / (1 − β₂ᵏ) after k updates.
     With ``--pose_warmup_steps`` the depth and pose networks keep separate Adam states, each with its

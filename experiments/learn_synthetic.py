@@ -19,6 +19,7 @@ where the other experiments look for them.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import shutil
 import sys
@@ -101,15 +102,20 @@ def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None, dat
     return out
 
 
+def _per_frame_rows(eval_dir: Path) -> list[dict]:
+    """The rows of an evaluation's per_frame.csv."""
+    with open(eval_dir / "per_frame.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> dict:
     """Mean abs_rel (median- and DGC-scaled) over the test frames whose *true* ground-pixel ratio is
     at least ``min_ratio``, and over the rest: DGC assumes visible ground, and a traffic jam frame
     (a truck filling the view) has none. Read back from the evaluations' per_frame.csv."""
-    import csv
     from dnet_jax.data import synthetic
     out = {"min_true_ground_ratio": min_ratio}
     for scaling in ("gt", "dgc"):
-        rows = list(csv.DictReader(open(args.out_dir / f"eval{tag}_{scaling}_model" / "per_frame.csv")))
+        rows = _per_frame_rows(args.out_dir / f"eval{tag}_{scaling}_model")
         ratio = np.array([float(synthetic.load_truth(root, *r["name"].split())["ground_ratio"])
                           for r in rows])
         absrel = np.array([float(r["abs_rel"]) for r in rows])
@@ -139,10 +145,9 @@ def _drive_breakdown(args, root: Path, tag: str) -> dict:
     evaluations' per_frame.csv: ``gt`` median-scaled per frame, ``gt_drive`` one median scale per
     drive (the best any one-scale-per-drive method can do: it bounds how scale-consistent the
     depth is), ``dgc`` DGC per frame, ``dgc_drive`` the drive's median DGC scale."""
-    import csv
     from dnet_jax.data import synthetic
     jam = {i["folder"]: bool(i["jam"]) for i in synthetic.read_marker(root)["drives_info"]}
-    rows = {s: list(csv.DictReader(open(args.out_dir / f"eval{tag}_{s}_model" / "per_frame.csv")))
+    rows = {s: _per_frame_rows(args.out_dir / f"eval{tag}_{s}_model")
             for s in ("gt", "gt_drive", "dgc", "dgc_drive")}
     drive = np.array([r["name"].split()[0] for r in rows["gt"]])
     absrel = {s: np.array([float(r["abs_rel"]) for r in rows[s]]) for s in rows}
