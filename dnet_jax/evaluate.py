@@ -362,21 +362,26 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
             pred = pred_depth_scale_factor / disp.astype(np.float64)
         return gt, pred, M.valid_mask(gt, use_crop, min_depth, max_depth)
 
-    gt_ratios = [M.median_scale(g[m], p[m]) for g, p, m in map(depth_and_mask, range(n))]
-    if scaling == "gt":
-        applied = np.asarray(gt_ratios, np.float64)
+    # Scales known before scoring: DGC's, and with one scale per drive the drives' medians (gt: its
+    # own pass over the frames, needed before any frame is scored). Otherwise per frame, in the loop.
+    preset, drive_gt = None, scale_scope == "drive" and scaling == "gt"
+    if drive_gt:
+        preset = [M.median_scale(g[m], p[m]) for g, p, m in map(depth_and_mask, range(n))]
+        scales = drive_medians(preset, names, fallback)
     elif scaling == "dgc":
-        applied = np.where(dgc_valid, dgc_scale, fallback)
-    else:
-        applied = np.ones(n)
-    if scale_scope == "drive" and scaling != "disable":
-        applied = drive_medians(applied if scaling == "gt" else np.where(dgc_valid, dgc_scale, np.nan),
-                                names, fallback)
+        scales = (drive_medians(np.where(dgc_valid, dgc_scale, np.nan), names, fallback)
+                  if scale_scope == "drive" else np.where(dgc_valid, dgc_scale, fallback))
 
-    records, errors = [], []
+    records, errors, applied, gt_ratios = [], [], [], []
     for i in range(n):
         gt, pred, mask = depth_and_mask(i)
-        gt_scale, scale = gt_ratios[i], float(applied[i])
+        gt_scale = preset[i] if drive_gt else M.median_scale(gt[mask], pred[mask])
+        gt_ratios.append(gt_scale)
+        if scaling == "dgc" or drive_gt:
+            scale = float(scales[i])
+        else:
+            scale = gt_scale if scaling == "gt" else 1.0
+        applied.append(scale)
         if object_masks is not None:
             mask = mask & np.asarray(object_masks[i], bool)
         npix = int(mask.sum())
