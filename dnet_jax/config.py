@@ -72,6 +72,10 @@ class Config:
                                          "ground weight (DGC scale recovery keeps the paper's 5)")
     dgc_loss_scale_only: bool = _f(False, "new: the DGC loss's gradient rescales each frame's whole depth "
                                           "map (not only its ground pixels)")
+    automask_warmup_steps: int = _f(
+        200, "new: the first N steps train without auto-masking's identity candidates, then "
+             "with them (near zero motion they make any small pose lower the loss and lock a "
+             "pose net trained from scratch on a sideways translation; 0 = auto-mask from step 0)")
     pose_warmup_steps: int = _f(0, "new: for the first N steps only the pose network learns (depth "
                                    "frozen), e.g. after loading an M+S model's weights")
     # --- optimisation -------------------------------------------------------------------------
@@ -165,6 +169,8 @@ class Config:
             raise ConfigError(f"--cam_height {self.cam_height} must be > 0 (metres)")
         if not 0.0 < self.dgc_loss_s_max_deg < 90.0:
             raise ConfigError(f"--dgc_loss_s_max_deg {self.dgc_loss_s_max_deg} must be in (0, 90) degrees")
+        if self.automask_warmup_steps < 0:
+            raise ConfigError(f"--automask_warmup_steps {self.automask_warmup_steps} must be >= 0")
         if self.pose_warmup_steps < 0:
             raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
         if self.dgc_loss_weight < 0:

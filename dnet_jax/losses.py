@@ -122,7 +122,8 @@ def photometric_error(pred, target, no_ssim: bool = False, alpha: float = 0.85):
     return alpha * jnp.mean(ssim(pred, target), axis=-1, keepdims=True) + (1.0 - alpha) * l1
 
 
-def min_reprojection(reprojection_errors, identity_errors, key=None, avg_reprojection: bool = False):
+def min_reprojection(reprojection_errors, identity_errors, key=None, avg_reprojection: bool = False,
+                     identity_on=None):
     """Per-pixel minimum reprojection with identity auto-masking (eq. L_p).
 
     ``L_p = min(PE(I_{t'}, I_t) + ε, PE(I_{t'→t}, I_t))`` over every source ``t'``, with
@@ -131,7 +132,10 @@ def min_reprojection(reprojection_errors, identity_errors, key=None, avg_reproje
 
     With ``avg_reprojection`` the reprojection candidates are replaced by their mean (and so are the
     identity candidates, as Monodepth2 does), then the minimum is taken over those two.
-    ``identity_errors=None`` disables auto-masking (no key needed).
+    ``identity_errors=None`` disables auto-masking (no key needed). ``identity_on`` (a traced
+    bool, e.g. ``step >= N`` of the auto-mask warm-up) switches the identity candidates off when
+    False: they become +inf, so the result equals the one without auto-masking, in the same
+    compiled program.
 
     Args:
       reprojection_errors: (B, H, W, n) PE of each warped source.
@@ -156,6 +160,8 @@ def min_reprojection(reprojection_errors, identity_errors, key=None, avg_reproje
         if avg_reprojection:
             ident = jnp.mean(ident, axis=-1, keepdims=True)
         ident = ident + jax.random.normal(key, ident.shape, ident.dtype) * AUTOMASK_NOISE
+        if identity_on is not None:
+            ident = jnp.where(identity_on, ident, jnp.inf)
         combined = jnp.concatenate([ident, reproj], axis=-1)
         n_identity = ident.shape[-1]
     index = jnp.argmin(combined, axis=-1).astype(jnp.int32)
@@ -265,7 +271,7 @@ def _check_shapes(disps, colors, poses, cfg: LossConfig):
     return full[0]
 
 
-def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig):
+def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=None):
     """Warp every source with ``disp`` and take the auto-masked minimum PE; all at one resolution.
 
     Returns ``(L_p scalar, automask (B,H,W,1), warped (B,F-1,H,W,3))``.
@@ -282,18 +288,22 @@ def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig):
     else:  # one PE pass over [warped…, unwarped…]
         both = pe(jnp.concatenate([warped, sources], axis=1))[..., 0, :]
         reproj, identity = both[..., :n], both[..., n:]
-    min_error, automask, _ = min_reprojection(reproj, identity, key, cfg.avg_reprojection)
+    min_error, automask, _ = min_reprojection(reproj, identity, key, cfg.avg_reprojection,
+                                              automask_on)
     return jnp.mean(min_error), automask, warped
 
 
-def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = None, **overrides: Any):
+def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = None,
+               automask_on=None, **overrides: Any):
     """Multi-scale self-supervised loss.
 
     DNet's form (default, eq. overall_loss_function_ours, μ = 1):
-      ``L = Σ_s (v_s L_{p,s} + λ w_s L_{s,s})`` with ``v_s = w_s = 1/2^s``; scale s's disparity is
-      converted to depth, the sources at scale s are warped with K at scale s, and L_{p,s} is computed
-      at (H/2^s, W/2^s) against the target at scale s. The sum is **not** divided by the number of
-      scales (the paper writes a plain sum).
+      ``L = (1/N) Σ_s (v_s L_{p,s} + λ w_s L_{s,s})`` with ``v_s = w_s = 1/2^s``, N = len(scales);
+      scale s's disparity is converted to depth, the sources at scale s are warped with K at scale
+      s, and L_{p,s} is computed at (H/2^s, W/2^s) against the target at scale s. The paper writes
+      a plain sum; the 1/N is the reference trainer's (``total_loss /= self.num_scales``), kept so
+      that loss values and weights tuned against it (``--dgc_loss_weight``) carry over. Under Adam
+      the factor does not change the depth and pose updates.
     Monodepth2's form (``full_res_multiscale=True``):
       ``L = (1/N) Σ_s (L_{p,s} + λ L_{s,s} / 2^s)``, N = len(scales); every disparity is first
       upsampled bilinearly (align_corners=False) to full resolution and L_{p,s} is computed there with
@@ -312,10 +322,12 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
       key: ``jax.random`` key for the auto-mask noise (each scale draws from its own split). May be
         None only with ``disable_automasking``.
       config: a :class:`LossConfig`; keyword ``overrides`` replace its fields.
+      automask_on: optional traced bool; False turns the identity candidates off for this call (the
+        auto-mask warm-up of training, see :func:`min_reprojection`). None: as ``config`` says.
     Returns:
       ``(loss, aux)``; ``loss`` a float32 scalar. ``aux`` holds (N,) arrays in scale order:
       ``"photometric"`` (L_{p,s}), ``"smoothness"`` (L_{s,s}), ``"per_scale"`` (each scale's weighted
-      contribution to the sum, before Monodepth2's 1/N); ``"automask"`` (B, H, W, 1) float32 at
+      contribution to the sum, before the 1/N); ``"automask"`` (B, H, W, 1) float32 at
       scale 0 (1 = a reprojection won; all ones without auto-masking; None if 0 is not in scales);
       with ``return_warped``, ``"warped"`` (B, F−1, H, W, 3), the sources warped by scale 0's
       disparity at full resolution.
@@ -350,10 +362,12 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
         w_s = 1.0 / 2**s
         if cfg.full_res_multiscale:
             disp_full = upsample_bilinear(disps[i], *full_hw)
-            lp, mask, warp = _photometric_at(disp_full, colors[i0], poses, Ks[i0], keys[i], cfg)
+            lp, mask, warp = _photometric_at(disp_full, colors[i0], poses, Ks[i0], keys[i], cfg,
+                                             automask_on)
             v_s = 1.0
         else:
-            lp, mask, warp = _photometric_at(disps[i], colors[i], poses, Ks[i], keys[i], cfg)
+            lp, mask, warp = _photometric_at(disps[i], colors[i], poses, Ks[i], keys[i], cfg,
+                                             automask_on)
             v_s = w_s
         ls = smoothness(disps[i], colors[i][:, 0])
         if s == 0:
@@ -362,9 +376,7 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
         smooth.append(ls)
         per_scale.append(v_s * lp + lam * w_s * ls)
     per_scale = jnp.stack(per_scale)
-    loss = jnp.sum(per_scale)
-    if cfg.full_res_multiscale:
-        loss = loss / len(cfg.scales)
+    loss = jnp.sum(per_scale) / len(cfg.scales)
     aux = {"photometric": jnp.stack(photo), "smoothness": jnp.stack(smooth), "per_scale": per_scale,
            "automask": automask}
     if cfg.return_warped:

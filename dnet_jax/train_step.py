@@ -6,9 +6,16 @@
 
 (``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
 β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
-applies one Adam update. BatchNorm uses batch statistics. With ``--pose_warmup_steps N`` the depth
-network's gradients are zeroed and its statistics and Adam state (moments and update count) kept
-for steps < N: only the pose network learns, and the depth's Adam starts fresh at step N.
+applies one Adam update. BatchNorm uses batch statistics.
+
+Auto-mask warm-up: for steps < ``--automask_warmup_steps`` the identity candidates of auto-masking
+are off (``losses.min_reprojection(identity_on=...)``). Near zero motion they make the auto-masked
+minimum fall for a small pose in *any* direction, steepest for a sideways translation, and a pose
+net trained from scratch locks on it; without them only the true direction lowers the loss.
+
+With ``--pose_warmup_steps N`` the depth network's gradients are zeroed and its statistics and
+Adam state (moments and update count) kept for steps < N: only the pose network learns, and the
+depth's Adam starts fresh at step N.
 
 Data parallelism: ``compile_train_step`` jits the step over a 1-D ``jax.sharding.Mesh`` ('data').
 The batch is sharded on its leading axis and the state replicated, so XLA computes the loss over
@@ -46,15 +53,16 @@ def loss_config(cfg: Config) -> "losses.LossConfig":
         full_res_multiscale=cfg.full_res_multiscale)
 
 
-def objective(nets: Networks, params, stats, batch, key, train: bool = True):
-    """Total loss of one batch; returns ``(loss, (aux, new_stats))``."""
+def objective(nets: Networks, params, stats, batch, key, train: bool = True, automask_on=None):
+    """Total loss of one batch; returns ``(loss, (aux, new_stats))``. ``automask_on``: a traced
+    bool that switches auto-masking's identity candidates off when False (the warm-up)."""
     cfg = nets.cfg
     disps, poses, new_stats = nets.forward(params, stats, batch, train)
     scales = tuple(cfg.scales)
     colors = {s: batch[f"color_{s}"] for s in scales}
     Ks = {s: batch[f"K_{s}"] for s in scales}
     loss, aux = losses.total_loss({s: disps[s] for s in scales}, colors, poses, Ks, key,
-                                  loss_config(cfg))
+                                  loss_config(cfg), automask_on=automask_on)
     aux = dict(aux)
     if cfg.dgc_loss_weight > 0:
         _, depth0 = disp_to_depth(disps[0], cfg.min_depth, cfg.max_depth)
@@ -69,7 +77,11 @@ def objective(nets: Networks, params, stats, batch, key, train: bool = True):
 def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
     grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
-    (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key)
+    automask_on = None
+    if nets.cfg.automask_warmup_steps > 0 and not nets.cfg.disable_automasking:
+        automask_on = state.step >= nets.cfg.automask_warmup_steps
+    (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, True,
+                                              automask_on)
     finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
         [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
     if nets.cfg.pose_warmup_steps > 0:  # depth frozen: zero gradients (Adam's moments stay 0), old stats

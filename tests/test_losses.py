@@ -196,6 +196,25 @@ def test_automask_keeps_moving_pixels_and_drops_static_ones(seed):
     np.testing.assert_array_equal(np.asarray(mask)[..., 0], (~static).astype(np.float32))
 
 
+def test_identity_candidates_switch_off_under_a_traced_flag():
+    """``identity_on`` False (the auto-mask warm-up): the static pixels' identity candidates can no
+    longer win, so the result is the plain minimum over the warped candidates, every pixel kept
+    (numpy's min over the reprojection errors); True: the auto-masked minimum as before. One
+    compiled function serves both, the flag being an argument."""
+    rng = np.random.default_rng(3)
+    static = rng.random((B, H, W)) < 0.4
+    ident = np.where(static[..., None], 0.0, rng.uniform(0.5, 1.0, (B, H, W, 2))).astype(np.float32)
+    reproj = rng.uniform(0.05, 0.4, (B, H, W, 2)).astype(np.float32)
+    f = jax.jit(lambda on: L.min_reprojection(reproj, ident, jax.random.key(0), identity_on=on))
+    m_off, mask_off, idx_off = map(np.asarray, f(False))
+    np.testing.assert_array_equal(m_off[..., 0], reproj.min(-1))
+    np.testing.assert_array_equal(mask_off, 1.0)
+    np.testing.assert_array_equal(idx_off, 2 + reproj.argmin(-1))
+    m_on, mask_on, _ = map(np.asarray, f(True))
+    np.testing.assert_array_equal(mask_on[..., 0], (~static).astype(np.float32))
+    np.testing.assert_allclose(m_on[..., 0], np.where(static, 0.0, reproj.min(-1)), atol=1e-4)
+
+
 def test_automask_noise_comes_from_the_key():
     rng = np.random.default_rng(0)
     reproj = images(rng, (B, H, W, 2))
@@ -276,7 +295,8 @@ ALL = (0, 1, 2, 3)
 @pytest.mark.parametrize("full_res", [False, True], ids=["dnet", "monodepth2"])
 def test_total_weights_photometric_by_v_s_and_smoothness_by_lambda_w_s(full_res):
     """Sources = target + c, identity pose, L1 only, no auto-mask: L_p,s = c at every scale.
-    DNet: L = Σ (v_s c + λ w_s L_s,s); Monodepth2: L = Σ (c + λ L_s,s / 2^s) / N."""
+    DNet: L = Σ (v_s c + λ w_s L_s,s) / N; Monodepth2: L = Σ (c + λ L_s,s / 2^s) / N (the
+    reference trainer divides both by the number of scales N)."""
     rng = np.random.default_rng(5)
     c = 0.125
     target = images(rng, (TB, 1, TH, TW, 3), 0.2, 0.7)
@@ -292,7 +312,7 @@ def test_total_weights_photometric_by_v_s_and_smoothness_by_lambda_w_s(full_res)
     np.testing.assert_allclose(np.asarray(aux["photometric"]), c, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(aux["smoothness"]), ls, rtol=1e-5)
     w = 0.5 ** np.arange(4)
-    expect = (c * w.sum() + lam * (w * ls).sum()) if not full_res else (4 * c + lam * (w * ls).sum()) / 4
+    expect = ((c * w.sum() if not full_res else 4 * c) + lam * (w * ls).sum()) / 4
     assert float(loss) == pytest.approx(expect, rel=1e-4)
     np.testing.assert_allclose(np.asarray(aux["per_scale"]),
                                (w if not full_res else 1.0) * c + lam * w * ls, rtol=1e-4)

@@ -129,12 +129,43 @@ def test_identity_sources_give_zero_photometric(setup):
     assert np.isfinite(float(loss))
 
 
+def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup):
+    """The default config's first ``automask_warmup_steps`` steps minimise the loss without
+    auto-masking's identity candidates, the later ones DNet's auto-masked loss: the production
+    step's loss at step 0 and at step N equals the objective recomputed outside the step without
+    and with auto-masking (a config with --disable_automasking gives the former independently)."""
+    cfg, nets, tx, variables, mesh, step = setup
+    n = cfg.automask_warmup_steps
+    assert n > 0
+    batch = random_batch(B, H, W)
+    for k in ["color_aug"] + [f"color_{s}" for s in range(4)]:  # a static top half
+        rows = batch[k].shape[2] // 2
+        batch[k][:, 1:, :rows] = batch[k][:, :1, :rows]
+    dev = {k: jnp.asarray(v) for k, v in batch.items()}
+    key = jax.random.PRNGKey(4)
+    # a pose net that moves the camera ~0.2 m (its initial poses are ~0, and warping then changes
+    # nothing, so both losses would agree): translation = 0.01 · the last 1x1 conv's bias
+    variables = jax.tree_util.tree_map(np.array, variables)
+    variables["params"]["pose"]["decoder"]["pose_2"]["bias"][3:6] = (10.0, 5.0, -20.0)
+    masked = float(jax.jit(lambda p, s: objective(nets, p, s, dev, key)[0])(
+        variables["params"], variables["batch_stats"]))
+    plain_nets = Networks(cfg.replace(disable_automasking=True))
+    plain = float(jax.jit(lambda p, s: objective(plain_nets, p, s, dev, key)[0])(
+        variables["params"], variables["batch_stats"]))
+    assert plain > masked * 1.05  # the static half's identity candidates win there
+    for at, expected in ((0, plain), (n, masked)):
+        state = create_state(variables, tx, 0).replace(step=jnp.asarray(at, jnp.int32))
+        _, m = step(replicate(state, mesh), shard_batch(batch, mesh), key)
+        assert float(m["loss"]) == pytest.approx(expected, rel=1e-5), at
+
+
 def test_pose_warmup_freezes_depth_then_releases_it():
     """--pose_warmup_steps 1: step 0 moves only the pose net (depth params and BN stats bit-equal),
     step 1 moves the depth net too, by a fresh Adam's first update: m̂ = g, v̂ = g², so
     Δ = −lr·g/(|g| + ε), |Δ| = lr wherever |g| ≫ ε (a count shared with the pose net's would give
     bias-corrected moments of step 2 from one gradient: |Δ| ≈ 0.74·lr)."""
-    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", pose_warmup_steps=1)
+    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", pose_warmup_steps=1,
+                 automask_warmup_steps=0)
     nets = Networks(cfg)
     tx = make_optimizer(cfg, 10)
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
@@ -167,7 +198,8 @@ def test_pose_warmup_freezes_depth_then_releases_it():
         np.percentile(ratio, [5, 50, 95])
 
 
-@pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("dgc_loss_s_max_deg", 0.0),
+@pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("automask_warmup_steps", -1),
+                                        ("dgc_loss_s_max_deg", 0.0),
                                         ("dgc_loss_s_max_deg", 90.0)])
 def test_new_step_flags_reject_bad_values_naming_the_flag(flag, value):
     from dnet_jax.config import ConfigError
