@@ -13,7 +13,10 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_DATA_ROOT = Path(os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic"))
-IMAGENET_ENV = "DNET_JAX_IMAGENET_WEIGHTS"
+IMAGENET_ENV = "DNET_JAX_IMAGENET_WEIGHTS"  # a local torchvision file, or a folder holding it
+IMAGENET_CACHE_ENV = "DNET_JAX_IMAGENET_CACHE"  # where downloaded ImageNet files are kept
+IMAGENET_URL_ENV = "DNET_JAX_IMAGENET_URL"  # where they are downloaded from
+DEFAULT_IMAGENET_CACHE = Path.home() / ".cache" / "dnet_jax" / "imagenet"
 MODEL_PARTS = ("encoder", "depth", "pose_encoder", "pose")
 
 
@@ -46,10 +49,17 @@ class Config:
     use_calib_intrinsics: bool = _f(False, "new: use each drive's P_rect instead of the average KITTI K")
     # --- model --------------------------------------------------------------------------------
     num_layers: int = _f(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
-    weights_init: str = _f("pretrained", "pretrained (ImageNet, from --imagenet_weights) or scratch",
-                           choices=["pretrained", "scratch"])
-    imagenet_weights: str = _f("", f"new: local torchvision resnet*.pth for --weights_init pretrained "
-                                   f"(or ${IMAGENET_ENV}); without one, training starts from scratch")
+    weights_init: str = _f("", "pretrained (ImageNet encoders) or scratch (default: pretrained "
+                               "for --dataset kitti / kitti_odom, scratch for synthetic, so the "
+                               "default synthetic run needs no download)",
+                           choices=["", "pretrained", "scratch"])
+    imagenet_weights: str = _f("", f"new: local torchvision resnet{{N}}-*.pth, or a folder "
+                                   f"holding it, for pretrained (or ${IMAGENET_ENV}); without "
+                                   f"one, torchvision's file is downloaded once into "
+                                   f"${IMAGENET_CACHE_ENV} (default ~/.cache/dnet_jax/imagenet) "
+                                   f"from ${IMAGENET_URL_ENV} (default "
+                                   f"download.pytorch.org/models) and its sha256 checked; "
+                                   f"offline, training stops with an error")
     baseline_multiscale: bool = _f(False, "use Monodepth2's baseline multi-scale decoder instead of DCP")
     pose_model_type: str = _f("separate_resnet", "normal or shared",
                               choices=["posecnn", "separate_resnet", "shared"])
@@ -115,6 +125,13 @@ class Config:
         if self.split:
             return self.split
         return {"synthetic": "synthetic", "kitti": "eigen_zhou", "kitti_odom": "odom"}[self.dataset]
+
+    @property
+    def resolved_weights_init(self) -> str:
+        """``--weights_init``, or its default: pretrained for KITTI, scratch for synthetic."""
+        if self.weights_init:
+            return self.weights_init
+        return "scratch" if self.dataset == "synthetic" else "pretrained"
 
     @property
     def resolved_data_path(self) -> Path:

@@ -31,17 +31,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import torch_pickle
+from .config import DEFAULT_IMAGENET_CACHE, IMAGENET_CACHE_ENV, IMAGENET_ENV, IMAGENET_URL_ENV
+from .download import ChecksumError, DownloadError, fetch, sha256_file, sha256_matches
 from .models import DepthNet, PoseNet
 from .models.resnet import BLOCKS, BOTTLENECK, ResnetEncoder
 
 __all__ = [
     "encoder_variables", "imagenet_encoder_variables", "depth_variables", "pose_variables",
     "infer_num_layers", "infer_dcp", "infer_pose_config", "load_pth_folder",
-    "resolve_imagenet_weights", "main", "ENCODER_EXTRAS", "IMAGENET_ENV",
+    "resolve_imagenet_weights", "fetch_imagenet_weights", "main", "ENCODER_EXTRAS", "IMAGENET_ENV",
+    "IMAGENET_BASE_URL", "IMAGENET_FILES",
 ]
 
 ENCODER_EXTRAS = ("height", "width", "use_stereo")  # non-tensor entries monodepth2 stores in encoder.pth
-IMAGENET_ENV = "DNET_JAX_IMAGENET_WEIGHTS"
+# torchvision's ImageNet ResNets (IMAGENET1K_V1, the files Monodepth2 loads); each name ends in the
+# first 8 hex digits of the file's sha256
+IMAGENET_BASE_URL = "https://download.pytorch.org/models/"
+IMAGENET_FILES = {18: "resnet18-f37072fd.pth", 34: "resnet34-b627a593.pth",
+                  50: "resnet50-0676ba61.pth", 101: "resnet101-63fe2227.pth",
+                  152: "resnet152-394f9c45.pth"}
 _IGNORED = re.compile(r"(^|\.)(num_batches_tracked)$|^(encoder\.)?fc\.")
 _LEAF_TO_TORCH = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean",
                   "var": "running_var"}
@@ -277,16 +285,23 @@ def load_pth_folder(folder: str | Path, num_layers: int | None = None, dcp: bool
     return {"depth": depth, "pose": pose, "meta": meta}
 
 
-def resolve_imagenet_weights(path: str | Path | None, num_layers: int) -> Path:
-    """Local torchvision ImageNet file for ``--imagenet_weights`` or ``$DNET_JAX_IMAGENET_WEIGHTS``.
+def resolve_imagenet_weights(path: str | Path | None, num_layers: int,
+                             progress: bool = True) -> Path:
+    """The torchvision ImageNet file for ``--weights_init pretrained``.
 
-    Either may name the .pth file or a folder holding ``resnet{num_layers}-*.pth``.
+    ``path`` (``--imagenet_weights``) or else ``$DNET_JAX_IMAGENET_WEIGHTS`` may name the .pth
+    file or a folder holding ``resnet{num_layers}-*.pth``; when neither is given, the file comes
+    from :func:`fetch_imagenet_weights` (the cache, or downloaded into it now).
+
+    Raises:
+      FileNotFoundError: one line; a given file or folder does not hold the weights, or the
+        download failed or did not match its hash (the message names ``--imagenet_weights``
+        and ``--weights_init scratch``).
     """
     given = path or os.environ.get(IMAGENET_ENV)
     if not given:
-        raise FileNotFoundError(f"--weights_init pretrained needs --imagenet_weights PATH or ${IMAGENET_ENV} "
-                                f"(a torchvision resnet{num_layers}-*.pth file or a folder holding it)")
-    p = Path(given)
+        return fetch_imagenet_weights(num_layers, progress=progress)
+    p = Path(given).expanduser()
     if p.is_dir():
         found = sorted(p.glob(f"resnet{num_layers}-*.pth")) + sorted(p.glob(f"resnet{num_layers}.pth"))
         if not found:
@@ -295,6 +310,64 @@ def resolve_imagenet_weights(path: str | Path | None, num_layers: int) -> Path:
     if not p.is_file():
         raise FileNotFoundError(f"ImageNet weights file not found: {p}")
     return p
+
+
+def fetch_imagenet_weights(num_layers: int, cache_dir: str | Path | None = None,
+                           base_url: str | None = None, progress: bool = True,
+                           timeout: float = 60.0) -> Path:
+    """torchvision's ImageNet ``resnet{num_layers}-<hash8>.pth`` from the cache, downloaded into
+    it when absent.
+
+    The cache is ``cache_dir``, else ``$DNET_JAX_IMAGENET_CACHE``, else
+    ``~/.cache/dnet_jax/imagenet``; the file comes from ``base_url``, else
+    ``$DNET_JAX_IMAGENET_URL``, else :data:`IMAGENET_BASE_URL` (``<base_url>/<file name>``).
+
+    Hash check: torchvision publishes only the first 8 hex digits of each file's sha256, in
+    its name (:data:`IMAGENET_FILES`); the sha256 of the downloaded bytes must start with them,
+    exactly as ``torch.hub``'s ``check_hash`` checks. The bytes go to a temporary file in the
+    cache folder that is renamed onto the final name only once it is complete and matches
+    (:func:`dnet_jax.download.fetch`), so no partial file is ever left. A cached file is
+    re-verified on every call (hashing 45-230 MB takes up to about a second); one that does not
+    match is deleted and downloaded again.
+
+    Returns:
+      The path of the verified file in the cache.
+    Raises:
+      FileNotFoundError: one line naming the URL and the reason (connection refused, DNS
+        failure, timeout, HTTP error, hash mismatch) and saying how to proceed: a local file
+        with ``--imagenet_weights`` (or ``$DNET_JAX_IMAGENET_WEIGHTS``), or
+        ``--weights_init scratch``.
+      ValueError: ``num_layers`` is not one of torchvision's ResNets.
+    """
+    if num_layers not in IMAGENET_FILES:
+        raise ValueError(f"no torchvision ImageNet file for resnet{num_layers} "
+                         f"(known: {sorted(IMAGENET_FILES)})")
+    name = IMAGENET_FILES[num_layers]
+    pin = name.rsplit("-", 1)[1].split(".")[0]
+    cache = Path(cache_dir or os.environ.get(IMAGENET_CACHE_ENV) or DEFAULT_IMAGENET_CACHE)
+    cache = cache.expanduser()
+    target = cache / name
+    base = base_url or os.environ.get(IMAGENET_URL_ENV) or IMAGENET_BASE_URL
+    url = base.rstrip("/") + "/" + name
+    try:
+        if target.is_file():
+            if sha256_matches(sha256_file(target), pin):
+                return target
+            print(f"{target} does not match its sha256 prefix {pin}; downloading it again",
+                  file=sys.stderr)
+            target.unlink()
+        print(f"downloading the ImageNet weights {url} to {target}", file=sys.stderr)
+        return fetch(url, target, pin, timeout=timeout, progress=progress)
+    except (DownloadError, ChecksumError) as e:
+        raise FileNotFoundError(
+            f"--weights_init pretrained: no ImageNet weights for resnet{num_layers} ({e}); pass a "
+            f"local torchvision {name} with --imagenet_weights PATH (or ${IMAGENET_ENV}), or train "
+            f"with --weights_init scratch") from None
+    except OSError as e:  # the cache folder itself cannot be read, created or written
+        raise FileNotFoundError(
+            f"--weights_init pretrained: cannot use the ImageNet cache {cache} "
+            f"({e.strerror or e}); set ${IMAGENET_CACHE_ENV}, pass a local file with "
+            f"--imagenet_weights PATH, or train with --weights_init scratch") from None
 
 
 # ----------------------------------------------------------------------------- CLI

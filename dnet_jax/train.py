@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, ConfigError, IMAGENET_ENV
+from .config import Config, ConfigError
 
 
 class TrainError(RuntimeError):
@@ -87,10 +87,28 @@ def check_first_samples(*datasets) -> None:
             ds.get(0)
 
 
-def initial_variables(cfg: Config, nets, key):
+def imagenet_weights_path(cfg: Config) -> Path | None:
+    """The torchvision ImageNet file for ``--weights_init pretrained`` (the default for KITTI),
+    None for scratch: ``--imagenet_weights`` / ``$DNET_JAX_IMAGENET_WEIGHTS``, else the cached
+    or newly downloaded file (:func:`dnet_jax.convert.resolve_imagenet_weights`). Called before
+    the networks are built, so that an offline machine fails at start-up with one line."""
+    if cfg.resolved_weights_init != "pretrained":
+        return None
+    from . import convert
+    return convert.resolve_imagenet_weights(cfg.imagenet_weights or None, cfg.num_layers,
+                                            progress=not cfg.no_progress)
+
+
+def initial_variables(cfg: Config, nets, key, imagenet_path: Path | None = None):
     """Network variables: random, with ImageNet encoders (``--weights_init pretrained``) and
-    ``--load_weights_folder`` parts laid over them."""
+    ``--load_weights_folder`` parts laid over them.
+
+    ``imagenet_path``: the file :func:`imagenet_weights_path` gave; None resolves it here. Under
+    pretrained there is no silent fallback: a missing or undownloadable file raises
+    FileNotFoundError (one line naming ``--imagenet_weights``)."""
     import jax
+    if imagenet_path is None:
+        imagenet_path = imagenet_weights_path(cfg)
     loaded = ref = None
     if cfg.load_weights_folder:  # read and check it first: a wrong file fails before the slow init
         from .checkpoint import load_weights_checked
@@ -98,23 +116,19 @@ def initial_variables(cfg: Config, nets, key):
         ref = jax.eval_shape(lambda: nets.init(key))
         load_parts(cfg, jax.tree_util.tree_map(lambda a: a, ref), loaded, ref=ref, quiet=True)
     variables = nets.init(key)
-    if cfg.weights_init == "pretrained":
-        if cfg.imagenet_weights or os.environ.get(IMAGENET_ENV):
-            from . import convert, torch_pickle
-            path = str(convert.resolve_imagenet_weights(cfg.imagenet_weights or None, cfg.num_layers))
-            state = torch_pickle.load_state_dict(path)
-            enc = convert.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
-            variables["params"]["depth"]["encoder"] = enc["params"]
-            variables["batch_stats"]["depth"]["encoder"] = enc["batch_stats"]
-            if nets.pose is not None and cfg.pose_model_type == "separate_resnet":
-                penc = convert.imagenet_encoder_variables(state, cfg.num_layers, cfg.num_pose_frames,
-                                                          source=path)
-                variables["params"]["pose"]["encoder"] = penc["params"]
-                variables["batch_stats"]["pose"]["encoder"] = penc["batch_stats"]
-            print(f"ImageNet weights loaded from {path}")
-        else:
-            print(f"warning: --weights_init pretrained but no ImageNet file (--imagenet_weights or "
-                  f"${IMAGENET_ENV}); the encoders start from scratch", file=sys.stderr)
+    if cfg.resolved_weights_init == "pretrained":
+        from . import convert, torch_pickle
+        path = str(imagenet_path)
+        state = torch_pickle.load_state_dict(path)
+        enc = convert.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
+        variables["params"]["depth"]["encoder"] = enc["params"]
+        variables["batch_stats"]["depth"]["encoder"] = enc["batch_stats"]
+        if nets.pose is not None and cfg.pose_model_type == "separate_resnet":
+            penc = convert.imagenet_encoder_variables(state, cfg.num_layers, cfg.num_pose_frames,
+                                                      source=path)
+            variables["params"]["pose"]["encoder"] = penc["params"]
+            variables["batch_stats"]["pose"]["encoder"] = penc["batch_stats"]
+        print(f"ImageNet weights loaded from {path}")
     if loaded is not None:
         variables = load_parts(cfg, variables, loaded, ref=ref)
     return jax.tree_util.tree_map(np.asarray, variables)
@@ -222,11 +236,12 @@ def run(cfg: Config) -> dict:
         raise TrainError(f"--batch_size {cfg.batch_size} is larger than the {len(train_set)} "
                          f"training samples of split {cfg.resolved_split}")
     total_steps = cfg.steps or cfg.num_epochs * steps_per_epoch
+    imagenet = imagenet_weights_path(cfg)  # cached or downloaded now; offline: one line, no init
 
     nets = Networks(cfg)
     tx = make_optimizer(cfg, steps_per_epoch)
     mesh = make_mesh()
-    variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed))
+    variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed), imagenet)
     state = replicate(create_state(variables, tx, cfg.seed), mesh)
     ckpt = Checkpointer(log_path / "models", keep=cfg.keep_checkpoints)
     restored = ckpt.restore_latest(abstract_like(state))

@@ -11,14 +11,12 @@ line is ``folder frame side`` (``benchmark/test_files.txt`` has ``image N``).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import sys
-import tempfile
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Sequence
+
+from ..download import fetch, sha256_file
 
 BASE_URL = "https://raw.githubusercontent.com/nianticlabs/monodepth2/master/splits/"
 
@@ -41,14 +39,6 @@ SHA256 = {
     "odom/val_files.txt": "9cf46e1b873d6f9883015b1f77fcace51db424a1f0a765324957f46399b6db99",
 }
 SPLITS = sorted({k.split("/")[0] for k in SHA256 if "/" in k})
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def readlines(path: str | os.PathLike) -> list[str]:
@@ -112,8 +102,9 @@ def download(dest: str | os.PathLike, splits: Sequence[str] | None = None, base_
       The paths written or found valid.
     Raises:
       ValueError: unknown split name, or a file whose sha256 does not match (named, with
-        expected and actual digests); nothing is written for it.
-      OSError: the URL could not be fetched (named).
+        expected and actual digests; :class:`dnet_jax.download.ChecksumError`); nothing is
+        left for it.
+      OSError: the URL could not be fetched (named; :class:`dnet_jax.download.DownloadError`).
     """
     if splits is None:
         wanted = sorted(SHA256)
@@ -129,20 +120,7 @@ def download(dest: str | os.PathLike, splits: Sequence[str] | None = None, base_
         if target.is_file() and not overwrite and sha256_file(target) == SHA256[rel]:
             done.append(target)
             continue
-        url = base_url.rstrip("/") + "/" + rel
-        try:
-            with urllib.request.urlopen(url, timeout=timeout) as r:
-                data = r.read()
-        except (urllib.error.URLError, OSError) as e:
-            raise OSError(f"could not fetch {url}: {e}") from None
-        got = hashlib.sha256(data).hexdigest()
-        if got != SHA256[rel]:
-            raise ValueError(f"{url}: sha256 {got} does not match the pinned {SHA256[rel]}")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=target.parent, delete=False) as tmp:
-            tmp.write(data)
-        os.replace(tmp.name, target)
-        done.append(target)
+        done.append(fetch(base_url.rstrip("/") + "/" + rel, target, SHA256[rel], timeout=timeout))
     return done
 
 
