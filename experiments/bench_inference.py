@@ -31,7 +31,7 @@ import numpy as np
 
 from dnet_jax.bench import cpu_model, flops_of, matmul_peak, timed
 
-REFERENCE_PYTORCH_MS = 224.0  # reference PyTorch DNet, batch 1, 192x640, this 2-core CPU (issue 3)
+REFERENCE_PYTORCH_MS = 224.0  # reference PyTorch DNet, batch 1, 192x640, this 2-core CPU (measured 2026-12-13)
 TARGET_MS = 93.0
 
 
