@@ -207,6 +207,12 @@ class LossConfig:
 
     Field names keep the Monodepth2 / DNet flag names. ``full_res_multiscale=True`` selects
     Monodepth2's form; the default is DNet's (see :func:`total_loss`).
+
+    ``scale_translation_by_inv_depth`` (set for ``--pose_model_type posecnn``): at every scale the
+    translation of each temporal source's pose is multiplied by that scale's per-sample mean
+    inverse depth before warping (:func:`scale_pose_translations`); a stereo source ``'s'`` keeps
+    its fixed pose (the reference's posecnn branch has no pose parameters for ``'s'`` and fails
+    there).
     """
 
     frame_ids: tuple = (0, -1, 1)
@@ -220,6 +226,7 @@ class LossConfig:
     disable_automasking: bool = False
     full_res_multiscale: bool = False
     return_warped: bool = False
+    scale_translation_by_inv_depth: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "frame_ids", tuple(self.frame_ids))
@@ -271,12 +278,50 @@ def _check_shapes(disps, colors, poses, cfg: LossConfig):
     return full[0]
 
 
+def scale_pose_translations(poses, depth, scaled: Sequence[bool]):
+    """PoseCNN's depth-scaled poses: each flagged source's translation times the mean inverse depth.
+
+    Monodepth2 / DNet build the posecnn pose of every scale from that scale's depth D_s:
+
+        m_b = mean_{H,W} 1 / D_s[b]                                   (per sample b)
+        T_s[b, j] = transformation_from_parameters(aa[b, j], m_b · t[b, j], invert_j)
+
+    ``transformation_from_parameters`` is ``[R | t]``, or ``[Rᵀ | −Rᵀ t]`` inverted: linear in t
+    either way, so T_s[b, j] is the unscaled pose T[b, j] with its translation column
+    ``T[:3, 3]`` multiplied by m_b, which is what this returns. m_b is not stopped: the loss
+    reaches the depth through the translation too.
+
+    Reference shapes: its PoseCNN returns translations (B, N−1, 1, 3), so ``translation[:, 0]`` is
+    (B, 1, 3), and ``mean_inv_depth[:, 0]`` is (B, 1, 1); PyTorch broadcasts the product to
+    (B, 1, 3), row b scaled by sample b's own mean, as here. With a (B, 3) translation, as this
+    package's pose nets return per source, the same product would broadcast to (B, B, 3)
+    (entry [b, c] = m_b t_c: every sample's translation under every sample's depth); the
+    reference's ``get_translation_matrix`` would then write B² translations into B matrices and
+    raise for B > 1. Here the factor is an explicit (B, F−1) array, one m_b per row.
+
+    Args:
+      poses: (B, F−1, 4, 4) unscaled target->source poses, one per source.
+      depth: (B, H, W, 1) depth of the scale being warped.
+      scaled: F−1 static bools: which sources are scaled (False: left exactly as given).
+    Returns:
+      (B, F−1, 4, 4).
+    """
+    scaled = tuple(bool(x) for x in scaled)
+    if not any(scaled):
+        return poses
+    mean_inv_depth = jnp.mean(1.0 / depth, axis=(1, 2, 3))  # (B,)
+    factor = jnp.where(jnp.asarray(scaled)[None, :], mean_inv_depth[:, None], 1.0)  # (B, F−1)
+    return poses.at[..., :3, 3].multiply(factor[..., None])
+
+
 def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=None):
     """Warp every source with ``disp`` and take the auto-masked minimum PE; all at one resolution.
 
     Returns ``(L_p scalar, automask (B,H,W,1), warped (B,F-1,H,W,3))``.
     """
     _, depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)
+    if cfg.scale_translation_by_inv_depth:  # posecnn: t · mean(1/D) of this scale's depth
+        poses = scale_pose_translations(poses, depth, [f != "s" for f in cfg.frame_ids[1:]])
     target, sources = colors[:, 0], colors[:, 1:]
     inv_K = jnp.linalg.inv(K)
     # One traced warp / PE, mapped over the source axis (keeps compile time flat in F).
@@ -317,6 +362,11 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
       colors: per scale, same layout: (B, F, H/2^s, W/2^s, 3) images in the order of ``frame_ids``
         (index 0 the target, then each source; a stereo partner ``"s"`` is just another source).
       poses: (B, F−1, 4, 4) target->source transforms, one per source in ``frame_ids[1:]`` order.
+        With ``scale_translation_by_inv_depth`` they are posecnn's unscaled poses, and scale s warps
+        with the translation times m_s, the per-sample mean of 1/D at the resolution it warps at
+        (scale s's own depth in DNet's form, the upsampled one in Monodepth2's: the same value,
+        as 1/D is affine in the disparity and bilinear ×2^s upsampling keeps its mean); see
+        :func:`scale_pose_translations`. A stereo source keeps its pose.
       K: per scale (B, 3|4, 3|4) intrinsics in pixels of that scale, or one (B, 3|4, 3|4) array for
         full resolution (H, W), from which scale s uses rows 0-1 divided by 2^s.
       key: ``jax.random`` key for the auto-mask noise (each scale draws from its own split). May be

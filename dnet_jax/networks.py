@@ -12,6 +12,11 @@ and ``forward`` maps a batch to disparities (scales 0..3) and target->source pos
     the pose is inverted for t' < 0 (Monodepth2's convention);
   * ``all``: it sees every temporal frame at once and predicts F−1 poses;
   * ``'s'`` (stereo): the fixed ``stereo_T`` from the batch.
+
+For ``posecnn`` these are the unscaled T(axisangle, t); the loss multiplies their translations by
+each scale's mean inverse depth (``losses.scale_pose_translations``, set by
+``train_step.loss_config``). With ``all``, source j keeps its own, uninverted pose j; Monodepth2's
+posecnn branch instead rebuilds every source's pose from the first prediction, inverted for t' < 0.
 """
 from __future__ import annotations
 

@@ -6,7 +6,9 @@
 
 (``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
 β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
-applies one Adam update. BatchNorm uses batch statistics.
+applies one Adam update. BatchNorm uses batch statistics. With ``--pose_model_type posecnn`` the
+translation warping scale s is the predicted one times mean_{H,W}(1/D_s) per sample
+(:func:`loss_config`), so the depth also learns through the pose.
 
 Auto-mask warm-up: for steps < ``--automask_warmup_steps`` the identity candidates of auto-masking
 are off (``losses.min_reprojection(identity_on=...)``). Near zero motion they make the auto-masked
@@ -46,11 +48,19 @@ DEVICE_KEYS_PREFIX = ("color", "K_", "stereo_T")
 
 
 def loss_config(cfg: Config) -> "losses.LossConfig":
+    """The loss configuration of ``cfg``.
+
+    With ``--pose_model_type posecnn`` each scale s warps the temporal sources with the translation
+    times that scale's per-sample mean inverse depth, T_s = T(axisangle, t · mean_{H,W}(1/D_s),
+    invert) (``losses.scale_pose_translations``), as Monodepth2 does; the other pose networks'
+    poses and the stereo pose are used as predicted / given.
+    """
     return losses.LossConfig(
         frame_ids=cfg.loader_frame_ids, scales=tuple(cfg.scales), min_depth=cfg.min_depth,
         max_depth=cfg.max_depth, disparity_smoothness=cfg.disparity_smoothness, no_ssim=cfg.no_ssim,
         avg_reprojection=cfg.avg_reprojection, disable_automasking=cfg.disable_automasking,
-        full_res_multiscale=cfg.full_res_multiscale)
+        full_res_multiscale=cfg.full_res_multiscale,
+        scale_translation_by_inv_depth=cfg.pose_model_type == "posecnn")
 
 
 def objective(nets: Networks, params, stats, batch, key, train: bool = True, automask_on=None):
