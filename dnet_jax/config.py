@@ -18,6 +18,7 @@ IMAGENET_CACHE_ENV = "DNET_JAX_IMAGENET_CACHE"  # where downloaded ImageNet file
 IMAGENET_URL_ENV = "DNET_JAX_IMAGENET_URL"  # where they are downloaded from
 DEFAULT_IMAGENET_CACHE = Path.home() / ".cache" / "dnet_jax" / "imagenet"
 MODEL_PARTS = ("encoder", "depth", "pose_encoder", "pose")
+AUTOMASK_WARMUP_STEPS = 200  # the default auto-mask warm-up of monocular training
 
 
 class ConfigError(ValueError):
@@ -83,9 +84,11 @@ class Config:
     dgc_loss_scale_only: bool = _f(False, "new: the DGC loss's gradient rescales each frame's whole depth "
                                           "map (not only its ground pixels)")
     automask_warmup_steps: int = _f(
-        200, "new: the first N steps train without auto-masking's identity candidates, then "
-             "with them (near zero motion they make any small pose lower the loss and lock a "
-             "pose net trained from scratch on a sideways translation; 0 = auto-mask from step 0)")
+        -1, "new: the first N steps train without auto-masking's identity candidates, then "
+            "with them (near zero motion they make any small pose lower the loss and lock a "
+            "pose net trained from scratch on a sideways translation; 0 = auto-mask from step "
+            f"0; -1, the default: {AUTOMASK_WARMUP_STEPS} for monocular training, 0 with "
+            "--use_stereo, whose stereo source already learns from step 0)")
     pose_warmup_steps: int = _f(0, "new: for the first N steps only the pose network learns (depth "
                                    "frozen), e.g. after loading an M+S model's weights")
     # --- optimisation -------------------------------------------------------------------------
@@ -138,6 +141,13 @@ class Config:
         return "scratch" if self.dataset == "synthetic" else "pretrained"
 
     @property
+    def resolved_automask_warmup_steps(self) -> int:
+        """``--automask_warmup_steps``, or its default: 200 for monocular training, 0 for M+S."""
+        if self.automask_warmup_steps >= 0:
+            return self.automask_warmup_steps
+        return 0 if self.use_stereo else AUTOMASK_WARMUP_STEPS
+
+    @property
     def resolved_data_path(self) -> Path:
         return Path(self.data_path).expanduser() if self.data_path else DEFAULT_DATA_ROOT
 
@@ -186,8 +196,9 @@ class Config:
             raise ConfigError(f"--cam_height {self.cam_height} must be > 0 (metres)")
         if not 0.0 < self.dgc_loss_s_max_deg < 90.0:
             raise ConfigError(f"--dgc_loss_s_max_deg {self.dgc_loss_s_max_deg} must be in (0, 90) degrees")
-        if self.automask_warmup_steps < 0:
-            raise ConfigError(f"--automask_warmup_steps {self.automask_warmup_steps} must be >= 0")
+        if self.automask_warmup_steps < -1:
+            raise ConfigError(f"--automask_warmup_steps {self.automask_warmup_steps} must be >= 0 "
+                              "(or -1 for the default)")
         if self.pose_warmup_steps < 0:
             raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
         if self.dgc_loss_weight < 0:

@@ -88,8 +88,9 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
     grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
     automask_on = None
-    if nets.cfg.automask_warmup_steps > 0 and not nets.cfg.disable_automasking:
-        automask_on = state.step >= nets.cfg.automask_warmup_steps
+    warmup = nets.cfg.resolved_automask_warmup_steps
+    if warmup > 0 and not nets.cfg.disable_automasking:
+        automask_on = state.step >= warmup
     (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, True,
                                               automask_on)
     finite = jnp.isfinite(loss) & jnp.all(jnp.stack(

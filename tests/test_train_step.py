@@ -135,8 +135,8 @@ def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup
     step's loss at step 0 and at step N equals the objective recomputed outside the step without
     and with auto-masking (a config with --disable_automasking gives the former independently)."""
     cfg, nets, tx, variables, mesh, step = setup
-    n = cfg.automask_warmup_steps
-    assert n > 0
+    n = cfg.resolved_automask_warmup_steps
+    assert n > 0 and cfg.replace(use_stereo=True).resolved_automask_warmup_steps == 0
     batch = random_batch(B, H, W)
     for k in ["color_aug"] + [f"color_{s}" for s in range(4)]:  # a static top half
         rows = batch[k].shape[2] // 2
@@ -198,7 +198,7 @@ def test_pose_warmup_freezes_depth_then_releases_it():
         np.percentile(ratio, [5, 50, 95])
 
 
-@pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("automask_warmup_steps", -1),
+@pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("automask_warmup_steps", -2),
                                         ("dgc_loss_s_max_deg", 0.0),
                                         ("dgc_loss_s_max_deg", 90.0)])
 def test_new_step_flags_reject_bad_values_naming_the_flag(flag, value):
