@@ -1,4 +1,4 @@
-"""A PyTorch peer of the DNet (Monodepth2-style) trainer, for throughput comparison only.
+"""A PyTorch peer of the DNet (Monodepth2-style) trainer, for throughput and differential checks.
 
 Written independently from the published architecture description (DNet / Monodepth2 papers and the
 project's own notes in dnet_jax/ and shared/design.md); it is NOT the reference code. NCHW, float32.
@@ -11,8 +11,8 @@ Not part of the dnet_jax package or its tests.
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 NUM_CH_ENC = (64, 64, 128, 256, 512)  # ResNet-18
 NUM_CH_DEC = (16, 32, 64, 128, 256)
@@ -35,7 +35,8 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(c_out)
         self.downsample = None
         if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False),
+                                            nn.BatchNorm2d(c_out))
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
@@ -45,7 +46,7 @@ class BasicBlock(nn.Module):
 
 
 class ResNet18(nn.Module):
-    """torchvision-layout ResNet-18 trunk (names conv1, bn1, layer1..4, fc) with 3·n input channels."""
+    """torchvision-layout ResNet-18 trunk (conv1, bn1, layer1..4, fc) with 3·n input channels."""
 
     def __init__(self, num_input_images: int = 1):
         super().__init__()
@@ -118,7 +119,7 @@ def up2(x):
 
 
 class DepthDecoder(nn.Module):
-    """DNet's dense connected prediction decoder: features -> {s: sigmoid disparity (B,1,H/2^s,W/2^s)}.
+    """DNet's dense connected prediction decoder: features -> {s: sigmoid disp (B,1,H/2^s,W/2^s)}.
 
     ``decoder`` index K (creation order): K = 2(4 − i) + j for trunk block (i, j); for s = 0..3 the
     8-channel reduction conv is K = 10 + 2s and the disparity conv K = 11 + 2s, whose input is the
@@ -288,18 +289,35 @@ def scale_K(K, s):
     return K * f
 
 
-def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_depth=100.0):
-    """DNet's multi-scale loss: Σ_s (1/2^s)·(L_p,s + λ·L_s,s), every term at scale s's resolution.
+def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_depth=100.0,
+              noise=None, identity_on=True, return_terms=False, select=None):
+    """DNet's multi-scale loss: (1/N) Σ_s (1/2^s)·(L_p,s + λ·L_s,s), every term at scale s's size.
+
+    The sum over the N scales is divided by N, as the reference trainer's ``total_loss /=
+    num_scales`` (under Adam the factor leaves the updates unchanged).
 
     disps {s: (B,1,H_s,W_s)}; colors {(frame, s): (B,3,H_s,W_s)} for frames 0, -1, 1;
-    poses {frame: (B,4,4) target->source}; K (B,4,4) at full resolution.
+    poses {frame: (B,4,4) target->source}; K (B,4,4) at full resolution (scale s divides rows 0-1
+    by 2^s) or a dict {s: (B,4,4)} already in pixels of each scale.
+    noise: the auto-mask tie-breaking noise added to the identity errors: None draws
+    N(0, 1e-5²) with ``torch.randn_like``; a dict {s: (B,2,H_s,W_s)} is added as given (frames
+    -1, +1 on the channel axis); 0 adds none. ``identity_on=False`` drops the identity
+    candidates (the per-pixel minimum over the reprojections only, i.e. no auto-masking).
+    return_terms: also return {"per_scale", "photometric", "smoothness"} (lists over scales,
+    ``per_scale`` before the 1/N), "automask_0" ((B,1,H,W) 1 where a reprojection wins) and
+    "index_0" ((B,H,W) the winning candidate at scale 0: identity -1, +1, then reprojection),
+    "index" (the same at every scale).
+    select: {s: (B,H_s,W_s) int64} candidate indices to use instead of the per-pixel argmin (to
+    take the minimum's branch of another run, e.g. float32's in a float64 copy).
     """
     total = 0.0
+    terms = {"per_scale": [], "photometric": [], "smoothness": [], "automask_0": None,
+             "index": {}}
     for s in SCALES:
         disp = disps[s]
         h, w = disp.shape[2:]
         _, depth = disp_to_depth(disp, min_depth, max_depth)
-        Ks = scale_K(K, s)
+        Ks = K[s] if isinstance(K, dict) else scale_K(K, s)
         inv_K = torch.linalg.inv(Ks)
         pix = pixel_grid(h, w, disp.dtype)
         target = colors[(0, s)]
@@ -308,13 +326,36 @@ def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_de
             src = colors[(f, s)]
             reproj.append(photometric_error(warp(src, depth, poses[f], Ks, inv_K, pix), target))
             ident.append(photometric_error(src, target))
-        ident = torch.cat(ident, 1)
-        ident = ident + torch.randn_like(ident) * AUTOMASK_NOISE
-        combined = torch.cat([ident, torch.cat(reproj, 1)], 1)
-        lp = combined.min(1)[0].mean()
+        reproj = torch.cat(reproj, 1)
+        if identity_on:
+            ident = torch.cat(ident, 1)
+            if noise is None:
+                ident = ident + torch.randn_like(ident) * AUTOMASK_NOISE
+            elif isinstance(noise, dict):
+                ident = ident + noise[s].to(ident.dtype)
+            combined = torch.cat([ident, reproj], 1)
+        else:
+            combined = reproj
+        if select is None:
+            lp_pix, index = combined.min(1)
+        else:
+            index = select[s]
+            lp_pix = combined.gather(1, index.unsqueeze(1)).squeeze(1)
+        lp = lp_pix.mean()
         ls = smoothness(disp, target)
-        total = total + (lp + smooth_weight * ls) / 2 ** s
-    return total
+        scale_total = (lp + smooth_weight * ls) / 2 ** s
+        total = total + scale_total
+        if return_terms:
+            terms["index"][s] = index
+            terms["per_scale"].append(scale_total.detach())
+            terms["photometric"].append(lp.detach())
+            terms["smoothness"].append(ls.detach())
+            if s == 0:
+                n_ident = 2 if identity_on else 0
+                terms["automask_0"] = (index >= n_ident).unsqueeze(1).to(disp.dtype)
+                terms["index_0"] = index
+    total = total / len(SCALES)
+    return (total, terms) if return_terms else total
 
 
 # ----------------------------------------------------------------------------- trainer pieces
@@ -329,24 +370,39 @@ class DNetPeer(nn.Module):
         self.pose_encoder = ResnetEncoder(2)
         self.pose_decoder = PoseDecoder(NUM_CH_ENC[-1], 1, 2)
 
-    def forward(self, colors):
-        disps = self.depth_decoder(self.depth_encoder(colors[(0, 0)]))
+    def forward(self, colors, inputs=None):
+        """Disparities {s} and poses {-1, 1} (target->source).
+
+        The networks see ``inputs`` {frame: (B,3,H,W)} (the colour-augmented frames, as
+        Monodepth2's ``color_aug``), or ``colors[(frame, 0)]`` when ``inputs`` is None. The pose
+        net gets (I_-1, I_0) for frame -1, whose pose is inverted, and (I_0, I_+1) for +1.
+        """
+        x = {f: colors[(f, 0)] for f in (0, -1, 1)} if inputs is None else inputs
+        disps = self.depth_decoder(self.depth_encoder(x[0]))
         poses = {}
         for f in (-1, 1):
-            pair = [colors[(f, 0)], colors[(0, 0)]] if f < 0 else [colors[(0, 0)], colors[(f, 0)]]
+            pair = [x[f], x[0]] if f < 0 else [x[0], x[f]]
             aa, t = self.pose_decoder([self.pose_encoder(torch.cat(pair, 1))[-1]])
             poses[f] = transformation_from_parameters(aa[:, 0], t[:, 0], invert=f < 0)
         return disps, poses
 
 
-def make_optimizer(model: DNetPeer, lr: float = 1e-4):
-    return torch.optim.Adam(model.parameters(), lr=lr)
+def make_optimizer(model: DNetPeer, lr: float = 1e-4, betas=(0.9, 0.999), eps: float = 1e-8):
+    """One Adam over the depth and pose nets (torch's defaults: betas 0.9/0.999, eps 1e-8)."""
+    return torch.optim.Adam(model.parameters(), lr=lr, betas=betas, eps=eps)
 
 
-def train_step(model, opt, colors, K):
-    disps, poses = model(colors)
-    loss = dnet_loss(disps, colors, poses, K)
+def train_step(model, opt, colors, K, inputs=None, noise=None, identity_on=True,
+               return_terms=False):
+    """One Adam step on ``dnet_loss``; the step's gradients stay in each ``p.grad`` afterwards.
+
+    ``inputs``, ``noise``, ``identity_on``: see :meth:`DNetPeer.forward` and :func:`dnet_loss`.
+    Returns the loss (detached), and with ``return_terms`` also the per-scale terms.
+    """
+    disps, poses = model(colors, inputs)
+    loss, terms = dnet_loss(disps, colors, poses, K, noise=noise, identity_on=identity_on,
+                            return_terms=True)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
-    return loss.detach()
+    return (loss.detach(), terms) if return_terms else loss.detach()
