@@ -1,7 +1,8 @@
 """Why does monocular training from scratch collapse? Train and measure the pose, mask and depth.
 
     python experiments/diagnose_mono.py --steps 456 --every 38 --seed 0 [--drives_exclude_jam]
-        [--out experiments/results/diagnose/seed0.jsonl] [any train flag: --batch_size 12 ...]
+        [--out experiments/results/diagnose/seed0.jsonl] [--weights_out DIR] [--no_grad_share]
+        [any train flag: --automask_warmup_steps 0 --disable_automasking --batch_size 12 ...]
 
 Runs the production train step (``train_step.compile_train_step``) on the synthetic set and,
 every ``--every`` steps, records on a fixed probe of 32 unaugmented training samples:
@@ -14,7 +15,8 @@ every ``--every`` steps, records on a fixed probe of 32 unaugmented training sam
 * each scale's share of the gradient norm of the total loss (depth decoder and pose net);
 * abs_rel on the held-out test drive, median scaled (the training-time validation metric).
 
-One JSON line per probe goes to ``--out``; a summary table is printed at the end.
+One JSON line per probe goes to ``--out`` and one line is printed. With ``--weights_out`` the
+final weights are exported there and scored by ``dnet_jax.evaluate`` (median and DGC scaling).
 """
 from __future__ import annotations
 
