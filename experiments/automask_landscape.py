@@ -26,6 +26,26 @@ from dnet_jax.train_step import loss_config
 DIRECTIONS = {"forward": (0, 0, -1), "backward": (0, 0, 1), "sideways": (1, 0, 0), "up": (0, 1, 0)}
 
 
+def directional_loss(batch: dict, disp: float, config: losses.LossConfig):
+    """A jitted ``loss(t (3,), identity_on) -> scalar``: DNet's total loss of ``batch`` (the
+    pipeline's ``color_s`` (N, 3, H/2^s, W/2^s, 3) and ``K_s`` keys, frames 0 −1 1) at a uniform
+    disparity ``disp`` with T_{0→+1} = [I | t] and T_{0→−1} its inverse for every sample."""
+    n, h, w = batch["color_0"].shape[0], batch["color_0"].shape[2], batch["color_0"].shape[3]
+
+    @jax.jit
+    def loss(t, identity_on):
+        disps = {s: jnp.full((n, h // 2**s, w // 2**s, 1), disp) for s in range(4)}
+        aa, tt = jnp.zeros((n, 3)), jnp.tile(t[None], (n, 1))
+        poses = jnp.stack([transformation_from_parameters(aa, tt, invert=True),
+                           transformation_from_parameters(aa, tt)], axis=1)
+        colors = {s: batch[f"color_{s}"] for s in range(4)}
+        Ks = {s: batch[f"K_{s}"] for s in range(4)}
+        return losses.total_loss(disps, colors, poses, Ks, jax.random.PRNGKey(0), config,
+                                 automask_on=identity_on)[0]
+
+    return loss
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=32)
@@ -39,18 +59,7 @@ def main(argv=None) -> None:
     idx = np.random.default_rng(0).choice(len(ds), args.samples, replace=False)
     samples = [ds.get(int(i)) for i in idx]
     batch = {k: np.stack([s[k] for s in samples]) for k in samples[0] if k.startswith(("color_", "K_"))}
-    n, lcfg = len(samples), loss_config(cfg)
-
-    @jax.jit
-    def loss(t, identity_on):
-        disps = {s: jnp.full((n, 64 // 2**s, 192 // 2**s, 1), args.disp) for s in range(4)}
-        aa, tt = jnp.zeros((n, 3)), jnp.tile(t[None], (n, 1))
-        poses = jnp.stack([transformation_from_parameters(aa, tt, invert=True),
-                           transformation_from_parameters(aa, tt)], axis=1)
-        colors = {s: batch[f"color_{s}"] for s in range(4)}
-        Ks = {s: batch[f"K_{s}"] for s in range(4)}
-        return losses.total_loss(disps, colors, poses, Ks, jax.random.PRNGKey(0), lcfg,
-                                 automask_on=identity_on)[0]
+    loss = directional_loss(batch, args.disp, loss_config(cfg))
 
     depth = float(disp_to_depth(jnp.asarray(args.disp), cfg.min_depth, cfg.max_depth)[1])
     print(f"uniform disparity {args.disp} (depth {depth:.3f}); loss with / without identity "

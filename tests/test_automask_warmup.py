@@ -10,7 +10,9 @@ trains the first steps that way (``tests/test_train_step.py`` checks the step's 
 """
 from __future__ import annotations
 
-import jax
+import sys
+from pathlib import Path
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -18,7 +20,9 @@ import pytest
 from dnet_jax import losses
 from dnet_jax.data import kitti
 from dnet_jax.data import synthetic as S
-from dnet_jax.geometry import transformation_from_parameters
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from automask_landscape import directional_loss  # noqa: E402
 
 H, W = 64, 192
 DIRECTIONS = {"forward": (0, 0, -1), "backward": (0, 0, 1), "sideways": (1, 0, 0),
@@ -39,19 +43,7 @@ def landscape(tmp_path_factory):
     samples = [ds.get(i) for i in range(len(ds))]
     batch = {k: jnp.asarray(np.stack([s[k] for s in samples]))
              for k in samples[0] if k.startswith(("color_", "K_"))}
-    n = len(samples)
-    cfg = losses.LossConfig(frame_ids=(0, -1, 1))
-
-    @jax.jit
-    def loss(t, identity_on):
-        disps = {s: jnp.full((n, H // 2**s, W // 2**s, 1), 0.5) for s in range(4)}
-        aa, tt = jnp.zeros((n, 3)), jnp.tile(t[None], (n, 1))
-        poses = jnp.stack([transformation_from_parameters(aa, tt, invert=True),
-                           transformation_from_parameters(aa, tt)], axis=1)
-        colors = {s: batch[f"color_{s}"] for s in range(4)}
-        Ks = {s: batch[f"K_{s}"] for s in range(4)}
-        return losses.total_loss(disps, colors, poses, Ks, jax.random.PRNGKey(0), cfg,
-                                 automask_on=identity_on)[0]
+    loss = directional_loss(batch, 0.5, losses.LossConfig(frame_ids=(0, -1, 1)))
 
     still = float(loss(jnp.zeros(3), True))
     out = {}
