@@ -48,6 +48,11 @@ class Config:
     height: int = _f(192, "input image height (multiple of 32)")
     width: int = _f(640, "input image width (multiple of 32)")
     use_calib_intrinsics: bool = _f(False, "new: use each drive's P_rect instead of the average KITTI K")
+    resize_filter: str = _f("", "new: how frames are resized: area (cv2 INTER_AREA) or lanczos "
+                                "(PIL's antialiased Lanczos, each scale from the one above, as "
+                                "the reference's loader) (default: lanczos for --dataset kitti / "
+                                "kitti_odom, area for synthetic)",
+                            choices=["", "area", "lanczos"])
     # --- model --------------------------------------------------------------------------------
     num_layers: int = _f(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
     weights_init: str = _f("", "pretrained (ImageNet encoders) or scratch (default: pretrained "
@@ -139,6 +144,14 @@ class Config:
         if self.weights_init:
             return self.weights_init
         return "scratch" if self.dataset == "synthetic" else "pretrained"
+
+    @property
+    def resolved_resize_filter(self) -> str:
+        """``--resize_filter``, or its default: lanczos (the reference's) for KITTI, area for
+        the synthetic set (on which the learning figures were measured)."""
+        if self.resize_filter:
+            return self.resize_filter
+        return "area" if self.dataset == "synthetic" else "lanczos"
 
     @property
     def resolved_automask_warmup_steps(self) -> int:

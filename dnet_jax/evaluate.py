@@ -90,6 +90,7 @@ class EvalConfig:
     data_path: str = ""
     splits_dir: str = ""
     png: bool = False
+    resize_filter: str = ""
     height: int = 0
     width: int = 0
     batch_size: int = 16
@@ -128,6 +129,8 @@ HELP = {
     "splits_dir": "new: folder of split files (default: <data_path>/splits for synthetic, else ./splits "
                   "as fetched by `python -m dnet_jax.data.splits`)",
     "png": "if set, reads raw KITTI png files (instead of jpgs)",
+    "resize_filter": "new: area (cv2 INTER_AREA) or lanczos (PIL's Lanczos chained, as the "
+                     "reference) (default: area for --eval_split synthetic, else lanczos)",
     "height": "network input height (default: the weights', else 192)",
     "width": "network input width (default: the weights', else 640)",
     "batch_size": "new: evaluation batch size (network and DGC)",
@@ -158,7 +161,8 @@ HELP = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    choices = {"eval_split": SPLITS, "scaling": ("gt", "dgc", "disable"), "scale_scope": SCALE_SCOPES,
+    choices = {"eval_split": SPLITS, "resize_filter": ("", "area", "lanczos"),
+               "scaling": ("gt", "dgc", "disable"), "scale_scope": SCALE_SCOPES,
                "dgc_intrinsics": ("average", "calib"), "decoder": ("", "dcp", "baseline"),
                "num_layers": (0, 18, 34, 50, 101, 152)}
     return parser_from_dataclass(EvalConfig, "python -m dnet_jax.evaluate", __doc__.splitlines()[0], HELP, choices)
@@ -623,7 +627,9 @@ def _calib_intrinsics(root: Path, lines: list[str], gt_shapes, odometry: bool = 
 class _BenchmarkImages:
     """The KITTI depth-prediction test images: line ``image N`` -> ``<root>/image/%010d.png``."""
 
-    def __init__(self, root: Path, lines: list[str], height: int, width: int):
+    def __init__(self, root: Path, lines: list[str], height: int, width: int,
+                 resize_filter: str):
+        self.resize_filter = resize_filter
         self.paths = []
         for line in lines:
             folder, frame = line.split()[:2]
@@ -640,7 +646,8 @@ class _BenchmarkImages:
     def __getitem__(self, i):
         from .data import kitti, pipeline
         raw = kitti.read_image(self.paths[i])
-        return {"color_0": pipeline.area_pyramid(raw, self.height, self.width, 1)[0][None]}
+        return {"color_0": pipeline.resize_pyramid(raw, self.height, self.width, 1,
+                                                   resize_filter=self.resize_filter)[0][None]}
 
 
 def predict_disparities(weights: dict, dataset, *, height: int, width: int, batch_size: int,
@@ -685,8 +692,9 @@ def _sample_image(sample: dict) -> np.ndarray:
 
 
 def _make_dataset(cfg: EvalConfig, root: Path, lines: list[str], height: int, width: int):
+    resize_filter = cfg.resize_filter or ("area" if cfg.eval_split == "synthetic" else "lanczos")
     if cfg.eval_split == "benchmark":
-        return _BenchmarkImages(root, lines, height, width)
+        return _BenchmarkImages(root, lines, height, width, resize_filter)
     from .data import kitti
     odom = cfg.eval_split in ("odom_9", "odom_10")
     cls = kitti.KITTIOdomDataset if odom else kitti.KITTIRAWDataset
@@ -697,7 +705,7 @@ def _make_dataset(cfg: EvalConfig, root: Path, lines: list[str], height: int, wi
     ext = ".png" if png else ".jpg"
     try:
         return cls(str(root), lines, height, width, frame_ids=(0,), num_scales=1, is_train=False,
-                   img_ext=ext, load_depth=False)
+                   img_ext=ext, load_depth=False, resize_filter=resize_filter)
     except (FileNotFoundError, ValueError) as exc:
         raise EvalError(str(exc).splitlines()[0]) from None
 

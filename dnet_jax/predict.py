@@ -13,6 +13,8 @@ and prints one summary line per frame::
 
 Intrinsics: ``--intrinsics fx fy cx cy`` in pixels of the input image, or by default Monodepth2's
 average KITTI K scaled to the input size. DGC runs at the network resolution with K rescaled.
+Frames are resized to the network input with ``--resize_filter`` (default PIL's Lanczos, as the
+reference's ``test_simple.py``).
 """
 from __future__ import annotations
 
@@ -46,6 +48,9 @@ def _parser():
                    help="pinhole intrinsics in pixels of the input image")
     p.add_argument("--min_depth", type=float, default=0.1)
     p.add_argument("--max_depth", type=float, default=100.0)
+    p.add_argument("--resize_filter", default="lanczos", choices=["area", "lanczos"],
+                   help="how a frame is resized to the network input: lanczos (PIL's, as the "
+                        "reference's test_simple.py) or area (cv2 INTER_AREA)")
     p.add_argument("--skip_bad", action="store_true", help="skip unreadable images (counted) instead of failing")
     p.add_argument("--no_progress", action="store_true")
     return p
@@ -118,6 +123,7 @@ def run(args) -> int:
     import jax
     from tqdm import tqdm
 
+    from .data.pipeline import resize_pyramid
     from .inference import check_size, make_predictor
     from .models import DepthNet
 
@@ -153,7 +159,7 @@ def run(args) -> int:
         else:
             K0 = KITTI_K_NORMALISED * np.array([[w0], [h0], [1]], np.float32)
         K = K0 * np.array([[width / w0], [height / h0], [1]], np.float32)
-        x = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        x = resize_pyramid(rgb, height, width, 1, resize_filter=args.resize_filter)[0]
         out = predictor(x, K=K, cam_height=args.cam_height)
         res = out["dgc"]
         valid = bool(res.valid[0])

@@ -66,7 +66,8 @@ def build_datasets(cfg: Config):
     ext = ".png" if cfg.png else ".jpg"
     cls = kitti.KITTIOdomDataset if cfg.dataset == "kitti_odom" else kitti.KITTIRAWDataset
     common = dict(height=cfg.height, width=cfg.width, frame_ids=cfg.loader_frame_ids, num_scales=4,
-                  img_ext=ext, use_calib_intrinsics=cfg.use_calib_intrinsics)
+                  img_ext=ext, use_calib_intrinsics=cfg.use_calib_intrinsics,
+                  resize_filter=cfg.resolved_resize_filter)
     made = []
     for name, files, kw in (("train", train_files, dict(is_train=True, load_depth=False)),
                             ("val", val_files, dict(is_train=False, load_depth=True))):

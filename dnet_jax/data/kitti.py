@@ -13,7 +13,9 @@ from the other camera. Image extensions match case-insensitively and .jpg/.jpeg 
 
 Sample dict (numpy; F = len(frame_ids), frames in frame_ids order; float32 unless noted):
   ``color_aug`` (F, H, W, 3) jittered network input in [0, 1];
-  ``color_{s}`` (F, H/2^s, W/2^s, 3) unaugmented, area-resized from the raw frame;
+  ``color_{s}`` (F, H/2^s, W/2^s, 3) unaugmented, resized by ``resize_filter`` (``area``: cv2
+  INTER_AREA from the raw frame; ``lanczos``: PIL's Lanczos chained over the scales, as the
+  reference);
   ``K_{s}`` (4, 4) intrinsics in pixels of scale s, flip-adjusted (see ``pipeline``);
   ``stereo_T`` (4, 4) (identity without 's');
   ``depth_gt`` (Hg, Wg), 0 = no data, only with ``load_depth``; ``index`` int64.
@@ -45,10 +47,11 @@ import numpy as np
 
 from dnet_jax.data.pipeline import (
     MONODEPTH2_K,
+    RESIZE_FILTERS,
     BadSampleError,
     Jitter,
     apply_jitter,
-    area_pyramid,
+    resize_pyramid,
     sample_jitter,
     scaled_intrinsics,
     stereo_transform,
@@ -367,6 +370,7 @@ class KITTIDataset:
         depth_source: str = "auto",
         gt_shape: tuple[int, int] | None = FULL_RES_SHAPE,
         vel_depth: bool = False,
+        resize_filter: str = "area",
     ):
         self.data_path = Path(data_path)
         if not self.data_path.is_dir():
@@ -392,6 +396,10 @@ class KITTIDataset:
         self.depth_source = depth_source
         self.gt_shape = None if gt_shape is None else (int(gt_shape[0]), int(gt_shape[1]))
         self.vel_depth = bool(vel_depth)
+        if resize_filter not in RESIZE_FILTERS:
+            raise ValueError(f"resize_filter must be one of {', '.join(RESIZE_FILTERS)}, "
+                             f"got {resize_filter!r}")
+        self.resize_filter = resize_filter
         self._files = _DirIndex()
         self._cache: dict = {}
         self._cache_lock = threading.Lock()
@@ -508,7 +516,8 @@ class KITTIDataset:
                 if fid == 0:
                     native_hw = raw.shape[:2]
             dst = [out[f"color_{s}"][i] for s in range(self.num_scales)]
-            area_pyramid(raw, self.height, self.width, self.num_scales, out=dst, flip=flip)
+            resize_pyramid(raw, self.height, self.width, self.num_scales, out=dst, flip=flip,
+                           resize_filter=self.resize_filter)
         if native_hw is None:
             native_hw = raw.shape[:2]
         if jitter is None:

@@ -1,10 +1,12 @@
 """Input pipeline: Monodepth2's per-sample transforms and a threaded, sharded, resumable loader.
 
-Numpy and cv2 only (the data side never imports JAX).
+Numpy, cv2 and PIL only (the data side never imports JAX).
 
 Per-sample transforms (used by :mod:`dnet_jax.data.kitti`)
-  * :func:`area_pyramid` -- the raw frame area-resized to ``(H/2^s, W/2^s)`` for every scale s,
-    each level resized from the raw image (not from the previous level).
+  * :func:`resize_pyramid` -- the raw frame resized to ``(H/2^s, W/2^s)`` for every scale s, by
+    one of :data:`RESIZE_FILTERS`: ``area`` (:func:`area_pyramid`: cv2 INTER_AREA, each level
+    from the raw image) or ``lanczos`` (:func:`lanczos_pyramid`: PIL's antialiased Lanczos, each
+    level from the one above, as the reference's loader makes it).
   * :func:`sample_jitter` / :func:`apply_jitter` -- torchvision-style colour jitter
     (brightness, contrast, saturation 0.2, hue 0.1, the four in a random order), drawn once per
     sample and applied with the same parameters to every frame of it.
@@ -33,6 +35,7 @@ from typing import Any, Iterator, Protocol
 
 import cv2
 import numpy as np
+from PIL import Image
 
 # Monodepth2's normalised KITTI intrinsics (fx/W, fy/H, cx/W, cy/H averaged over the dataset).
 MONODEPTH2_K = np.array(
@@ -78,6 +81,45 @@ def area_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
         np.multiply(img, np.float32(1.0 / 255.0), out=dst, casting="unsafe")
         res.append(dst)
     return res
+
+
+def lanczos_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
+                    out: list[np.ndarray] | None = None, flip: bool = False) -> list[np.ndarray]:
+    """The reference loader's pyramid: PIL's antialiased Lanczos-3, scale s made from scale s−1.
+
+    ``I_0 = lanczos(raw, H, W)``, ``I_s = lanczos(I_{s−1}, H/2^s, W/2^s)``, each an 8-bit image
+    (torchvision's ``Resize(..., interpolation=ANTIALIAS)`` on PIL images, applied in a chain);
+    the flip is applied to the raw frame first, as the reference's ``get_color`` does.
+
+    Args / returns: as :func:`area_pyramid`.
+    """
+    img = Image.fromarray(np.ascontiguousarray(raw[:, ::-1] if flip else raw))
+    res = []
+    for s in range(num_scales):
+        h, w = scale_shape(height, width, s)
+        if h < 1 or w < 1:
+            raise ValueError(f"scale {s} of {height}x{width} is empty; use fewer scales")
+        if img.size != (w, h):
+            img = img.resize((w, h), Image.Resampling.LANCZOS)
+        dst = np.empty((h, w, 3), np.float32) if out is None else out[s]
+        np.multiply(np.asarray(img), np.float32(1.0 / 255.0), out=dst, casting="unsafe")
+        res.append(dst)
+    return res
+
+
+RESIZE_FILTERS = {"area": area_pyramid, "lanczos": lanczos_pyramid}
+
+
+def resize_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
+                   out: list[np.ndarray] | None = None, flip: bool = False,
+                   resize_filter: str = "area") -> list[np.ndarray]:
+    """:func:`area_pyramid` or :func:`lanczos_pyramid`, by name (a key of :data:`RESIZE_FILTERS`)."""
+    try:
+        make = RESIZE_FILTERS[resize_filter]
+    except KeyError:
+        raise ValueError(f"resize filter {resize_filter!r} is not one of "
+                         f"{', '.join(RESIZE_FILTERS)}") from None
+    return make(raw, height, width, num_scales, out=out, flip=flip)
 
 
 # --------------------------------------------------------------------------------------------

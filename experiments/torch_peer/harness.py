@@ -764,7 +764,7 @@ def jax_loader(args) -> int:
     synthetic.ensure_dataset(root)
     files = splits.read_split(root / "splits", "synthetic", "train")
     ds = kitti.KITTIRAWDataset(str(root), files, args.height, args.width, FRAMES, 4,
-                               is_train=True, load_depth=False)
+                               is_train=True, load_depth=False, resize_filter=args.resize_filter)
     out, meta = {}, []
     for j, idx in enumerate(args.lines):
         jit = sample_jitter(np.random.default_rng([args.seed, idx]))
@@ -834,7 +834,7 @@ def reference_sample(raws: list, p: dict, height: int, width: int) -> dict:
 
 
 KINDS = ("color", "aug", "jitter_only", "filter_only", "chain_only", "pil_jitter")
-LABELS = ("unaugmented", "augmented", "jitter alone", "area vs lanczos", "lanczos chain",
+LABELS = ("unaugmented", "augmented", "jitter alone", "vs lanczos from raw", "lanczos chain",
           "PIL vs float jitter")
 
 
@@ -845,7 +845,7 @@ def run_loader(args) -> int:
     * augmented: dnet_jax's jitter (``color_aug`` at s = 0; ``apply_jitter`` of ``color_s``
       for s > 0, which its loader does not make) vs torchvision's jitter of the PIL chain;
     * jitter alone: ``apply_jitter`` vs torchvision's functional ops on the same float image;
-    * area vs lanczos: dnet_jax's ``color_s`` vs Lanczos straight from the raw frame;
+    * vs lanczos from raw: dnet_jax's ``color_s`` vs Lanczos straight from the raw frame;
     * lanczos chain: Lanczos from the raw frame vs the chain (what the chaining alone changes);
     * PIL vs float jitter: torchvision's jitter of the reference's PIL image vs the same ops on
       its float tensor (the PIL path's uint8 rounding, integer contrast mean and hue steps).
@@ -858,7 +858,8 @@ def run_loader(args) -> int:
     for height, width in args.sizes:
         cmd = [args.jax_python, str(Path(__file__).resolve()), "jax-loader", "--workdir",
                args.workdir, "--height", str(height), "--width", str(width), "--seed",
-               str(args.seed), "--lines", *[str(i) for i in args.lines]]
+               str(args.seed), "--resize_filter", args.resize_filter,
+               "--lines", *[str(i) for i in args.lines]]
         if args.data_path:
             cmd += ["--data_path", args.data_path]
         res = subprocess.run(cmd, check=False, capture_output=True, text=True, env=env,
@@ -902,7 +903,8 @@ def run_loader(args) -> int:
                                                         "mean_signed": float(signed.mean())}
         key = f"{height}x{width}"
         results[key] = {"per_scale": table, "lines": per_line, "jitter": meta}
-        print(f"{key} (1/255 units; {len(meta)} lines x 3 frames; mean / p99 / max)")
+        print(f"{key}, dnet_jax --resize_filter {args.resize_filter} (1/255 units; "
+              f"{len(meta)} lines x 3 frames; mean / p99 / max)")
         for kind, label in zip(KINDS, LABELS):
             row = "  ".join(f"s{s} {table[kind][f'scale_{s}']['mean']:.3f} / "
                             f"{table[kind][f'scale_{s}']['p99']:.1f} / "
@@ -911,6 +913,7 @@ def run_loader(args) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"mode": "loader", "seed": args.seed, "lines": args.lines,
+                               "resize_filter": args.resize_filter,
                                "results": results}, indent=1))
     print(f"wrote {out}")
     return 0
@@ -933,6 +936,8 @@ def parser() -> argparse.ArgumentParser:
     common.add_argument("--data_path", default="",
                         help="synthetic set root (default dnet_jax.config.DEFAULT_DATA_ROOT)")
     common.add_argument("--seed", type=int, default=0)
+    common.add_argument("--resize_filter", choices=("area", "lanczos"), default="area",
+                        help="loader mode: dnet_jax's resize filter (lanczos is the reference's)")
     step_flags = argparse.ArgumentParser(add_help=False)
     step_flags.add_argument("--steps", type=int, default=50)
     step_flags.add_argument("--height", type=int, default=64)
