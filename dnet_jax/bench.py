@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-# Figures of the issue (this 2-core CPU; reference = the PyTorch original measured on it).
-REFERENCE = {"depth_b1_192x640_ms": 224.0, "dgc_375x1242_ms": 685.0}
+# Targets on this project's 2-core CPU. No peer figure is printed: a PyTorch peer is measured
+# only in the same run, by experiments/torch_peer (see the README's speed section).
 TARGETS = {"depth_b1_192x640_ms": 93.0, "fraction_of_peak": 0.75, "dgc_375x1242_ms": 10.0,
            "loaded_over_cached": 1.10, "gpu_images_per_s_b64_bf16": 3000.0, "gpu_train_samples_per_s_b12": 220.0}
 HLO_OPS = ("transpose", "pad", "concatenate", "copy", "reverse", "slice", "dynamic-slice",
@@ -507,8 +507,7 @@ def plan(args) -> dict:
 def run(args) -> dict:
     import jax
     p = plan(args)
-    res = {"benchmark": "dnet_jax", "machine": machine_info(), "config": p, "targets": TARGETS,
-           "reference_pytorch": REFERENCE}
+    res = {"benchmark": "dnet_jax", "machine": machine_info(), "config": p, "targets": TARGETS}
     t_all = time.perf_counter()
     sections = set(args.only or ["matmul", "inference", "layout", "dgc", "train", "pipeline"])
     peak = None
