@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera import intrinsics
+
 # Targets on this project's 2-core CPU. No peer figure is printed: a PyTorch peer is measured
 # only in the same run, by experiments/torch_peer (see the README's speed section).
 TARGETS = {"depth_b1_192x640_ms": 93.0, "fraction_of_peak": 0.75, "dgc_375x1242_ms": 10.0,
@@ -281,7 +283,7 @@ def layout_comparison(height: int, width: int, repeats: int) -> dict:
 def road_depth(height: int, width: int, seed: int = 0, batch: int = 1):
     """KITTI-like K at (height, width) and ``batch`` noisy depth maps (B, H, W): ground 1.65 m
     below the camera, a wall at 40 m, multiplicative noise N(1, 0.005)."""
-    K = np.array([[0.58 * width, 0, 0.5 * width], [0, 1.92 * height, 0.5 * height], [0, 0, 1]], np.float32)
+    K = intrinsics(height, width)
     v = np.arange(height, dtype=np.float64)[:, None] * np.ones((1, width))
     ray = (v - K[1, 2]) / K[1, 1]
     depth = np.minimum(np.where(ray > 0, 1.65 / np.maximum(ray, 1e-9), np.inf), 40.0)
@@ -324,7 +326,7 @@ def synthetic_batch(batch: int, height: int, width: int, frames: int = 3, seed: 
         h, w = height // 2 ** s, width // 2 ** s
         out[f"color_{s}"] = np.stack([[cv2.resize(full[b, f], (w, h), interpolation=cv2.INTER_AREA)
                                        for f in range(frames)] for b in range(batch)])
-        K = np.array([[0.58 * w, 0, 0.5 * w, 0], [0, 1.92 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)
+        K = intrinsics(h, w, homogeneous=True)
         out[f"K_{s}"] = np.broadcast_to(K, (batch, 4, 4)).copy()
     out["stereo_T"] = np.broadcast_to(np.eye(4, dtype=np.float32), (batch, 4, 4)).copy()
     return out

@@ -57,13 +57,13 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
+from .camera import intrinsics
 from .cli import parser_from_dataclass
 
 from . import metrics as M
 
 STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stereo training
 # Monodepth2's normalised average KITTI intrinsics: rows 0/1 are multiplied by W/H.
-AVERAGE_K_NORMALISED = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]], np.float64)
 BENCHMARK_SIZE = (352, 1216)
 SCALE_SCOPES = ("frame", "drive")
 DGC_MIN_DEPTH, DGC_MAX_DEPTH = 1e-6, 1e4  # DGC's input depth is clipped to this range  # (H, W) of the KITTI depth-prediction benchmark images
@@ -178,10 +178,7 @@ def parse_args(argv=None) -> EvalConfig:
 
 def average_intrinsics(height: int, width: int) -> np.ndarray:
     """Monodepth2's average K in pixels of (height, width): row 0 × W, row 1 × H. (3, 3)."""
-    K = AVERAGE_K_NORMALISED.copy()
-    K[0] *= width
-    K[1] *= height
-    return K
+    return intrinsics(height, width, dtype=np.float64)
 
 
 def batch_post_process_disparity(l_disp: np.ndarray, r_disp: np.ndarray) -> np.ndarray:

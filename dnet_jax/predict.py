@@ -24,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera import intrinsics
+
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv"}
-KITTI_K_NORMALISED = np.array([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]], np.float32)
 
 
 class PredictError(RuntimeError):
@@ -157,7 +158,7 @@ def run(args) -> int:
             fx, fy, cx, cy = args.intrinsics
             K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float32)
         else:
-            K0 = KITTI_K_NORMALISED * np.array([[w0], [h0], [1]], np.float32)
+            K0 = intrinsics(h0, w0)
         K = K0 * np.array([[width / w0], [height / h0], [1]], np.float32)
         x = resize_pyramid(rgb, height, width, 1, resize_filter=args.resize_filter)[0]
         out = predictor(x, K=K, cam_height=args.cam_height)

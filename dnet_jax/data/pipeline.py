@@ -37,11 +37,10 @@ import cv2
 import numpy as np
 from PIL import Image
 
-# Monodepth2's normalised KITTI intrinsics (fx/W, fy/H, cx/W, cy/H averaged over the dataset).
-MONODEPTH2_K = np.array(
-    [[0.58, 0.0, 0.5, 0.0], [0.0, 1.92, 0.5, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
-    dtype=np.float32,
-)
+from dnet_jax.camera import intrinsics
+
+# Monodepth2's normalised KITTI intrinsics as the (4, 4) form the samples carry.
+MONODEPTH2_K = intrinsics(1.0, 1.0, homogeneous=True)
 
 # Monodepth2's augmentation ranges (torchvision ColorJitter arguments).
 BRIGHTNESS, CONTRAST, SATURATION, HUE = 0.2, 0.2, 0.2, 0.1

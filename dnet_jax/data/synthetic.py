@@ -58,6 +58,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from dnet_jax import camera
 from dnet_jax.data.kitti import write_calib_file
 
 VERSION = 1
@@ -65,7 +66,6 @@ MARKER = "synthetic_dataset.json"
 SPLIT_NAME = "synthetic"
 DEFAULTS = dict(drives=8, frames=40, height=188, width=620, seed=0, camera_height=1.65, png=False)
 BASELINE = 0.54
-K_NORM = (0.58, 1.92, 0.5, 0.5)  # fx/W, fy/H, cx/W, cy/H
 # P_rect_0c = K [I | t_c]: camera c coordinates = rectified camera-0 coordinates + t_c.
 CAM_T = {2: np.array([0.06, 0.0, 0.0027]), 3: np.array([0.06 - BASELINE, 0.0, 0.0027])}
 # HDL-64E beam elevations, keeping those that can reach the camera frustum (vertical half-FOV
@@ -103,9 +103,8 @@ def _rodrigues(v: np.ndarray) -> np.ndarray:
 
 
 def intrinsics(height: int, width: int) -> np.ndarray:
-    """The synthetic camera's (3, 3) K in pixels (pixel centres at integers)."""
-    fx, fy, cx, cy = K_NORM
-    return np.array([[fx * width, 0, cx * width], [0, fy * height, cy * height], [0, 0, 1.0]])
+    """The synthetic camera's (3, 3) K in pixels (pixel centres at integers): Monodepth2's."""
+    return camera.intrinsics(height, width, dtype=np.float64)
 
 
 @dataclass
