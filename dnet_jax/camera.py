@@ -2,7 +2,8 @@
 
 Monodepth2 (and DNet) use one K for every KITTI frame, normalised by the image size::
 
-    K_norm = [[f_x/W, 0, c_x/W], [0, f_y/H, c_y/H], [0, 0, 1]] = [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
+    K_norm = [[f_x/W, 0, c_x/W], [0, f_y/H, c_y/H], [0, 0, 1]]
+           = [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
 
 so that at a size (H, W) ``K = diag(W, H, 1) · K_norm`` (row 0 × W, row 1 × H). Numpy only.
 """

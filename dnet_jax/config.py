@@ -88,6 +88,10 @@ class Config:
                                          "ground weight (DGC scale recovery keeps the paper's 5)")
     dgc_loss_scale_only: bool = _f(False, "new: the DGC loss's gradient rescales each frame's whole depth "
                                           "map (not only its ground pixels)")
+    dgc_loss_min_ground_ratio: float = _f(
+        0.0103, "new: a frame enters the DGC loss only when its soft ground ratio reaches this "
+                "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
+                "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)")
     automask_warmup_steps: int = _f(
         -1, "new: the first N steps train without auto-masking's identity candidates, then "
             "with them (near zero motion they make any small pose lower the loss and lock a "
@@ -214,6 +218,9 @@ class Config:
                               "(or -1 for the default)")
         if self.pose_warmup_steps < 0:
             raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
+        if not 0.0 <= self.dgc_loss_min_ground_ratio < 1.0:
+            raise ConfigError(f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} must be "
+                              "in [0, 1)")
         if self.dgc_loss_weight < 0:
             raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
         if self.steps < 0 or self.num_epochs <= 0:

@@ -63,6 +63,24 @@ def loss_config(cfg: Config) -> "losses.LossConfig":
         scale_translation_by_inv_depth=cfg.pose_model_type == "posecnn")
 
 
+def dgc_loss_term(cfg: Config, disp0, K0):
+    """The DGC scale-consistency loss L_DGC of the scale-0 disparities (``--dgc_loss_*`` flags).
+
+    Args:
+      cfg: the run's Config (min/max depth, cam_height h_R, S_max, ground-ratio gate, scale_only).
+      disp0: (B, H, W, 1) sigmoid disparities; depth from ``disp_to_depth``.
+      K0: (B, 4, 4) or (B, 3, 3) intrinsics in pixels of scale 0.
+    Returns:
+      scalar ``mean over frames with soft ground ratio >= --dgc_loss_min_ground_ratio of
+      |log(h_est / h_R)|`` (0 when no frame passes).
+    """
+    _, depth0 = disp_to_depth(disp0, cfg.min_depth, cfg.max_depth)
+    l_dgc, _ = dgc_scale_loss(depth0, K0, cfg.cam_height, s_max_deg=cfg.dgc_loss_s_max_deg,
+                              min_ground_ratio=cfg.dgc_loss_min_ground_ratio,
+                              scale_only=cfg.dgc_loss_scale_only)
+    return l_dgc
+
+
 def objective(nets: Networks, params, stats, batch, key, train: bool = True, automask_on=None):
     """Total loss of one batch; returns ``(loss, (aux, new_stats))``. ``automask_on``: a traced
     bool that switches auto-masking's identity candidates off when False (the warm-up)."""
@@ -75,9 +93,7 @@ def objective(nets: Networks, params, stats, batch, key, train: bool = True, aut
                                   loss_config(cfg), automask_on=automask_on)
     aux = dict(aux)
     if cfg.dgc_loss_weight > 0:
-        _, depth0 = disp_to_depth(disps[0], cfg.min_depth, cfg.max_depth)
-        l_dgc, _ = dgc_scale_loss(depth0, batch["K_0"], cfg.cam_height, s_max_deg=cfg.dgc_loss_s_max_deg,
-                                  scale_only=cfg.dgc_loss_scale_only)
+        l_dgc = dgc_loss_term(cfg, disps[0], batch["K_0"])
         aux["dgc_loss"] = l_dgc
         loss = loss + cfg.dgc_loss_weight * l_dgc
     aux["disp_0"] = disps[0]

@@ -65,6 +65,7 @@ def _train_stage(args, name: str, baseline: bool, out: Path, *, steps: int, use_
                  use_stereo=use_stereo, load_weights_folder=str(load_weights_folder or ""),
                  pose_warmup_steps=pose_warmup_steps, dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
                  dgc_loss_scale_only=args.dgc_loss_scale_only,
+                 dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
                  scheduler_step_size=_lr_drop_epoch(args, steps)).validate()
     t0 = time.time()
     summary = train.run(cfg)
@@ -196,6 +197,8 @@ def main(argv=None) -> int:
                         "stereo warm-up). Default: from scratch")
     p.add_argument("--dgc_loss_s_max_deg", type=float, default=5.0,
                    help="ground-normal angle of the DGC loss's soft ground weight")
+    p.add_argument("--dgc_loss_min_ground_ratio", type=float, default=0.0103,
+                   help="see python -m dnet_jax.train --help")
     p.add_argument("--dgc_loss_scale_only", action="store_true",
                    help="the DGC loss rescales each frame's whole depth map")
     p.add_argument("--pose_warmup_steps", type=int, default=0,

@@ -200,8 +200,42 @@ def test_pose_warmup_freezes_depth_then_releases_it():
 
 @pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("automask_warmup_steps", -2),
                                         ("dgc_loss_s_max_deg", 0.0),
-                                        ("dgc_loss_s_max_deg", 90.0)])
+                                        ("dgc_loss_s_max_deg", 90.0),
+                                        ("dgc_loss_min_ground_ratio", -0.1),
+                                        ("dgc_loss_min_ground_ratio", 1.0)])
 def test_new_step_flags_reject_bad_values_naming_the_flag(flag, value):
     from dnet_jax.config import ConfigError
     with pytest.raises(ConfigError, match=f"^--{flag} {value}"):
         Config(**{flag: value}).validate()
+
+
+def test_dgc_loss_min_ground_ratio_gates_the_frames_entering_the_loss():
+    """A closed-form scene with little road: a wall at 20 m, and the road 1.65 m below the camera
+    in the bottom rows of 6 columns only, the depth divided by c = 4. Its soft ground ratio is
+    under the paper's 1.03 %: with that gate no frame enters the DGC loss (0); with
+    --dgc_loss_min_ground_ratio 0 the loss is |log(h_est / h_R)| = log c."""
+    from dnet_jax import camera, dgc
+    from dnet_jax.train_step import dgc_loss_term
+    assert Config().dgc_loss_min_ground_ratio == dgc.DEFAULT_MIN_GROUND_RATIO
+    K = camera.intrinsics(H, W)
+    v = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
+    below = (v - K[1, 2]) / K[1, 1]  # tan of the ray's angle below the optical axis
+    road = np.where(below > 0, 1.65 / np.maximum(below, 1e-9), np.inf)
+    depth = np.full((H, W), 20.0)
+    cols = slice(93, 99)
+    depth[:, cols] = np.minimum(road[:, cols], 20.0)
+    c = 4.0
+    min_d, max_d = 0.1, 100.0
+    disp = (c / depth - 1 / max_d) / (1 / min_d - 1 / max_d)  # disp_to_depth's inverse
+    disp0 = jnp.asarray(disp[None, :, :, None], jnp.float32)
+    K4 = jnp.asarray(camera.intrinsics(H, W, homogeneous=True)[None])
+    _, aux = dgc.dgc_scale_loss(jnp.asarray(depth[None] / c, jnp.float32), K4, 1.65,
+                                min_ground_ratio=0.0, scale_only=True)
+    assert 0.001 < float(aux.ground_ratio[0]) < dgc.DEFAULT_MIN_GROUND_RATIO
+    out = {}
+    for ratio in (dgc.DEFAULT_MIN_GROUND_RATIO, 0.0):
+        cfg = Config(height=H, width=W, dgc_loss_weight=1.0, dgc_loss_min_ground_ratio=ratio,
+                     dgc_loss_scale_only=True, min_depth=min_d, max_depth=max_d).validate()
+        out[ratio] = float(dgc_loss_term(cfg, disp0, K4))
+    assert out[dgc.DEFAULT_MIN_GROUND_RATIO] == 0.0
+    np.testing.assert_allclose(out[0.0], np.log(c), rtol=0.02)
