@@ -219,8 +219,8 @@ class Config:
         if self.pose_warmup_steps < 0:
             raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
         if not 0.0 <= self.dgc_loss_min_ground_ratio < 1.0:
-            raise ConfigError(f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} must be "
-                              "in [0, 1)")
+            raise ConfigError(f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} "
+                              "must be in [0, 1)")
         if self.dgc_loss_weight < 0:
             raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
         if self.steps < 0 or self.num_epochs <= 0:

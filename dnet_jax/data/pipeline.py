@@ -112,7 +112,7 @@ RESIZE_FILTERS = {"area": area_pyramid, "lanczos": lanczos_pyramid}
 def resize_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
                    out: list[np.ndarray] | None = None, flip: bool = False,
                    resize_filter: str = "area") -> list[np.ndarray]:
-    """:func:`area_pyramid` or :func:`lanczos_pyramid`, by name (a key of :data:`RESIZE_FILTERS`)."""
+    """:func:`area_pyramid` or :func:`lanczos_pyramid` by name (a key of ``RESIZE_FILTERS``)."""
     try:
         make = RESIZE_FILTERS[resize_filter]
     except KeyError:
