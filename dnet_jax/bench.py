@@ -19,7 +19,7 @@ calls, inputs on the device and the result blocked on. Sections (keys of the JSO
   analysis (arguments, outputs, temporaries, peak) of each.
 * ``input_pipeline``: samples/s of ``data.pipeline.Loader`` over KITTI-layout jpgs at KITTI's native
   375×1242 (a cached synthetic drive) with the worker count used, and the train-step time fed by
-  that loader against the cached-batch time (``loaded_over_cached``; the issue's bound is 1.10).
+  that loader against the cached-batch time (``loaded_over_cached``; the target is 1.10).
 
 ``--quick`` shrinks sizes and repeats (stated in ``config``) so it runs in a few minutes on a
 2-core CPU. On a GPU the train batch defaults to 12 (4 on CPU) and inference adds batch 64.
