@@ -8,6 +8,7 @@ Public API (imported lazily, so ``dnet_jax.data`` stays free of JAX):
 * ``dgc_scale``, ``dgc_scale_loss``, ``DGCResult``: DGC scale recovery (:mod:`dnet_jax.dgc`);
 * ``load_weights`` / ``save_weights``: DNet checkpoints or reference ``.pth`` folders.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -15,10 +16,15 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "make_predictor": "inference", "Predictor": "inference", "export_predictor": "inference",
+    "make_predictor": "inference",
+    "Predictor": "inference",
+    "export_predictor": "inference",
     "load_exported": "inference",
-    "dgc_scale": "dgc", "dgc_scale_loss": "dgc", "DGCResult": "dgc",
-    "load_weights": "weights", "save_weights": "weights",
+    "dgc_scale": "dgc",
+    "dgc_scale_loss": "dgc",
+    "DGCResult": "dgc",
+    "load_weights": "weights",
+    "save_weights": "weights",
 }
 
 __all__ = sorted(_LAZY)

@@ -24,6 +24,7 @@ calls, inputs on the device and the result blocked on. Sections (keys of the JSO
 ``--quick`` shrinks sizes and repeats (stated in ``config``) so it runs in a few minutes on a
 2-core CPU. On a GPU the train batch defaults to 12 (4 on CPU) and inference adds batch 64.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,10 +42,30 @@ from .camera import intrinsics
 
 # Targets on this project's 2-core CPU. No peer figure is printed: a PyTorch peer is measured
 # only in the same run, by experiments/torch_peer (see the README's speed section).
-TARGETS = {"depth_b1_192x640_ms": 93.0, "fraction_of_peak": 0.75, "dgc_375x1242_ms": 10.0,
-           "loaded_over_cached": 1.10, "gpu_images_per_s_b64_bf16": 3000.0, "gpu_train_samples_per_s_b12": 220.0}
-HLO_OPS = ("transpose", "pad", "concatenate", "copy", "reverse", "slice", "dynamic-slice",
-           "dynamic-update-slice", "gather", "scatter", "sort", "convolution", "dot", "fusion")
+TARGETS = {
+    "depth_b1_192x640_ms": 93.0,
+    "fraction_of_peak": 0.75,
+    "dgc_375x1242_ms": 10.0,
+    "loaded_over_cached": 1.10,
+    "gpu_images_per_s_b64_bf16": 3000.0,
+    "gpu_train_samples_per_s_b12": 220.0,
+}
+HLO_OPS = (
+    "transpose",
+    "pad",
+    "concatenate",
+    "copy",
+    "reverse",
+    "slice",
+    "dynamic-slice",
+    "dynamic-update-slice",
+    "gather",
+    "scatter",
+    "sort",
+    "convolution",
+    "dot",
+    "fusion",
+)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -56,6 +77,7 @@ def timed(fn, repeats: int, warmup: int = 2) -> dict:
     90th percentile, and the median process CPU time (all threads; on a shared machine
     ``cpu_ms / cores`` estimates the unloaded latency better than wall time)."""
     import jax
+
     for _ in range(warmup):
         jax.block_until_ready(fn())
     ts, cs = [], []
@@ -65,9 +87,13 @@ def timed(fn, repeats: int, warmup: int = 2) -> dict:
         ts.append(time.perf_counter() - t)
         cs.append(time.process_time() - c)
     ms = np.asarray(ts) * 1e3
-    return {"median_ms": round(float(np.median(ms)), 3), "min_ms": round(float(ms.min()), 3),
-            "p90_ms": round(float(np.percentile(ms, 90)), 3),
-            "cpu_ms": round(float(np.median(cs)) * 1e3, 3), "runs": len(ts)}
+    return {
+        "median_ms": round(float(np.median(ms)), 3),
+        "min_ms": round(float(ms.min()), 3),
+        "p90_ms": round(float(np.percentile(ms, 90)), 3),
+        "cpu_ms": round(float(np.median(cs)) * 1e3, 3),
+        "runs": len(ts),
+    }
 
 
 def cpu_model() -> str:
@@ -83,25 +109,37 @@ def cpu_model() -> str:
 
 def machine_info() -> dict:
     import jax
+
     d = jax.devices()[0]
-    return {"backend": jax.default_backend(), "device_kind": d.device_kind, "device_count": jax.device_count(),
-            "jax": jax.__version__, "cpu": cpu_model(), "cores": os.cpu_count(),
-            "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "load_average_before": [round(v, 2) for v in os.getloadavg()]}
+    return {
+        "backend": jax.default_backend(),
+        "device_kind": d.device_kind,
+        "device_count": jax.device_count(),
+        "jax": jax.__version__,
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_average_before": [round(v, 2) for v in os.getloadavg()],
+    }
 
 
 def matmul_peak(n: int = 2048, repeats: int = 10) -> dict:
     """f32 (n×n)@(n×n) GFLOP/s = 2n³ / t; ``peak_gflops`` from the fastest call."""
     import jax
     import jax.numpy as jnp
+
     rng = np.random.default_rng(0)
     a = jnp.asarray(rng.standard_normal((n, n)), jnp.float32)
     b = jnp.asarray(rng.standard_normal((n, n)), jnp.float32)
     f = jax.jit(jnp.matmul).lower(a, b).compile()
     t = timed(lambda: f(a, b), repeats)
-    flops = 2.0 * n ** 3
-    return {"n": n, "peak_gflops": round(flops / t["min_ms"] / 1e6, 1),
-            "median_gflops": round(flops / t["median_ms"] / 1e6, 1), **t}
+    flops = 2.0 * n**3
+    return {
+        "n": n,
+        "peak_gflops": round(flops / t["min_ms"] / 1e6, 1),
+        "median_gflops": round(flops / t["median_ms"] / 1e6, 1),
+        **t,
+    }
 
 
 def flops_of(compiled) -> float:
@@ -122,13 +160,28 @@ def memory_of(compiled) -> dict:
     m = compiled.memory_analysis()
     if m is None:
         return {}
-    mib = lambda v: round(v / 2 ** 20, 2)
-    fields = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
-              "temp_size_in_bytes", "generated_code_size_in_bytes")
+
+    def mib(v):
+        return round(v / 2**20, 2)
+
+    fields = (
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "alias_size_in_bytes",
+        "temp_size_in_bytes",
+        "generated_code_size_in_bytes",
+    )
     out = {f.replace("_size_in_bytes", "_mib"): mib(getattr(m, f, 0)) for f in fields}
-    buffers = m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes
+    buffers = (
+        m.argument_size_in_bytes
+        + m.output_size_in_bytes
+        - m.alias_size_in_bytes
+        + m.temp_size_in_bytes
+    )
     xla_peak = getattr(m, "peak_memory_in_bytes", 0) or 0
-    out.update(buffers_mib=mib(buffers), xla_peak_mib=mib(xla_peak), peak_mib=mib(max(buffers, xla_peak)))
+    out.update(
+        buffers_mib=mib(buffers), xla_peak_mib=mib(xla_peak), peak_mib=mib(max(buffers, xla_peak))
+    )
     return out
 
 
@@ -141,8 +194,11 @@ def hlo_census(text: str) -> dict:
     """
     total = {op: 0 for op in HLO_OPS}
     unfused = {op: 0 for op in HLO_OPS}
-    pat = re.compile(r"=\s+[^=]*?\s(" + "|".join(re.escape(o) for o in sorted(HLO_OPS, key=len, reverse=True))
-                     + r")\(")
+    pat = re.compile(
+        r"=\s+[^=]*?\s("
+        + "|".join(re.escape(o) for o in sorted(HLO_OPS, key=len, reverse=True))
+        + r")\("
+    )
     fused = False
     for line in text.splitlines():
         if line and not line[0].isspace() and line.rstrip().endswith("{"):
@@ -154,8 +210,10 @@ def hlo_census(text: str) -> dict:
             total[m.group(1)] += 1
             if not fused:
                 unfused[m.group(1)] += 1
-    return {"total": {k: v for k, v in total.items() if v},
-            "unfused": {k: v for k, v in unfused.items() if v}}
+    return {
+        "total": {k: v for k, v in total.items() if v},
+        "unfused": {k: v for k, v in unfused.items() if v},
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,22 +225,30 @@ def depth_model(num_layers: int = 18, precision: str = "f32"):
     import jax
     from .config import Config
     from .networks import Networks
+
     cfg = Config(num_layers=num_layers, weights_init="scratch", precision=precision)
     nets = Networks(cfg)
     return nets, jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
 
 
-def depth_inference(height: int, width: int, batches, repeats: int, peak_gflops: float,
-                    precision: str = "f32") -> dict:
+def depth_inference(
+    height: int, width: int, batches, repeats: int, peak_gflops: float, precision: str = "f32"
+) -> dict:
     """Latency and achieved GFLOP/s of ``Networks.depth`` (eval mode) per batch size."""
     import jax
     import jax.numpy as jnp
+
     nets, variables = depth_model(precision=precision)
     variables = jax.device_put(variables)
     fwd = jax.jit(lambda v, x: nets.depth(v, x, train=False))
     rng = np.random.default_rng(0)
-    out = {"height": height, "width": width, "precision": precision, "model": "ResNet-18 DCP",
-           "batches": {}}
+    out = {
+        "height": height,
+        "width": width,
+        "precision": precision,
+        "model": "ResNet-18 DCP",
+        "batches": {},
+    }
     for b in batches:
         x = jnp.asarray(rng.uniform(size=(b, height, width, 3)), jnp.float32)
         t0 = time.perf_counter()
@@ -190,9 +256,14 @@ def depth_inference(height: int, width: int, batches, repeats: int, peak_gflops:
         compile_s = time.perf_counter() - t0
         flops = flops_of(compiled)
         t = timed(lambda: compiled(variables, x), max(3, repeats // max(1, b // 2)))
-        rec = {**t, "compile_s": round(compile_s, 2), "ms_per_image": round(t["median_ms"] / b, 3),
-               "images_per_s": round(b * 1e3 / t["median_ms"], 2),
-               "flops_per_image": flops / b, "achieved_gflops": round(flops / t["median_ms"] / 1e6, 1)}
+        rec = {
+            **t,
+            "compile_s": round(compile_s, 2),
+            "ms_per_image": round(t["median_ms"] / b, 3),
+            "images_per_s": round(b * 1e3 / t["median_ms"], 2),
+            "flops_per_image": flops / b,
+            "achieved_gflops": round(flops / t["median_ms"] / 1e6, 1),
+        }
         if peak_gflops:
             rec["fraction_of_peak"] = round(rec["achieved_gflops"] / peak_gflops, 3)
         out["batches"][str(b)] = rec
@@ -201,12 +272,14 @@ def depth_inference(height: int, width: int, batches, repeats: int, peak_gflops:
 
 def reflect_pad1(x):
     import jax.numpy as jnp
+
     return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
 
 
 def up2(x):
     """Nearest ×2 of (B, H, W, C) by repeat (materialised)."""
     import jax.numpy as jnp
+
     return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
 
 
@@ -223,8 +296,9 @@ def naive_decoder(dec_params: dict, feats, dcp: bool = True):
     def conv(name, x):
         p = dec_params[name]
         k = p["kernel"].astype(x.dtype)
-        y = lax.conv_general_dilated(reflect_pad1(x), k, (1, 1), "VALID",
-                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        y = lax.conv_general_dilated(
+            reflect_pad1(x), k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
         return y + p["bias"].astype(x.dtype)
 
     x, trunk = feats[-1], {}
@@ -249,23 +323,38 @@ def layout_comparison(height: int, width: int, repeats: int) -> dict:
     """Shipped decoder vs the naive form, batch 1, same weights: latency, agreement, HLO census."""
     import jax
     import jax.numpy as jnp
+
     nets, variables = depth_model()
     variables = jax.device_put(variables)
     x = jnp.asarray(np.random.default_rng(1).uniform(size=(1, height, width, 3)), jnp.float32)
-    enc = jax.jit(lambda v, x: nets.encoder.apply({"params": v["params"]["depth"]["encoder"],
-                                                   "batch_stats": v["batch_stats"]["depth"]["encoder"]},
-                                                  x, train=False))
+    enc = jax.jit(
+        lambda v, x: nets.encoder.apply(
+            {
+                "params": v["params"]["depth"]["encoder"],
+                "batch_stats": v["batch_stats"]["depth"]["encoder"],
+            },
+            x,
+            train=False,
+        )
+    )
     feats = jax.block_until_ready(enc(variables, x))
     dec_p = variables["params"]["depth"]["decoder"]
-    shipped = jax.jit(lambda p, f: nets.decoder.apply({"params": p}, f)).lower(dec_p, feats).compile()
+    shipped = (
+        jax.jit(lambda p, f: nets.decoder.apply({"params": p}, f)).lower(dec_p, feats).compile()
+    )
     naive = jax.jit(naive_decoder).lower(dec_p, feats).compile()
     full_new = jax.jit(lambda v, x: nets.depth(v, x)).lower(variables, x).compile()
-    full_old = jax.jit(lambda v, x: naive_decoder(v["params"]["depth"]["decoder"], enc(v, x))
-                       ).lower(variables, x).compile()
+    full_old = (
+        jax.jit(lambda v, x: naive_decoder(v["params"]["depth"]["decoder"], enc(v, x)))
+        .lower(variables, x)
+        .compile()
+    )
     a, b = shipped(dec_p, feats), naive(dec_p, feats)
     diff = max(float(jnp.max(jnp.abs(p - q))) for p, q in zip(a, b))
     return {
-        "height": height, "width": width, "batch": 1,
+        "height": height,
+        "width": width,
+        "batch": 1,
         "decoder_naive": timed(lambda: naive(dec_p, feats), repeats),
         "decoder_shipped": timed(lambda: shipped(dec_p, feats), repeats),
         "depth_net_naive_decoder": timed(lambda: full_old(variables, x), repeats),
@@ -295,15 +384,19 @@ def dgc_latency(sizes, repeats: int) -> dict:
     """``dgc.dgc_scale`` latency (batch 1) per size; the recovered scale should be ≈ 1."""
     import jax
     from . import dgc
+
     out = {}
     for h, w in sizes:
         d, K = road_depth(h, w)
         d = jax.device_put(d)
         t0 = time.perf_counter()
         r = jax.block_until_ready(dgc.dgc_scale(d, K, 1.65))
-        rec = {"compile_s": round(time.perf_counter() - t0, 2),
-               **timed(lambda: dgc.dgc_scale(d, K, 1.65), repeats),
-               "scale": round(float(r.scale[0]), 5), "ground_ratio": round(float(r.ground_ratio[0]), 4)}
+        rec = {
+            "compile_s": round(time.perf_counter() - t0, 2),
+            **timed(lambda: dgc.dgc_scale(d, K, 1.65), repeats),
+            "scale": round(float(r.scale[0]), 5),
+            "ground_ratio": round(float(r.ground_ratio[0]), 4),
+        }
         out[f"{h}x{w}"] = rec
     return out
 
@@ -315,17 +408,27 @@ def dgc_latency(sizes, repeats: int) -> dict:
 def synthetic_batch(batch: int, height: int, width: int, frames: int = 3, seed: int = 0) -> dict:
     """A pipeline-shaped batch: smooth random frames, 4-scale pyramids, average KITTI K per scale."""
     import cv2
+
     rng = np.random.default_rng(seed)
     out = {}
     full = np.empty((batch, frames, height, width, 3), np.float32)
     for b in range(batch):
         for f in range(frames):
-            full[b, f] = cv2.resize(rng.random((height // 8, width // 8, 3), np.float32), (width, height))
+            full[b, f] = cv2.resize(
+                rng.random((height // 8, width // 8, 3), np.float32), (width, height)
+            )
     out["color_aug"] = full
     for s in range(4):
-        h, w = height // 2 ** s, width // 2 ** s
-        out[f"color_{s}"] = np.stack([[cv2.resize(full[b, f], (w, h), interpolation=cv2.INTER_AREA)
-                                       for f in range(frames)] for b in range(batch)])
+        h, w = height // 2**s, width // 2**s
+        out[f"color_{s}"] = np.stack(
+            [
+                [
+                    cv2.resize(full[b, f], (w, h), interpolation=cv2.INTER_AREA)
+                    for f in range(frames)
+                ]
+                for b in range(batch)
+            ]
+        )
         K = intrinsics(h, w, homogeneous=True)
         out[f"K_{s}"] = np.broadcast_to(K, (batch, 4, 4)).copy()
     out["stereo_T"] = np.broadcast_to(np.eye(4, dtype=np.float32), (batch, 4, 4)).copy()
@@ -335,15 +438,28 @@ def synthetic_batch(batch: int, height: int, width: int, frames: int = 3, seed: 
 class TrainBench:
     """A compiled train step of a scratch config at (height, width, batch) and its state."""
 
-    def __init__(self, height: int, width: int, batch: int, dgc_loss_weight: float = 0.0,
-                 precision: str = "f32"):
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        batch: int,
+        dgc_loss_weight: float = 0.0,
+        precision: str = "f32",
+    ):
         import jax
         from .config import Config
         from .networks import Networks
         from .train_state import create_state, make_optimizer
         from .train_step import compile_train_step, make_mesh, replicate
-        self.cfg = Config(height=height, width=width, batch_size=batch, weights_init="scratch",
-                          dgc_loss_weight=dgc_loss_weight, precision=precision)
+
+        self.cfg = Config(
+            height=height,
+            width=width,
+            batch_size=batch,
+            weights_init="scratch",
+            dgc_loss_weight=dgc_loss_weight,
+            precision=precision,
+        )
         self.nets = Networks(self.cfg)
         self.tx = make_optimizer(self.cfg, 1000)
         devices = jax.devices()
@@ -357,6 +473,7 @@ class TrainBench:
 
     def shard(self, batch: dict) -> dict:
         from .train_step import shard_batch
+
         return shard_batch(batch, self.mesh)
 
     def compile(self, gb: dict) -> float:
@@ -369,8 +486,14 @@ class TrainBench:
         return self.metrics["loss"]
 
 
-def train_step_bench(height: int, width: int, batch: int, repeats: int, dgc_weights=(0.0, 0.1),
-                     precision: str = "f32") -> tuple[dict, TrainBench]:
+def train_step_bench(
+    height: int,
+    width: int,
+    batch: int,
+    repeats: int,
+    dgc_weights=(0.0, 0.1),
+    precision: str = "f32",
+) -> tuple[dict, TrainBench]:
     """samples/s of the train step on a cached batch, per DGC loss weight, with memory analysis.
 
     Returns the result and the compiled bench of the first weight (reused by the pipeline section).
@@ -383,8 +506,13 @@ def train_step_bench(height: int, width: int, batch: int, repeats: int, dgc_weig
         gb = tb.shard(host)
         compile_s = tb.compile(gb)
         t = timed(lambda: tb.step(gb), repeats, warmup=2)
-        rec = {**t, "compile_s": round(compile_s, 2), "samples_per_s": round(batch * 1e3 / t["median_ms"], 3),
-               "memory": memory_of(tb.compiled), "loss": float(tb.step(gb))}
+        rec = {
+            **t,
+            "compile_s": round(compile_s, 2),
+            "samples_per_s": round(batch * 1e3 / t["median_ms"], 3),
+            "memory": memory_of(tb.compiled),
+            "loss": float(tb.step(gb)),
+        }
         if "dgc_loss" in tb.metrics:  # 0 while the network sees no ground (e.g. at random init)
             rec["dgc_loss"] = float(tb.metrics["dgc_loss"])
         out["runs"][f"dgc_loss_weight={w:g}"] = rec
@@ -401,14 +529,19 @@ def loss_path_census(height: int, width: int, batch: int) -> dict:
     from . import losses
     from .config import Config
     from .train_step import loss_config
+
     host = synthetic_batch(batch, height, width)
     cfg = loss_config(Config(height=height, width=width))
     disps = [jnp.full((batch, height >> s, width >> s, 1), 0.1, jnp.float32) for s in range(4)]
     poses = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (batch, 2, 4, 4))
     colors = [jnp.asarray(host[f"color_{s}"]) for s in range(4)]
     Ks = [jnp.asarray(host[f"K_{s}"]) for s in range(4)]
-    f = jax.jit(jax.value_and_grad(lambda d, p: losses.total_loss(d, colors, p, Ks, jax.random.PRNGKey(0),
-                                                                  cfg)[0], argnums=(0, 1)))
+    f = jax.jit(
+        jax.value_and_grad(
+            lambda d, p: losses.total_loss(d, colors, p, Ks, jax.random.PRNGKey(0), cfg)[0],
+            argnums=(0, 1),
+        )
+    )
     compiled = f.lower(disps, poses).compile()
     return {"height": height, "width": width, "batch": batch, "hlo": hlo_census(compiled.as_text())}
 
@@ -423,16 +556,30 @@ def pipeline_dataset(height: int, width: int, cache: str, native=(375, 1242), fr
     from .data.kitti import KITTIRAWDataset
     from .data.splits import read_split
     from .data.synthetic import ensure_dataset
+
     root = ensure_dataset(cache, drives=2, frames=frames, height=native[0], width=native[1], seed=0)
     lines = read_split(Path(root) / "splits", "synthetic", "train")
-    return KITTIRAWDataset(root, lines, height, width, frame_ids=(0, -1, 1), num_scales=4, is_train=True,
-                           img_ext=".jpg", load_depth=False, skip_bad=True)
+    return KITTIRAWDataset(
+        root,
+        lines,
+        height,
+        width,
+        frame_ids=(0, -1, 1),
+        num_scales=4,
+        is_train=True,
+        img_ext=".jpg",
+        load_depth=False,
+        skip_bad=True,
+    )
 
 
 def loader_batches(ds, batch: int, workers: int):
     """Endless batches of a shuffled ``Loader`` over ``ds`` (epochs chained)."""
     from .data.pipeline import Loader
-    loader = Loader(ds, batch, shuffle=True, seed=0, num_workers=workers, prefetch=max(2, workers // 2))
+
+    loader = Loader(
+        ds, batch, shuffle=True, seed=0, num_workers=workers, prefetch=max(2, workers // 2)
+    )
     epoch = 0
     while True:
         loader.set_epoch(epoch)
@@ -458,13 +605,19 @@ def cpu_ms_per_sample(ds, n: int = 24) -> float:
     return 1000 * (time.process_time() - t) / n
 
 
-def input_pipeline(ds, batch: int, workers: int, batches: int, train: TrainBench | None,
-                   steps: int) -> dict:
+def input_pipeline(
+    ds, batch: int, workers: int, batches: int, train: TrainBench | None, steps: int
+) -> dict:
     """Loader samples/s alone, and train-step time fed by the loader vs on a cached batch."""
-    out = {"num_workers": workers, "batch": batch, "samples": len(ds), "batches": batches,
-           "source": "synthetic KITTI-layout jpg 375x1242",
-           "samples_per_s": round(loader_samples_per_s(ds, batch, workers, batches), 2),
-           "cpu_ms_per_sample": round(cpu_ms_per_sample(ds, 8), 2)}
+    out = {
+        "num_workers": workers,
+        "batch": batch,
+        "samples": len(ds),
+        "batches": batches,
+        "source": "synthetic KITTI-layout jpg 375x1242",
+        "samples_per_s": round(loader_samples_per_s(ds, batch, workers, batches), 2),
+        "cpu_ms_per_sample": round(cpu_ms_per_sample(ds, 8), 2),
+    }
     if train is None:
         return out
     it = loader_batches(ds, batch, workers)
@@ -477,9 +630,14 @@ def input_pipeline(ds, batch: int, workers: int, batches: int, train: TrainBench
         return train.step(train.shard(next(it)))
 
     t_loaded = timed(loaded, steps, warmup=1)
-    out.update({"train_step_cached_ms": t_cached["median_ms"], "train_step_loaded_ms": t_loaded["median_ms"],
-                "loaded_over_cached": round(t_loaded["median_ms"] / t_cached["median_ms"], 3),
-                "train_steps": steps})
+    out.update(
+        {
+            "train_step_cached_ms": t_cached["median_ms"],
+            "train_step_loaded_ms": t_loaded["median_ms"],
+            "loaded_over_cached": round(t_loaded["median_ms"] / t_cached["median_ms"], 3),
+            "train_steps": steps,
+        }
+    )
     return out
 
 
@@ -489,25 +647,34 @@ def input_pipeline(ds, batch: int, workers: int, batches: int, train: TrainBench
 def plan(args) -> dict:
     """Sizes, batches and repeats of this run (``--quick`` shrinks them)."""
     import jax
+
     gpu = jax.default_backend() != "cpu"
     q = args.quick
     return {
-        "quick": q, "precision": args.precision,
-        "matmul_n": 1024 if q else 2048, "matmul_repeats": 5 if q else 10,
-        "inference_hw": (192, 640), "inference_batches": [1, 8] + ([64] if gpu else []),
+        "quick": q,
+        "precision": args.precision,
+        "matmul_n": 1024 if q else 2048,
+        "matmul_repeats": 5 if q else 10,
+        "inference_hw": (192, 640),
+        "inference_batches": [1, 8] + ([64] if gpu else []),
         "inference_repeats": 5 if q else 20,
-        "layout_hw": (64, 192) if q else (192, 640), "layout_repeats": 5 if q else 20,
-        "dgc_sizes": [(375, 1242), (192, 640)], "dgc_repeats": 10 if q else 30,
-        "train_hw": (96, 320) if q else (192, 640), "train_batch": args.train_batch or (12 if gpu else (2 if q else 4)),
-        "train_repeats": 3 if q else 8, "dgc_loss_weights": [0.0, args.dgc_loss_weight],
+        "layout_hw": (64, 192) if q else (192, 640),
+        "layout_repeats": 5 if q else 20,
+        "dgc_sizes": [(375, 1242), (192, 640)],
+        "dgc_repeats": 10 if q else 30,
+        "train_hw": (96, 320) if q else (192, 640),
+        "train_batch": args.train_batch or (12 if gpu else (2 if q else 4)),
+        "train_repeats": 3 if q else 8,
+        "dgc_loss_weights": [0.0, args.dgc_loss_weight],
         "loss_census_hw": (64, 192) if q else (192, 640),
-        "pipeline_workers": args.workers or os.cpu_count() or 1, "pipeline_batches": 4 if q else 20,
-        "pipeline_train_steps": 3 if q else 8, "pipeline_frames": 6 if q else 20,
+        "pipeline_workers": args.workers or os.cpu_count() or 1,
+        "pipeline_batches": 4 if q else 20,
+        "pipeline_train_steps": 3 if q else 8,
+        "pipeline_frames": 6 if q else 20,
     }
 
 
 def run(args) -> dict:
-    import jax
     p = plan(args)
     res = {"benchmark": "dnet_jax", "machine": machine_info(), "config": p, "targets": TARGETS}
     t_all = time.perf_counter()
@@ -517,8 +684,9 @@ def run(args) -> dict:
         res["matmul_peak"] = matmul_peak(p["matmul_n"], p["matmul_repeats"])
         peak = res["matmul_peak"]["peak_gflops"]
     if "inference" in sections:
-        res["depth_inference"] = depth_inference(*p["inference_hw"], p["inference_batches"],
-                                                 p["inference_repeats"], peak, args.precision)
+        res["depth_inference"] = depth_inference(
+            *p["inference_hw"], p["inference_batches"], p["inference_repeats"], peak, args.precision
+        )
     if "layout" in sections:
         res["layout"] = layout_comparison(*p["layout_hw"], p["layout_repeats"])
         res["layout"]["hlo_loss_and_warp_grad"] = loss_path_census(*p["loss_census_hw"], 2)
@@ -526,13 +694,24 @@ def run(args) -> dict:
         res["dgc"] = dgc_latency(p["dgc_sizes"], p["dgc_repeats"])
     tb = None
     if "train" in sections:
-        res["train_step"], tb = train_step_bench(*p["train_hw"], p["train_batch"], p["train_repeats"],
-                                                 tuple(p["dgc_loss_weights"]), args.precision)
+        res["train_step"], tb = train_step_bench(
+            *p["train_hw"],
+            p["train_batch"],
+            p["train_repeats"],
+            tuple(p["dgc_loss_weights"]),
+            args.precision,
+        )
     if "pipeline" in sections:
         ds = pipeline_dataset(*p["train_hw"], args.cache, frames=p["pipeline_frames"])
         tb = tb or TrainBench(*p["train_hw"], p["train_batch"], 0.0, args.precision)
-        res["input_pipeline"] = input_pipeline(ds, p["train_batch"], p["pipeline_workers"], p["pipeline_batches"],
-                                               tb, p["pipeline_train_steps"])
+        res["input_pipeline"] = input_pipeline(
+            ds,
+            p["train_batch"],
+            p["pipeline_workers"],
+            p["pipeline_batches"],
+            tb,
+            p["pipeline_train_steps"],
+        )
     res["summary"] = summary(res)
     res["machine"]["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
     res["wall_s"] = round(time.perf_counter() - t_all, 1)
@@ -563,20 +742,42 @@ def summary(res: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dnet_jax.bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="CI-sized run (smaller sizes, fewer repeats)")
-    ap.add_argument("--precision", default="f32", choices=["f32", "bf16"],
-                    help="compute precision of inference and train step (bf16: GPU)")
-    ap.add_argument("--train_batch", type=int, default=0, help="train batch (default 4 CPU / 12 GPU; quick 2)")
-    ap.add_argument("--dgc_loss_weight", type=float, default=0.1, help="DGC loss weight of the 'with DGC' run")
+    ap = argparse.ArgumentParser(
+        prog="python -m dnet_jax.bench", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="CI-sized run (smaller sizes, fewer repeats)"
+    )
+    ap.add_argument(
+        "--precision",
+        default="f32",
+        choices=["f32", "bf16"],
+        help="compute precision of inference and train step (bf16: GPU)",
+    )
+    ap.add_argument(
+        "--train_batch", type=int, default=0, help="train batch (default 4 CPU / 12 GPU; quick 2)"
+    )
+    ap.add_argument(
+        "--dgc_loss_weight", type=float, default=0.1, help="DGC loss weight of the 'with DGC' run"
+    )
     ap.add_argument("--workers", type=int, default=0, help="loader threads (default: cpu count)")
-    ap.add_argument("--only", nargs="+", choices=["matmul", "inference", "layout", "dgc", "train", "pipeline"],
-                    help="run only these sections")
-    ap.add_argument("--cache", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "dnet_jax_bench_data"),
-                    help="folder of the cached synthetic 375x1242 drive for the pipeline section")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        choices=["matmul", "inference", "layout", "dgc", "train", "pipeline"],
+        help="run only these sections",
+    )
+    ap.add_argument(
+        "--cache",
+        default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "dnet_jax_bench_data"),
+        help="folder of the cached synthetic 375x1242 drive for the pipeline section",
+    )
     args = ap.parse_args(argv)
-    for flag, ok in (("train_batch", args.train_batch >= 0), ("workers", args.workers >= 0),
-                     ("dgc_loss_weight", args.dgc_loss_weight > 0)):
+    for flag, ok in (
+        ("train_batch", args.train_batch >= 0),
+        ("workers", args.workers >= 0),
+        ("dgc_loss_weight", args.dgc_loss_weight > 0),
+    ):
         if not ok:
             need = "> 0" if flag == "dgc_loss_weight" else ">= 0 (0 = default)"
             print(f"error: --{flag} {getattr(args, flag)} must be {need}", file=sys.stderr)

@@ -7,6 +7,7 @@ Monodepth2 (and DNet) use one K for every KITTI frame, normalised by the image s
 
 so that at a size (H, W) ``K = diag(W, H, 1) · K_norm`` (row 0 × W, row 1 × H). Numpy only.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,8 +16,14 @@ import numpy as np
 MONODEPTH2_K_NORMALISED = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]])
 
 
-def intrinsics(height: float, width: float, K_norm: np.ndarray = MONODEPTH2_K_NORMALISED, *,
-               homogeneous: bool = False, dtype=np.float32) -> np.ndarray:
+def intrinsics(
+    height: float,
+    width: float,
+    K_norm: np.ndarray = MONODEPTH2_K_NORMALISED,
+    *,
+    homogeneous: bool = False,
+    dtype=np.float32,
+) -> np.ndarray:
     """``K = diag(W, H, 1) · K_norm`` in pixels of (height, width).
 
     Args:

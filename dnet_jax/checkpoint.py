@@ -13,6 +13,7 @@ Crash safety of the bookkeeping around that rename:
 * the temporary directories of saves that a kill interrupted are removed when the next
   ``Checkpointer`` opens the directory, so repeated kills do not fill the disk.
 """
+
 from __future__ import annotations
 
 import logging
@@ -69,6 +70,7 @@ def load_weights_checked(path, *args, flag: str = "--load_weights_folder", **kwa
     """``weights.load_weights`` whose every failure is a one-line ``WeightsLoadError`` naming
     ``path`` (``FileNotFoundError`` stays itself): what the command lines call."""
     from .weights import load_weights
+
     try:
         return load_weights(path, *args, **kwargs)
     except FileNotFoundError as e:
@@ -108,7 +110,9 @@ def _settle_writers(before: set, timeout: float = 120.0) -> None:
 
 
 TRASH_SUBDIR = "_deleted"  # retention renames old steps here before deleting them
-TMP_MARK = ".orbax-checkpoint-tmp"  # orbax's temporary step directories: <step>.orbax-checkpoint-tmp-*
+TMP_MARK = (
+    ".orbax-checkpoint-tmp"  # orbax's temporary step directories: <step>.orbax-checkpoint-tmp-*
+)
 
 
 class Checkpointer:
@@ -128,12 +132,17 @@ class Checkpointer:
         pid = jax.process_index()
         self.writer = pid == 0
         mp = ocp.options.MultiprocessingOptions(primary_host=pid, active_processes={pid})
-        options = ocp.CheckpointManagerOptions(multiprocessing_options=mp, read_only=not self.writer,
-                                               max_to_keep=keep, create=self.writer,
-                                               enable_async_checkpointing=False,
-                                               todelete_subdir=TRASH_SUBDIR)
-        self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                             item_names=("state", "meta"))
+        options = ocp.CheckpointManagerOptions(
+            multiprocessing_options=mp,
+            read_only=not self.writer,
+            max_to_keep=keep,
+            create=self.writer,
+            enable_async_checkpointing=False,
+            todelete_subdir=TRASH_SUBDIR,
+        )
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=options, item_names=("state", "meta")
+        )
 
     def steps(self) -> list[int]:
         self.manager.reload()
@@ -146,14 +155,20 @@ class Checkpointer:
         state = jax.device_get(state)
         before = set(threading.enumerate())
         try:
-            self.manager.save(int(step), args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
+            self.manager.save(
+                int(step),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+                ),
+                force=True,
+            )
             self.manager.wait_until_finished()
         except Exception as e:  # disk full, permissions, ...: keep what is already on disk
             silence_abandoned_reads()
             _settle_writers(before)
-            raise CheckpointError(f"saving checkpoint step {step} under {self.directory} failed: "
-                                  f"{first_line(e)}") from e
+            raise CheckpointError(
+                f"saving checkpoint step {step} under {self.directory} failed: {first_line(e)}"
+            ) from e
         if jax.process_index() == 0:  # steps retired by ``keep`` were renamed here, whole
             shutil.rmtree(self.directory / TRASH_SUBDIR, ignore_errors=True)
 
@@ -162,13 +177,20 @@ class Checkpointer:
         for step in reversed(self.steps()):
             try:
                 verify_readable(self.directory / str(step) / "state")
-                out = self.manager.restore(step, args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()))
+                out = self.manager.restore(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()
+                    ),
+                )
                 return out["state"], dict(out["meta"]), step
             except Exception as e:
                 silence_abandoned_reads()
-                print(f"warning: checkpoint step {step} under {self.directory} is unreadable "
-                      f"({first_line(e)[:200]}); trying the previous one", file=sys.stderr)
+                print(
+                    f"warning: checkpoint step {step} under {self.directory} is unreadable "
+                    f"({first_line(e)[:200]}); trying the previous one",
+                    file=sys.stderr,
+                )
         return None
 
     def close(self) -> None:

@@ -1,5 +1,6 @@
 """Command-line plumbing shared by the evaluation entry points: a parser whose usage errors are
 one line (exit 2), built from the fields of a config dataclass."""
+
 from __future__ import annotations
 
 import argparse
@@ -15,8 +16,9 @@ class OneLineParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def parser_from_dataclass(cls, prog: str, description: str, help: dict,
-                          choices: dict | None = None) -> argparse.ArgumentParser:
+def parser_from_dataclass(
+    cls, prog: str, description: str, help: dict, choices: dict | None = None
+) -> argparse.ArgumentParser:
     """One ``--<field>`` per dataclass field: booleans are ``store_true`` flags, the rest take
     the field's type and default; ``help[name]`` documents each, ``choices[name]`` restricts it."""
     p = OneLineParser(prog=prog, description=description)
@@ -26,6 +28,11 @@ def parser_from_dataclass(cls, prog: str, description: str, help: dict,
         if isinstance(f.default, bool):
             p.add_argument(flag, action="store_true", help=help[f.name])
         else:
-            p.add_argument(flag, type=type(f.default), default=f.default, help=help[f.name],
-                           choices=choices.get(f.name))
+            p.add_argument(
+                flag,
+                type=type(f.default),
+                default=f.default,
+                help=help[f.name],
+                choices=choices.get(f.name),
+            )
     return p

@@ -4,6 +4,7 @@ Flag names and defaults follow Monodepth2/DNet (``options.py``) so their users s
 relearning. Flags new here are marked "new" in their help. ``Config.from_args(argv)`` parses and
 validates; ``ConfigError`` carries one line that names the flag and the bad value.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -12,7 +13,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-DEFAULT_DATA_ROOT = Path(os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic"))
+DEFAULT_DATA_ROOT = Path(
+    os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic")
+)
 IMAGENET_ENV = "DNET_JAX_IMAGENET_WEIGHTS"  # a local torchvision file, or a folder holding it
 IMAGENET_CACHE_ENV = "DNET_JAX_IMAGENET_CACHE"  # where downloaded ImageNet files are kept
 IMAGENET_URL_ENV = "DNET_JAX_IMAGENET_URL"  # where they are downloaded from
@@ -35,41 +38,68 @@ def _f(default, help: str, **kw) -> Any:
 @dataclasses.dataclass(frozen=True)
 class Config:
     # --- data and run -------------------------------------------------------------------------
-    data_path: str = _f("", "dataset root (default: the synthetic set under $DNET_JAX_DATA or "
-                            "~/.cache/dnet_jax/synthetic, generated when absent)")
+    data_path: str = _f(
+        "",
+        "dataset root (default: the synthetic set under $DNET_JAX_DATA or "
+        "~/.cache/dnet_jax/synthetic, generated when absent)",
+    )
     log_dir: str = _f(str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>")
     model_name: str = _f("mdp", "the name of the folder to save the model in")
-    split: str = _f("", "training split (default: 'synthetic' for --dataset synthetic, else eigen_zhou)",
-                    choices=["", "eigen_zhou", "eigen_full", "odom", "benchmark", "synthetic"])
-    splits_dir: str = _f("", "new: folder of split files (default: <data_path>/splits for synthetic, "
-                             "else ./splits as fetched by `python -m dnet_jax.data.splits --download`)")
-    dataset: str = _f("synthetic", "dataset to train on", choices=["synthetic", "kitti", "kitti_odom"])
+    split: str = _f(
+        "",
+        "training split (default: 'synthetic' for --dataset synthetic, else eigen_zhou)",
+        choices=["", "eigen_zhou", "eigen_full", "odom", "benchmark", "synthetic"],
+    )
+    splits_dir: str = _f(
+        "",
+        "new: folder of split files (default: <data_path>/splits for synthetic, "
+        "else ./splits as fetched by `python -m dnet_jax.data.splits --download`)",
+    )
+    dataset: str = _f(
+        "synthetic", "dataset to train on", choices=["synthetic", "kitti", "kitti_odom"]
+    )
     png: bool = _f(False, "if set, trains from raw KITTI png files (instead of jpgs)")
     height: int = _f(192, "input image height (multiple of 32)")
     width: int = _f(640, "input image width (multiple of 32)")
-    use_calib_intrinsics: bool = _f(False, "new: use each drive's P_rect instead of the average KITTI K")
-    resize_filter: str = _f("", "new: how frames are resized: area (cv2 INTER_AREA) or lanczos "
-                                "(PIL's antialiased Lanczos, each scale from the one above, as "
-                                "the reference's loader) (default: lanczos for --dataset kitti / "
-                                "kitti_odom, area for synthetic)",
-                            choices=["", "area", "lanczos"])
+    use_calib_intrinsics: bool = _f(
+        False, "new: use each drive's P_rect instead of the average KITTI K"
+    )
+    resize_filter: str = _f(
+        "",
+        "new: how frames are resized: area (cv2 INTER_AREA) or lanczos "
+        "(PIL's antialiased Lanczos, each scale from the one above, as "
+        "the reference's loader) (default: lanczos for --dataset kitti / "
+        "kitti_odom, area for synthetic)",
+        choices=["", "area", "lanczos"],
+    )
     # --- model --------------------------------------------------------------------------------
     num_layers: int = _f(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
-    weights_init: str = _f("", "pretrained (ImageNet encoders) or scratch (default: pretrained "
-                               "for --dataset kitti / kitti_odom, scratch for synthetic, so the "
-                               "default synthetic run needs no download)",
-                           choices=["", "pretrained", "scratch"])
-    imagenet_weights: str = _f("", f"new: local torchvision resnet{{N}}-*.pth, or a folder "
-                                   f"holding it, for pretrained (or ${IMAGENET_ENV}); without "
-                                   f"one, torchvision's file is downloaded once into "
-                                   f"${IMAGENET_CACHE_ENV} (default ~/.cache/dnet_jax/imagenet) "
-                                   f"from ${IMAGENET_URL_ENV} (default "
-                                   f"download.pytorch.org/models) and its sha256 checked; "
-                                   f"offline, training stops with an error")
-    baseline_multiscale: bool = _f(False, "use Monodepth2's baseline multi-scale decoder instead of DCP")
-    pose_model_type: str = _f("separate_resnet", "normal or shared",
-                              choices=["posecnn", "separate_resnet", "shared"])
-    pose_model_input: str = _f("pairs", "how many images the pose network gets", choices=["pairs", "all"])
+    weights_init: str = _f(
+        "",
+        "pretrained (ImageNet encoders) or scratch (default: pretrained "
+        "for --dataset kitti / kitti_odom, scratch for synthetic, so the "
+        "default synthetic run needs no download)",
+        choices=["", "pretrained", "scratch"],
+    )
+    imagenet_weights: str = _f(
+        "",
+        f"new: local torchvision resnet{{N}}-*.pth, or a folder "
+        f"holding it, for pretrained (or ${IMAGENET_ENV}); without "
+        f"one, torchvision's file is downloaded once into "
+        f"${IMAGENET_CACHE_ENV} (default ~/.cache/dnet_jax/imagenet) "
+        f"from ${IMAGENET_URL_ENV} (default "
+        f"download.pytorch.org/models) and its sha256 checked; "
+        f"offline, training stops with an error",
+    )
+    baseline_multiscale: bool = _f(
+        False, "use Monodepth2's baseline multi-scale decoder instead of DCP"
+    )
+    pose_model_type: str = _f(
+        "separate_resnet", "normal or shared", choices=["posecnn", "separate_resnet", "shared"]
+    )
+    pose_model_input: str = _f(
+        "pairs", "how many images the pose network gets", choices=["pairs", "all"]
+    )
     # --- loss ---------------------------------------------------------------------------------
     disparity_smoothness: float = _f(1e-3, "disparity smoothness weight λ")
     scales: tuple = _f((0, 1, 2, 3), "scales used in the loss", nargs="+", type=int)
@@ -80,35 +110,56 @@ class Config:
     avg_reprojection: bool = _f(False, "if set, uses average reprojection loss")
     disable_automasking: bool = _f(False, "if set, doesn't do auto-masking")
     no_ssim: bool = _f(False, "if set, disables ssim in the loss")
-    full_res_multiscale: bool = _f(False, "new: Monodepth2's loss on disparities upsampled to full "
-                                          "resolution (default: DNet's per-scale loss weighted v_s=1/2^s)")
+    full_res_multiscale: bool = _f(
+        False,
+        "new: Monodepth2's loss on disparities upsampled to full "
+        "resolution (default: DNet's per-scale loss weighted v_s=1/2^s)",
+    )
     dgc_loss_weight: float = _f(0.0, "new: weight of the DGC metric-scale loss (0 = off)")
     cam_height: float = _f(1.65, "new: real camera height h_R in metres, for the DGC loss")
-    dgc_loss_s_max_deg: float = _f(5.0, "new: ground-normal angle S_max (degrees) of the DGC loss's soft "
-                                         "ground weight (DGC scale recovery keeps the paper's 5)")
-    dgc_loss_scale_only: bool = _f(False, "new: the DGC loss's gradient rescales each frame's whole depth "
-                                          "map (not only its ground pixels)")
+    dgc_loss_s_max_deg: float = _f(
+        5.0,
+        "new: ground-normal angle S_max (degrees) of the DGC loss's soft "
+        "ground weight (DGC scale recovery keeps the paper's 5)",
+    )
+    dgc_loss_scale_only: bool = _f(
+        False,
+        "new: the DGC loss's gradient rescales each frame's whole depth "
+        "map (not only its ground pixels)",
+    )
     dgc_loss_min_ground_ratio: float = _f(
-        0.0103, "new: a frame enters the DGC loss only when its soft ground ratio reaches this "
-                "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
-                "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)")
+        0.0103,
+        "new: a frame enters the DGC loss only when its soft ground ratio reaches this "
+        "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
+        "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)",
+    )
     automask_warmup_steps: int = _f(
-        -1, "new: the first N steps train without auto-masking's identity candidates, then "
-            "with them (near zero motion they make any small pose lower the loss and lock a "
-            "pose net trained from scratch on a sideways translation; 0 = auto-mask from step "
-            f"0; -1, the default: {AUTOMASK_WARMUP_STEPS} for monocular training, 0 with "
-            "--use_stereo, whose stereo source already learns from step 0)")
-    pose_warmup_steps: int = _f(0, "new: for the first N steps only the pose network learns (depth "
-                                   "frozen), e.g. after loading an M+S model's weights")
+        -1,
+        "new: the first N steps train without auto-masking's identity candidates, then "
+        "with them (near zero motion they make any small pose lower the loss and lock a "
+        "pose net trained from scratch on a sideways translation; 0 = auto-mask from step "
+        f"0; -1, the default: {AUTOMASK_WARMUP_STEPS} for monocular training, 0 with "
+        "--use_stereo, whose stereo source already learns from step 0)",
+    )
+    pose_warmup_steps: int = _f(
+        0,
+        "new: for the first N steps only the pose network learns (depth "
+        "frozen), e.g. after loading an M+S model's weights",
+    )
     # --- optimisation -------------------------------------------------------------------------
     batch_size: int = _f(12, "batch size (global, over all devices and hosts)")
     learning_rate: float = _f(1e-4, "learning rate")
     num_epochs: int = _f(20, "number of epochs")
     scheduler_step_size: int = _f(15, "step size of the scheduler (epochs)")
     steps: int = _f(0, "new: total optimisation steps, overriding --num_epochs (0 = use epochs)")
-    seed: int = _f(0, "new: seed of every random choice (init, data order, augmentation, auto-mask noise)")
-    precision: str = _f("f32", "new: compute precision (bf16: bf16 compute, f32 params and loss)",
-                        choices=["f32", "bf16"])
+    seed: int = _f(
+        0, "new: seed of every random choice (init, data order, augmentation, auto-mask noise)"
+    )
+    precision: str = _f(
+        "f32",
+        "new: compute precision (bf16: bf16 compute, f32 params and loss)",
+        choices=["f32", "bf16"],
+    )
     # --- loading, logging, workers ------------------------------------------------------------
     load_weights_folder: str = _f("", "orbax checkpoint or folder of reference .pth files to load")
     models_to_load: tuple = _f(MODEL_PARTS, "models to load", nargs="+")
@@ -119,7 +170,9 @@ class Config:
     num_workers: int = _f(12, "number of dataloader workers (threads)")
     no_progress: bool = _f(False, "new: disable the progress bar")
     # --- distributed --------------------------------------------------------------------------
-    coordinator_address: str = _f("", "new: host:port of process 0 for jax.distributed (multi-host)")
+    coordinator_address: str = _f(
+        "", "new: host:port of process 0 for jax.distributed (multi-host)"
+    )
     num_processes: int = _f(1, "new: number of processes for jax.distributed")
     process_id: int = _f(0, "new: this process's id for jax.distributed")
 
@@ -191,20 +244,34 @@ class Config:
             v = getattr(self, name)
             if v <= 0 or v % 32:
                 lo, hi = max(32, v // 32 * 32), (v // 32 + 1) * 32
-                raise ConfigError(f"--{name} {v} is not a positive multiple of 32 (nearest: {lo} or {hi})")
+                raise ConfigError(
+                    f"--{name} {v} is not a positive multiple of 32 (nearest: {lo} or {hi})"
+                )
         if not self.frame_ids or self.frame_ids[0] != 0:
-            raise ConfigError(f"--frame_ids {' '.join(map(str, self.frame_ids))} must start with 0 "
-                              "(the target frame)")
+            raise ConfigError(
+                f"--frame_ids {' '.join(map(str, self.frame_ids))} must start with 0 "
+                "(the target frame)"
+            )
         if len(set(self.frame_ids)) != len(self.frame_ids):
             raise ConfigError(f"--frame_ids {' '.join(map(str, self.frame_ids))} has duplicates")
         if len(self.frame_ids) == 1 and not self.use_stereo:
-            raise ConfigError("--frame_ids 0 without --use_stereo leaves no source frame to warp from")
-        if not self.scales or any(s not in (0, 1, 2, 3) for s in self.scales) or 0 not in self.scales:
-            raise ConfigError(f"--scales {' '.join(map(str, self.scales))} must be a subset of 0 1 2 3 "
-                              "that includes 0")
+            raise ConfigError(
+                "--frame_ids 0 without --use_stereo leaves no source frame to warp from"
+            )
+        if (
+            not self.scales
+            or any(s not in (0, 1, 2, 3) for s in self.scales)
+            or 0 not in self.scales
+        ):
+            raise ConfigError(
+                f"--scales {' '.join(map(str, self.scales))} must be a subset of 0 1 2 3 "
+                "that includes 0"
+            )
         if not 0 < self.min_depth < self.max_depth:
-            raise ConfigError(f"--min_depth {self.min_depth} / --max_depth {self.max_depth}: need "
-                              "0 < min_depth < max_depth")
+            raise ConfigError(
+                f"--min_depth {self.min_depth} / --max_depth {self.max_depth}: need "
+                "0 < min_depth < max_depth"
+            )
         if self.batch_size <= 0:
             raise ConfigError(f"--batch_size {self.batch_size} must be positive")
         if self.learning_rate <= 0:
@@ -212,15 +279,20 @@ class Config:
         if self.cam_height <= 0:
             raise ConfigError(f"--cam_height {self.cam_height} must be > 0 (metres)")
         if not 0.0 < self.dgc_loss_s_max_deg < 90.0:
-            raise ConfigError(f"--dgc_loss_s_max_deg {self.dgc_loss_s_max_deg} must be in (0, 90) degrees")
+            raise ConfigError(
+                f"--dgc_loss_s_max_deg {self.dgc_loss_s_max_deg} must be in (0, 90) degrees"
+            )
         if self.automask_warmup_steps < -1:
-            raise ConfigError(f"--automask_warmup_steps {self.automask_warmup_steps} must be >= 0 "
-                              "(or -1 for the default)")
+            raise ConfigError(
+                f"--automask_warmup_steps {self.automask_warmup_steps} must be >= 0 "
+                "(or -1 for the default)"
+            )
         if self.pose_warmup_steps < 0:
             raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
         if not 0.0 <= self.dgc_loss_min_ground_ratio < 1.0:
-            raise ConfigError(f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} "
-                              "must be in [0, 1)")
+            raise ConfigError(
+                f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} must be in [0, 1)"
+            )
         if self.dgc_loss_weight < 0:
             raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
         if self.steps < 0 or self.num_epochs <= 0:
@@ -228,10 +300,18 @@ class Config:
         if self.pose_model_type == "shared" and self.pose_model_input == "all":
             raise ConfigError("--pose_model_type shared works with --pose_model_input pairs only")
         if self.num_processes < 1 or not 0 <= self.process_id < self.num_processes:
-            raise ConfigError(f"--process_id {self.process_id} must be in [0, --num_processes "
-                              f"{self.num_processes})")
-        if self.num_processes > 1 and not self.coordinator_address and "SLURM_JOB_ID" not in os.environ:
-            raise ConfigError("--num_processes > 1 needs --coordinator_address host:port (or SLURM)")
+            raise ConfigError(
+                f"--process_id {self.process_id} must be in [0, --num_processes "
+                f"{self.num_processes})"
+            )
+        if (
+            self.num_processes > 1
+            and not self.coordinator_address
+            and "SLURM_JOB_ID" not in os.environ
+        ):
+            raise ConfigError(
+                "--num_processes > 1 needs --coordinator_address host:port (or SLURM)"
+            )
         bad = [m for m in self.models_to_load if m not in MODEL_PARTS]
         if bad:
             raise ConfigError(f"--models_to_load {bad[0]!r} is not one of {' '.join(MODEL_PARTS)}")
@@ -243,8 +323,10 @@ class Config:
     # ------------------------------------------------------------------------------------------
     @classmethod
     def parser(cls) -> argparse.ArgumentParser:
-        p = argparse.ArgumentParser(prog="python -m dnet_jax.train",
-                                    description="Train DNet (self-supervised monocular depth).")
+        p = argparse.ArgumentParser(
+            prog="python -m dnet_jax.train",
+            description="Train DNet (self-supervised monocular depth).",
+        )
         for f in dataclasses.fields(cls):
             meta = dict(f.metadata)
             flag = "--" + f.name

@@ -17,6 +17,7 @@ same shape, and every torch key must be used or ignorable, else ValueError namin
 CLI: ``python -m dnet_jax.convert --load_weights_folder DIR --out CKPT [--num_layers N]
 [--decoder dcp|baseline] [--overwrite]`` writes the checkpoint :func:`dnet_jax.weights.load_weights` reads.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,63 +38,101 @@ from .models import DepthNet, PoseNet
 from .models.resnet import BLOCKS, BOTTLENECK, ResnetEncoder
 
 __all__ = [
-    "encoder_variables", "imagenet_encoder_variables", "depth_variables", "pose_variables",
-    "infer_num_layers", "infer_dcp", "infer_pose_config", "load_pth_folder",
-    "resolve_imagenet_weights", "fetch_imagenet_weights", "main", "ENCODER_EXTRAS", "IMAGENET_ENV",
-    "IMAGENET_BASE_URL", "IMAGENET_FILES",
+    "encoder_variables",
+    "imagenet_encoder_variables",
+    "depth_variables",
+    "pose_variables",
+    "infer_num_layers",
+    "infer_dcp",
+    "infer_pose_config",
+    "load_pth_folder",
+    "resolve_imagenet_weights",
+    "fetch_imagenet_weights",
+    "main",
+    "ENCODER_EXTRAS",
+    "IMAGENET_ENV",
+    "IMAGENET_BASE_URL",
+    "IMAGENET_FILES",
 ]
 
-ENCODER_EXTRAS = ("height", "width", "use_stereo")  # non-tensor entries monodepth2 stores in encoder.pth
+ENCODER_EXTRAS = (
+    "height",
+    "width",
+    "use_stereo",
+)  # non-tensor entries monodepth2 stores in encoder.pth
 # torchvision's ImageNet ResNets (IMAGENET1K_V1, the files Monodepth2 loads); each name ends in the
 # first 8 hex digits of the file's sha256
 IMAGENET_BASE_URL = "https://download.pytorch.org/models/"
-IMAGENET_FILES = {18: "resnet18-f37072fd.pth", 34: "resnet34-b627a593.pth",
-                  50: "resnet50-0676ba61.pth", 101: "resnet101-63fe2227.pth",
-                  152: "resnet152-394f9c45.pth"}
+IMAGENET_FILES = {
+    18: "resnet18-f37072fd.pth",
+    34: "resnet34-b627a593.pth",
+    50: "resnet50-0676ba61.pth",
+    101: "resnet101-63fe2227.pth",
+    152: "resnet152-394f9c45.pth",
+}
 _IGNORED = re.compile(r"(^|\.)(num_batches_tracked)$|^(encoder\.)?fc\.")
-_LEAF_TO_TORCH = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean",
-                  "var": "running_var"}
+_LEAF_TO_TORCH = {
+    "kernel": "weight",
+    "scale": "weight",
+    "bias": "bias",
+    "mean": "running_mean",
+    "var": "running_var",
+}
 Variables = dict[str, Any]
 
 
 # ----------------------------------------------------------------------------- generic machinery
+
 
 def _abstract_variables(module, *args, **kwargs) -> Variables:
     """Shapes/dtypes of ``module.init`` without running it."""
     return jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), *args, **kwargs))
 
 
-def _fill(abstract: Variables, state: dict[str, Any], module_to_torch: Callable[[tuple[str, ...]], str],
-          source: str) -> Variables:
+def _fill(
+    abstract: Variables,
+    state: dict[str, Any],
+    module_to_torch: Callable[[tuple[str, ...]], str],
+    source: str,
+) -> Variables:
     """Fill every leaf of ``abstract`` from ``state``; check shapes and that no torch key is left over."""
     used: set[str] = set()
 
     def leaf(path, spec):
         names = tuple(p.key for p in path)
-        collection, modules, leaf_name = names[0], names[1:-1], names[-1]
+        _collection, modules, leaf_name = names[0], names[1:-1], names[-1]
         key = f"{module_to_torch(modules)}.{_LEAF_TO_TORCH[leaf_name]}"
         if key not in state:
-            raise ValueError(f"{source}: missing key '{key}' (needed for flax {'/'.join(names)} of shape "
-                             f"{tuple(spec.shape)}); the checkpoint does not match this architecture")
+            raise ValueError(
+                f"{source}: missing key '{key}' (needed for flax {'/'.join(names)} of shape "
+                f"{tuple(spec.shape)}); the checkpoint does not match this architecture"
+            )
         value = np.asarray(state[key])
         torch_shape = value.shape
         if leaf_name == "kernel" and value.ndim == 4:
             value = value.transpose(2, 3, 1, 0)  # OIHW → HWIO
         if value.shape != tuple(spec.shape):
             layout = f" (→ {value.shape} as HWIO)" if value.shape != torch_shape else ""
-            raise ValueError(f"{source}: key '{key}' has shape {torch_shape}{layout}, but flax "
-                             f"{'/'.join(names)} expects {tuple(spec.shape)}; the checkpoint is for a "
-                             "different architecture (check --num_layers / --decoder)")
+            raise ValueError(
+                f"{source}: key '{key}' has shape {torch_shape}{layout}, but flax "
+                f"{'/'.join(names)} expects {tuple(spec.shape)}; the checkpoint is for a "
+                "different architecture (check --num_layers / --decoder)"
+            )
         used.add(key)
         return jnp.asarray(value, dtype=spec.dtype)
 
     filled = jax.tree_util.tree_map_with_path(leaf, abstract)
-    extra = [k for k, v in state.items() if k not in used and not _IGNORED.search(k)
-             and isinstance(v, np.ndarray)]
+    extra = [
+        k
+        for k, v in state.items()
+        if k not in used and not _IGNORED.search(k) and isinstance(v, np.ndarray)
+    ]
     if extra:
         shown = ", ".join(f"'{k}' {np.shape(state[k])}" for k in extra[:5])
-        raise ValueError(f"{source}: {len(extra)} unexpected key(s) for this architecture: {shown}"
-                         f"{' …' if len(extra) > 5 else ''} (check --num_layers / --decoder)")
+        raise ValueError(
+            f"{source}: {len(extra)} unexpected key(s) for this architecture: {shown}"
+            f"{' …' if len(extra) > 5 else ''} (check --num_layers / --decoder)"
+        )
     return filled
 
 
@@ -101,7 +140,7 @@ def _encoder_name(prefix: str) -> Callable[[tuple[str, ...]], str]:
     def name(modules: tuple[str, ...]) -> str:
         parts = []
         for m in modules:
-            if (g := re.fullmatch(r"layer(\d)_(\d+)", m)):
+            if g := re.fullmatch(r"layer(\d)_(\d+)", m):
                 parts.append(f"layer{g[1]}.{g[2]}")
             elif m == "downsample_conv":
                 parts.append("downsample.0")
@@ -110,18 +149,20 @@ def _encoder_name(prefix: str) -> Callable[[tuple[str, ...]], str]:
             else:
                 parts.append(m)
         return prefix + ".".join(parts)
+
     return name
 
 
 def _decoder_name(dcp: bool) -> Callable[[tuple[str, ...]], str]:
     def name(modules: tuple[str, ...]) -> str:
         (m,) = modules
-        if (g := re.fullmatch(r"upconv_(\d)_(\d)", m)):
+        if g := re.fullmatch(r"upconv_(\d)_(\d)", m):
             return f"decoder.{2 * (4 - int(g[1])) + int(g[2])}.conv.conv"
         s = int(m.rsplit("_", 1)[1])
         if m.startswith("dcpconv_"):
             return f"decoder.{10 + 2 * s}.conv"
         return f"decoder.{(11 + 2 * s) if dcp else (10 + s)}.conv"
+
     return name
 
 
@@ -150,55 +191,91 @@ def _nest(name: str, *parts: Variables) -> Variables:
 
 # ----------------------------------------------------------------------------- architecture inference
 
-def infer_num_layers(state: dict[str, Any], prefix: str = "encoder.", source: str = "encoder") -> int:
+
+def infer_num_layers(
+    state: dict[str, Any], prefix: str = "encoder.", source: str = "encoder"
+) -> int:
     """ResNet depth from block counts per stage and the presence of bottleneck ``conv3``."""
     counts = []
     for stage in range(1, 5):
-        blocks = {int(m[1]) for k in state if (m := re.match(rf"{re.escape(prefix)}layer{stage}\.(\d+)\.", k))}
+        blocks = {
+            int(m[1])
+            for k in state
+            if (m := re.match(rf"{re.escape(prefix)}layer{stage}\.(\d+)\.", k))
+        }
         counts.append(len(blocks))
     bottleneck = any(re.match(rf"{re.escape(prefix)}layer1\.0\.conv3\.", k) for k in state)
     for n, blocks in BLOCKS.items():
         if tuple(counts) == blocks and BOTTLENECK[n] == bottleneck:
             return n
-    raise ValueError(f"{source}: blocks per stage {tuple(counts)} (bottleneck={bottleneck}) match no ResNet "
-                     f"depth in {sorted(BLOCKS)}")
+    raise ValueError(
+        f"{source}: blocks per stage {tuple(counts)} (bottleneck={bottleneck}) match no ResNet "
+        f"depth in {sorted(BLOCKS)}"
+    )
 
 
 def infer_dcp(state: dict[str, Any], source: str = "depth.pth") -> bool:
     """DCP if decoder.10 is the 8-channel reduction conv, baseline if it is a 1-channel disparity conv."""
     w = state.get("decoder.10.conv.weight")
     if w is None:
-        raise ValueError(f"{source}: no 'decoder.10.conv.weight'; not a Monodepth2/DNet depth decoder")
+        raise ValueError(
+            f"{source}: no 'decoder.10.conv.weight'; not a Monodepth2/DNet depth decoder"
+        )
     return np.shape(w)[0] == 8
 
 
-def infer_pose_config(pose_state: dict[str, Any], have_pose_encoder: bool, source: str = "pose.pth") -> dict:
+def infer_pose_config(
+    pose_state: dict[str, Any], have_pose_encoder: bool, source: str = "pose.pth"
+) -> dict:
     """pose_model_type, num_input_frames, num_frames_to_predict_for from pose.pth shapes."""
     if "pose_conv.weight" in pose_state:
         n = np.shape(pose_state["net.0.weight"])[1] // 3
-        return {"pose_model_type": "posecnn", "num_input_frames": n, "num_frames_to_predict_for": n - 1}
+        return {
+            "pose_model_type": "posecnn",
+            "num_input_frames": n,
+            "num_frames_to_predict_for": n - 1,
+        }
     if "net.3.weight" not in pose_state:
-        raise ValueError(f"{source}: neither a PoseDecoder (net.0..3) nor a PoseCNN (pose_conv) state dict")
+        raise ValueError(
+            f"{source}: neither a PoseDecoder (net.0..3) nor a PoseCNN (pose_conv) state dict"
+        )
     frames = np.shape(pose_state["net.3.weight"])[0] // 6
     n_feat = np.shape(pose_state["net.1.weight"])[1] // 256
     if have_pose_encoder:
-        return {"pose_model_type": "separate_resnet", "num_input_frames": None,
-                "num_frames_to_predict_for": frames}
-    return {"pose_model_type": "shared", "num_input_frames": n_feat, "num_frames_to_predict_for": frames}
+        return {
+            "pose_model_type": "separate_resnet",
+            "num_input_frames": None,
+            "num_frames_to_predict_for": frames,
+        }
+    return {
+        "pose_model_type": "shared",
+        "num_input_frames": n_feat,
+        "num_frames_to_predict_for": frames,
+    }
 
 
 # ----------------------------------------------------------------------------- public mappings
 
-def encoder_variables(state: dict[str, Any], num_layers: int, num_input_images: int = 1,
-                      prefix: str = "encoder.", source: str = "encoder") -> Variables:
+
+def encoder_variables(
+    state: dict[str, Any],
+    num_layers: int,
+    num_input_images: int = 1,
+    prefix: str = "encoder.",
+    source: str = "encoder",
+) -> Variables:
     """ResnetEncoder variables from a Monodepth2 encoder state dict (keys ``prefix`` + torchvision name)."""
-    abstract = _abstract_variables(ResnetEncoder(num_layers, num_input_images),
-                                   jnp.zeros((1, 64, 64, 3 * num_input_images)), False)
+    abstract = _abstract_variables(
+        ResnetEncoder(num_layers, num_input_images),
+        jnp.zeros((1, 64, 64, 3 * num_input_images)),
+        False,
+    )
     return _fill(abstract, state, _encoder_name(prefix), source)
 
 
-def imagenet_encoder_variables(state: dict[str, Any], num_layers: int, num_input_images: int = 1,
-                               source: str = "imagenet") -> Variables:
+def imagenet_encoder_variables(
+    state: dict[str, Any], num_layers: int, num_input_images: int = 1, source: str = "imagenet"
+) -> Variables:
     """ResnetEncoder variables from a torchvision ImageNet state dict (no prefix; ``fc.*`` ignored).
 
     For n = num_input_images > 1 the first conv is W' = concat_n(W, axis=in) / n, so n identical
@@ -211,8 +288,13 @@ def imagenet_encoder_variables(state: dict[str, Any], num_layers: int, num_input
     return encoder_variables(state, num_layers, num_input_images, prefix="", source=source)
 
 
-def depth_variables(encoder_state: dict[str, Any], depth_state: dict[str, Any], num_layers: int | None = None,
-                    dcp: bool | None = None, sources: tuple[str, str] = ("encoder.pth", "depth.pth")) -> Variables:
+def depth_variables(
+    encoder_state: dict[str, Any],
+    depth_state: dict[str, Any],
+    num_layers: int | None = None,
+    dcp: bool | None = None,
+    sources: tuple[str, str] = ("encoder.pth", "depth.pth"),
+) -> Variables:
     """DepthNet(num_layers, dcp) variables from encoder.pth + depth.pth state dicts.
 
     ``num_layers``/``dcp`` default to what the checkpoint holds; given explicitly, a mismatch raises.
@@ -225,9 +307,12 @@ def depth_variables(encoder_state: dict[str, Any], depth_state: dict[str, Any], 
     return _nest("encoder,decoder", enc, dec)
 
 
-def pose_variables(pose_state: dict[str, Any], pose_encoder_state: dict[str, Any] | None = None,
-                   num_layers: int | None = None,
-                   sources: tuple[str, str] = ("pose.pth", "pose_encoder.pth")) -> tuple[Variables, dict]:
+def pose_variables(
+    pose_state: dict[str, Any],
+    pose_encoder_state: dict[str, Any] | None = None,
+    num_layers: int | None = None,
+    sources: tuple[str, str] = ("pose.pth", "pose_encoder.pth"),
+) -> tuple[Variables, dict]:
     """PoseNet variables and its config {pose_model_type, num_layers, num_input_frames,
     num_frames_to_predict_for} from pose.pth (+ pose_encoder.pth for separate_resnet)."""
     cfg = infer_pose_config(pose_state, pose_encoder_state is not None, sources[0])
@@ -238,9 +323,15 @@ def pose_variables(pose_state: dict[str, Any], pose_encoder_state: dict[str, Any
         if w is None:
             raise ValueError(f"{sources[1]}: missing key 'encoder.conv1.weight'")
         cfg.update(num_layers=num_layers, num_input_frames=np.shape(w)[1] // 3)
-        enc = encoder_variables(pose_encoder_state, num_layers, cfg["num_input_frames"], "encoder.", sources[1])
-        net = PoseNet("separate_resnet", num_layers, cfg["num_input_frames"], cfg["num_frames_to_predict_for"])
-        abstract = _abstract_variables(net, jnp.zeros((1, 64, 64, 3 * cfg["num_input_frames"])), False)
+        enc = encoder_variables(
+            pose_encoder_state, num_layers, cfg["num_input_frames"], "encoder.", sources[1]
+        )
+        net = PoseNet(
+            "separate_resnet", num_layers, cfg["num_input_frames"], cfg["num_frames_to_predict_for"]
+        )
+        abstract = _abstract_variables(
+            net, jnp.zeros((1, 64, 64, 3 * cfg["num_input_frames"])), False
+        )
         dec = _fill(_subtree(abstract, "decoder"), pose_state, _pose_decoder_name, sources[0])
         return _nest("encoder,decoder", enc, dec), cfg
     n = cfg["num_input_frames"]
@@ -248,14 +339,20 @@ def pose_variables(pose_state: dict[str, Any], pose_encoder_state: dict[str, Any
         net = PoseNet("shared", 18, n, cfg["num_frames_to_predict_for"])
         c = np.shape(pose_state["net.0.weight"])[1]
         abstract = _abstract_variables(net, [jnp.zeros((1, 2, 2, c))] * n, False)
-        return _nest("decoder", _fill(_subtree(abstract, "decoder"), pose_state, _pose_decoder_name,
-                                      sources[0])), cfg
+        return _nest(
+            "decoder",
+            _fill(_subtree(abstract, "decoder"), pose_state, _pose_decoder_name, sources[0]),
+        ), cfg
     net = PoseNet("posecnn", 18, n)
     abstract = _abstract_variables(net, jnp.zeros((1, 128, 128, 3 * n)), False)
-    return _nest("posecnn", _fill(_subtree(abstract, "posecnn"), pose_state, _posecnn_name, sources[0])), cfg
+    return _nest(
+        "posecnn", _fill(_subtree(abstract, "posecnn"), pose_state, _posecnn_name, sources[0])
+    ), cfg
 
 
-def load_pth_folder(folder: str | Path, num_layers: int | None = None, dcp: bool | None = None) -> dict:
+def load_pth_folder(
+    folder: str | Path, num_layers: int | None = None, dcp: bool | None = None
+) -> dict:
     """Read a Monodepth2/DNet weights folder (encoder.pth, depth.pth[, pose_encoder.pth, pose.pth]).
 
     Returns the weights dict documented in :mod:`dnet_jax.weights`.
@@ -266,27 +363,39 @@ def load_pth_folder(folder: str | Path, num_layers: int | None = None, dcp: bool
     paths = {n: folder / f"{n}.pth" for n in ("encoder", "depth", "pose_encoder", "pose")}
     for n in ("encoder", "depth"):
         if not paths[n].is_file():
-            raise FileNotFoundError(f"{paths[n]} not found: a weights folder needs encoder.pth and depth.pth")
+            raise FileNotFoundError(
+                f"{paths[n]} not found: a weights folder needs encoder.pth and depth.pth"
+            )
     enc_sd = torch_pickle.load_state_dict(paths["encoder"])
     depth_sd = torch_pickle.load_state_dict(paths["depth"])
     num_layers = num_layers or infer_num_layers(enc_sd, source=str(paths["encoder"]))
     dcp = infer_dcp(depth_sd, str(paths["depth"])) if dcp is None else dcp
-    depth = depth_variables(enc_sd, depth_sd, num_layers, dcp, (str(paths["encoder"]), str(paths["depth"])))
+    depth = depth_variables(
+        enc_sd, depth_sd, num_layers, dcp, (str(paths["encoder"]), str(paths["depth"]))
+    )
     meta = {"num_layers": num_layers, "dcp": dcp, "source": str(folder)}
     for k in ENCODER_EXTRAS:
         v = enc_sd.get(k)
         meta[k] = v.item() if isinstance(v, np.ndarray) else v
     pose, pose_cfg = None, None
     if paths["pose"].is_file():
-        pose_enc_sd = torch_pickle.load_state_dict(paths["pose_encoder"]) if paths["pose_encoder"].is_file() else None
-        pose, pose_cfg = pose_variables(torch_pickle.load_state_dict(paths["pose"]), pose_enc_sd,
-                                        sources=(str(paths["pose"]), str(paths["pose_encoder"])))
+        pose_enc_sd = (
+            torch_pickle.load_state_dict(paths["pose_encoder"])
+            if paths["pose_encoder"].is_file()
+            else None
+        )
+        pose, pose_cfg = pose_variables(
+            torch_pickle.load_state_dict(paths["pose"]),
+            pose_enc_sd,
+            sources=(str(paths["pose"]), str(paths["pose_encoder"])),
+        )
     meta["pose"] = pose_cfg
     return {"depth": depth, "pose": pose, "meta": meta}
 
 
-def resolve_imagenet_weights(path: str | Path | None, num_layers: int,
-                             progress: bool = True) -> Path:
+def resolve_imagenet_weights(
+    path: str | Path | None, num_layers: int, progress: bool = True
+) -> Path:
     """The torchvision ImageNet file for ``--weights_init pretrained``.
 
     ``path`` (``--imagenet_weights``) or else ``$DNET_JAX_IMAGENET_WEIGHTS`` may name the .pth
@@ -303,7 +412,9 @@ def resolve_imagenet_weights(path: str | Path | None, num_layers: int,
         return fetch_imagenet_weights(num_layers, progress=progress)
     p = Path(given).expanduser()
     if p.is_dir():
-        found = sorted(p.glob(f"resnet{num_layers}-*.pth")) + sorted(p.glob(f"resnet{num_layers}.pth"))
+        found = sorted(p.glob(f"resnet{num_layers}-*.pth")) + sorted(
+            p.glob(f"resnet{num_layers}.pth")
+        )
         if not found:
             raise FileNotFoundError(f"{p} holds no resnet{num_layers}-*.pth")
         p = found[0]
@@ -312,9 +423,13 @@ def resolve_imagenet_weights(path: str | Path | None, num_layers: int,
     return p
 
 
-def fetch_imagenet_weights(num_layers: int, cache_dir: str | Path | None = None,
-                           base_url: str | None = None, progress: bool = True,
-                           timeout: float = 60.0) -> Path:
+def fetch_imagenet_weights(
+    num_layers: int,
+    cache_dir: str | Path | None = None,
+    base_url: str | None = None,
+    progress: bool = True,
+    timeout: float = 60.0,
+) -> Path:
     """torchvision's ImageNet ``resnet{num_layers}-<hash8>.pth`` from the cache, downloaded into
     it when absent.
 
@@ -340,8 +455,9 @@ def fetch_imagenet_weights(num_layers: int, cache_dir: str | Path | None = None,
       ValueError: ``num_layers`` is not one of torchvision's ResNets.
     """
     if num_layers not in IMAGENET_FILES:
-        raise ValueError(f"no torchvision ImageNet file for resnet{num_layers} "
-                         f"(known: {sorted(IMAGENET_FILES)})")
+        raise ValueError(
+            f"no torchvision ImageNet file for resnet{num_layers} (known: {sorted(IMAGENET_FILES)})"
+        )
     name = IMAGENET_FILES[num_layers]
     pin = name.rsplit("-", 1)[1].split(".")[0]
     cache = Path(cache_dir or os.environ.get(IMAGENET_CACHE_ENV) or DEFAULT_IMAGENET_CACHE)
@@ -353,8 +469,10 @@ def fetch_imagenet_weights(num_layers: int, cache_dir: str | Path | None = None,
         if target.is_file():
             if sha256_matches(sha256_file(target), pin):
                 return target
-            print(f"{target} does not match its sha256 prefix {pin}; downloading it again",
-                  file=sys.stderr)
+            print(
+                f"{target} does not match its sha256 prefix {pin}; downloading it again",
+                file=sys.stderr,
+            )
             target.unlink()
         print(f"downloading the ImageNet weights {url} to {target}", file=sys.stderr)
         return fetch(url, target, pin, timeout=timeout, progress=progress)
@@ -362,25 +480,43 @@ def fetch_imagenet_weights(num_layers: int, cache_dir: str | Path | None = None,
         raise FileNotFoundError(
             f"--weights_init pretrained: no ImageNet weights for resnet{num_layers} ({e}); pass a "
             f"local torchvision {name} with --imagenet_weights PATH (or ${IMAGENET_ENV}), or train "
-            f"with --weights_init scratch") from None
+            f"with --weights_init scratch"
+        ) from None
     except OSError as e:  # the cache folder itself cannot be read, created or written
         raise FileNotFoundError(
             f"--weights_init pretrained: cannot use the ImageNet cache {cache} "
             f"({e.strerror or e}); set ${IMAGENET_CACHE_ENV}, pass a local file with "
-            f"--imagenet_weights PATH, or train with --weights_init scratch") from None
+            f"--imagenet_weights PATH, or train with --weights_init scratch"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- CLI
 
+
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m dnet_jax.convert",
-                                 description="Convert a Monodepth2/DNet .pth weights folder to an orbax checkpoint.")
-    ap.add_argument("--load_weights_folder", required=True, help="folder with encoder.pth, depth.pth[, pose*.pth]")
+    ap = argparse.ArgumentParser(
+        prog="python -m dnet_jax.convert",
+        description="Convert a Monodepth2/DNet .pth weights folder to an orbax checkpoint.",
+    )
+    ap.add_argument(
+        "--load_weights_folder",
+        required=True,
+        help="folder with encoder.pth, depth.pth[, pose*.pth]",
+    )
     ap.add_argument("--out", required=True, help="output checkpoint directory")
-    ap.add_argument("--num_layers", type=int, default=None, choices=sorted(BLOCKS),
-                    help="ResNet depth (default: inferred from encoder.pth)")
-    ap.add_argument("--decoder", choices=("dcp", "baseline"), default=None,
-                    help="depth decoder (default: inferred from depth.pth)")
+    ap.add_argument(
+        "--num_layers",
+        type=int,
+        default=None,
+        choices=sorted(BLOCKS),
+        help="ResNet depth (default: inferred from encoder.pth)",
+    )
+    ap.add_argument(
+        "--decoder",
+        choices=("dcp", "baseline"),
+        default=None,
+        help="depth decoder (default: inferred from depth.pth)",
+    )
     ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     return ap
 
@@ -388,6 +524,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from .weights import save_weights
+
     try:
         dcp = None if args.decoder is None else args.decoder == "dcp"
         weights = load_pth_folder(args.load_weights_folder, args.num_layers, dcp)
@@ -397,8 +534,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     m = weights["meta"]
     pose = m["pose"]["pose_model_type"] if m["pose"] else "none (no pose.pth in the folder)"
-    print(f"wrote {args.out}: ResNet-{m['num_layers']} {'DCP' if m['dcp'] else 'baseline'} decoder, "
-          f"trained at {m['height']}x{m['width']} (use_stereo={m['use_stereo']}), pose: {pose}")
+    print(
+        f"wrote {args.out}: ResNet-{m['num_layers']} {'DCP' if m['dcp'] else 'baseline'} decoder, "
+        f"trained at {m['height']}x{m['width']} (use_stereo={m['use_stereo']}), pose: {pose}"
+    )
     return 0
 
 

@@ -9,6 +9,7 @@ loss gradient) is evaluated nine times per element. Placing this identity on the
 output makes the cotangent one buffer that each shifted term reads. Values and gradients are
 unchanged; only the schedule differs. Works on any pytree of arrays.
 """
+
 from __future__ import annotations
 
 import jax

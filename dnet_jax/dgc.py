@@ -17,6 +17,7 @@ Pipeline, per frame, all pure ``jax.numpy`` and jittable:
 mean). The median is an exact selection by two counting passes over the float bit patterns
 (a 16-bit radix histogram each), never a sort.
 """
+
 from __future__ import annotations
 
 import math
@@ -132,7 +133,9 @@ def _normal_sums(X, Y, Z, eps=NORMAL_EPS):
         crosses.append((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx))
     sums = []
     for k, eps_k in enumerate((eps, eps * 1.001, eps * 1.002)):
-        terms = [n[k] * _safe_rsqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], eps_k) for n in crosses]
+        terms = [
+            n[k] * _safe_rsqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], eps_k) for n in crosses
+        ]
         sums.append(terms[0] + terms[1] + terms[2] + terms[3])
     return tuple(sums)
 
@@ -160,7 +163,9 @@ def _check_points(points, name="points"):
     if points.ndim != 4 or points.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (B, H, W, 3), got {points.shape}")
     if points.shape[1] < 4 or points.shape[2] < 4:
-        raise ValueError(f"{name} needs H, W >= 4 (8-neighbourhood plus reflect padding), got {points.shape}")
+        raise ValueError(
+            f"{name} needs H, W >= 4 (8-neighbourhood plus reflect padding), got {points.shape}"
+        )
     return points
 
 
@@ -309,8 +314,13 @@ def _select_key(chunks, target_of_total, weighted=False):
     Returns ``(key (B,), total weight (B,))``.
     """
     b = chunks[0][0].shape[0]
-    hi = lambda k: k >> _RADIX_BITS
-    lo = lambda k: k & np.uint32(_RADIX_BINS - 1)
+
+    def hi(k):
+        return k >> _RADIX_BITS
+
+    def lo(k):
+        return k & np.uint32(_RADIX_BINS - 1)
+
     hist1 = _histogram(chunks, hi, weighted, b)
     total = jnp.sum(hist1, axis=1)
     target = target_of_total(total)
@@ -340,7 +350,9 @@ def masked_lower_median(values, mask):
     """
     values, mask = jnp.asarray(values), jnp.asarray(mask)
     lead = values.shape[:-1]
-    med, n = _lower_median_chunks([(values.reshape(-1, values.shape[-1]), mask.reshape(-1, mask.shape[-1]))])
+    med, n = _lower_median_chunks(
+        [(values.reshape(-1, values.shape[-1]), mask.reshape(-1, mask.shape[-1]))]
+    )
     return med.reshape(lead).astype(values.dtype), n.reshape(lead)
 
 
@@ -354,7 +366,9 @@ def weighted_quantile(values, weights, q):
     lead = values.shape[:-1]
     values = values.reshape(-1, values.shape[-1])
     weights = jnp.asarray(weights, jnp.float32).reshape(values.shape)
-    key, total = _select_key([(_order_key(values), weights > 0, weights)], lambda t: q * t, weighted=True)
+    key, total = _select_key(
+        [(_order_key(values), weights > 0, weights)], lambda t: q * t, weighted=True
+    )
     return jnp.where(total > 0, _from_order_key(key), 0.0).reshape(lead)
 
 
@@ -373,17 +387,29 @@ def _canonical_inputs(depth, K, cam_height, fn):
         raise ValueError(f"{fn}: depth must be (B, H, W) or (B, H, W, 1), got {dshape}")
     b, h, w = dshape[:3]
     if h < 4 or w < 4:
-        raise ValueError(f"{fn}: depth needs H, W >= 4 (8-neighbourhood plus reflect padding), got {dshape}")
+        raise ValueError(
+            f"{fn}: depth needs H, W >= 4 (8-neighbourhood plus reflect padding), got {dshape}"
+        )
     kshape = np.shape(K)
-    if len(kshape) not in (2, 3) or kshape[-2:] not in ((3, 3), (4, 4)) or (len(kshape) == 3 and kshape[0] != b):
-        raise ValueError(f"{fn}: K must be (3, 3), (4, 4), (B, 3, 3) or (B, 4, 4) with B = {b}, got {kshape}")
+    if (
+        len(kshape) not in (2, 3)
+        or kshape[-2:] not in ((3, 3), (4, 4))
+        or (len(kshape) == 3 and kshape[0] != b)
+    ):
+        raise ValueError(
+            f"{fn}: K must be (3, 3), (4, 4), (B, 3, 3) or (B, 4, 4) with B = {b}, got {kshape}"
+        )
     hshape = np.shape(cam_height)
     if len(hshape) > 1 or (len(hshape) == 1 and hshape[0] not in (1, b)):
-        raise ValueError(f"{fn}: camera height must be a scalar or shape ({b},), got shape {hshape}")
+        raise ValueError(
+            f"{fn}: camera height must be a scalar or shape ({b},), got shape {hshape}"
+        )
     if not isinstance(cam_height, jax.core.Tracer):
         h_r = np.asarray(cam_height, np.float64)
         if not np.all(np.isfinite(h_r) & (h_r > 0)):
-            raise ValueError(f"{fn}: camera height must be finite and > 0 (metres), got {cam_height}")
+            raise ValueError(
+                f"{fn}: camera height must be finite and > 0 (metres), got {cam_height}"
+            )
     xp = jnp if isinstance(K, jax.Array) else np
     K3 = xp.broadcast_to(xp.asarray(K, np.float32)[..., :3, :3], (b, 3, 3))
     xp = jnp if isinstance(cam_height, jax.Array) else np
@@ -403,7 +429,10 @@ def _check_frames(depth, K3, h_real):
     inv_K = jnp.linalg.inv(K3)
     eye = jnp.eye(3, dtype=K3.dtype)
     resid = jnp.max(jnp.abs(K3 @ inv_K - eye), axis=(1, 2))
-    finite = lambda a: jnp.all(jnp.isfinite(a), axis=(1, 2))
+
+    def finite(a):
+        return jnp.all(jnp.isfinite(a), axis=(1, 2))
+
     k_ok = finite(K3) & finite(inv_K) & (resid < 1e-3)
     h_ok = jnp.isfinite(h_real) & (h_real > 0)
     reason = (
@@ -423,7 +452,10 @@ def _border_strips(N_int, X, Y, Z):
     """The one-pixel border under ReflectionPad2d(1) of the interior normals (B, H−2, W−2):
     rows 0 / H−1 take the normals of full rows 2 / H−3, columns 0 / W−1 those of columns
     2 / W−3. Returns [(N (3 × (B, n)), P (3 × (B, n)))] for top, bottom, left, right."""
-    pad1 = lambda a: jnp.pad(a, ((0, 0), (1, 1)), mode="reflect")
+
+    def pad1(a):
+        return jnp.pad(a, ((0, 0), (1, 1)), mode="reflect")
+
     return [
         (tuple(pad1(c[:, 1, :]) for c in N_int), tuple(c[:, 0, :] for c in (X, Y, Z))),
         (tuple(pad1(c[:, -2, :]) for c in N_int), tuple(c[:, -1, :] for c in (X, Y, Z))),
@@ -458,9 +490,16 @@ def _ground_heights(depth, inv_K, cos_thr, return_normals):
 
 def _no_heights(depth, return_normals):
     b, h, w = depth.shape
-    inf = lambda *shape: jnp.full(shape, jnp.inf, depth.dtype)
+
+    def inf(*shape):
+        return jnp.full(shape, jnp.inf, depth.dtype)
+
     strips = [inf(b, w), inf(b, w), inf(b, h - 2), inf(b, h - 2)]
-    return inf(b, h - 2, w - 2), strips, jnp.zeros((b, h, w, 3), depth.dtype) if return_normals else None
+    return (
+        inf(b, h - 2, w - 2),
+        strips,
+        jnp.zeros((b, h, w, 3), depth.dtype) if return_normals else None,
+    )
 
 
 @jax.jit(static_argnames=("return_normals",))
@@ -475,9 +514,13 @@ def _dgc_batch(depth, K3, h_real, cos_thr, min_ratio, return_normals=False):
         any_k,
         lambda d, ik, c: _ground_heights(d, ik, c, return_normals),
         lambda d, ik, c: _no_heights(d, return_normals),
-        depth, inv_K, cos_thr,
+        depth,
+        inv_K,
+        cos_thr,
     )
-    chunks = [(lax.bitcast_convert_type(c, jnp.uint32), c < jnp.inf, None) for c in [h_int] + strips]
+    chunks = [
+        (lax.bitcast_convert_type(c, jnp.uint32), c < jnp.inf, None) for c in [h_int] + strips
+    ]
     key, n = _select_key(chunks, lambda n: jnp.maximum(n - 1, 0) // 2)  # heights >= 0: bits sort
     h_m = jnp.where(n > 0, lax.bitcast_convert_type(key, jnp.float32), 0.0)
     top, bottom, left, right = (c < jnp.inf for c in strips)
@@ -540,8 +583,20 @@ def dgc_scale(
 
 
 @jax.jit(static_argnames=("trim", "weight_grad", "normal_grad", "kind", "scale_only"))
-def _loss_batch(depth, K3, h_real, cos_thr, tau, tau_y, min_ratio, trim, weight_grad, normal_grad, kind,
-                scale_only=False):
+def _loss_batch(
+    depth,
+    K3,
+    h_real,
+    cos_thr,
+    tau,
+    tau_y,
+    min_ratio,
+    trim,
+    weight_grad,
+    normal_grad,
+    kind,
+    scale_only=False,
+):
     depth = _squeeze_depth(depth)
     inv_K, h_real, reason = _check_frames(depth, K3, h_real)
     depth = jnp.where(jnp.isfinite(depth) & (depth > 0), depth, 1.0)  # finite gradients
@@ -631,9 +686,23 @@ def dgc_scale_loss(
     trim = tuple(float(t) for t in trim)
     if len(trim) != 2 or not 0.0 <= trim[0] < trim[1] < 1.0:
         raise ValueError(f"dgc_scale_loss: trim must be (lo, hi) with 0 <= lo < hi < 1, got {trim}")
-    if not isinstance(temperature, jax.core.Tracer) and not (float(temperature) > 0 and float(y_temperature) > 0):
-        raise ValueError(f"dgc_scale_loss: temperatures must be > 0, got {temperature}, {y_temperature}")
+    if not isinstance(temperature, jax.core.Tracer) and not (
+        float(temperature) > 0 and float(y_temperature) > 0
+    ):
+        raise ValueError(
+            f"dgc_scale_loss: temperatures must be > 0, got {temperature}, {y_temperature}"
+        )
     return _loss_batch(
-        depth, K3, h_r, _cos_threshold(s_max_deg), temperature, y_temperature, min_ground_ratio, trim, weight_grad,
-        normal_grad, kind, scale_only,
+        depth,
+        K3,
+        h_r,
+        _cos_threshold(s_max_deg),
+        temperature,
+        y_temperature,
+        min_ground_ratio,
+        trim,
+        weight_grad,
+        normal_grad,
+        kind,
+        scale_only,
     )

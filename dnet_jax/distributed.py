@@ -10,6 +10,7 @@ starts. jax 0.10's default already is gloo; setting it explicitly keeps older/ne
 sharded over the batch axis across processes cannot be fetched with ``np.asarray`` (it spans
 devices of other processes); its process-local rows, in order, are what this process loaded.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +18,12 @@ import numpy as np
 __all__ = ["initialize", "process_local"]
 
 
-def initialize(coordinator_address: str = "", num_processes: int = 1, process_id: int = 0,
-               cpu_collectives: str = "gloo") -> None:
+def initialize(
+    coordinator_address: str = "",
+    num_processes: int = 1,
+    process_id: int = 0,
+    cpu_collectives: str = "gloo",
+) -> None:
     """Start ``jax.distributed`` when ``num_processes > 1`` (a no-op for one process).
 
     Args:
@@ -38,17 +43,25 @@ def initialize(coordinator_address: str = "", num_processes: int = 1, process_id
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise ValueError(f"coordinator_address {coordinator_address!r} is not host:port")
     import jax
-    if cpu_collectives and jax.config.values.get("jax_cpu_collectives_implementation") != cpu_collectives:
+
+    if (
+        cpu_collectives
+        and jax.config.values.get("jax_cpu_collectives_implementation") != cpu_collectives
+    ):
         jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
     if coordinator_address:
-        jax.distributed.initialize(coordinator_address=coordinator_address,
-                                   num_processes=num_processes, process_id=process_id)
+        jax.distributed.initialize(
+            coordinator_address=coordinator_address,
+            num_processes=num_processes,
+            process_id=process_id,
+        )
     else:
         jax.distributed.initialize()
     # Build the cross-process collective context now, while every process has just left the
     # initialize barrier: gloo gives up when peers reach their first collective > 30 s apart
     # (one process still compiling or loading while another waits).
     from jax.experimental import multihost_utils
+
     multihost_utils.sync_global_devices("dnet_jax.distributed.initialize")
 
 

@@ -4,6 +4,7 @@ Used by the split files (:mod:`dnet_jax.data.splits`, full 64-hex pins) and the 
 ImageNet weights (:func:`dnet_jax.convert.resolve_imagenet_weights`, 8-hex prefixes taken from
 the file names, as ``torch.hub``'s ``check_hash`` does).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -56,8 +57,9 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split()) or type(e).__name__
 
 
-def fetch(url: str, dest: str | os.PathLike, sha256: str, *, timeout: float = 60.0,
-          progress: bool = False) -> Path:
+def fetch(
+    url: str, dest: str | os.PathLike, sha256: str, *, timeout: float = 60.0, progress: bool = False
+) -> Path:
     """Download ``url`` to ``dest``, checking the sha256 of the bytes against ``sha256``.
 
     The bytes stream (1 MiB at a time, hashed as they come) into a temporary file in ``dest``'s
@@ -91,11 +93,22 @@ def fetch(url: str, dest: str | os.PathLike, sha256: str, *, timeout: float = 60
             h = hashlib.sha256()
             got = 0
             from tqdm import tqdm
-            with tempfile.NamedTemporaryFile(dir=dest.parent, prefix=f".{dest.name}.",
-                                             suffix=".part", delete=False) as f, \
-                    tqdm(total=total, desc=dest.name, unit="B", unit_scale=True,
-                         unit_divisor=1024, file=sys.stderr, disable=not progress,
-                         leave=False) as bar:
+
+            with (
+                tempfile.NamedTemporaryFile(
+                    dir=dest.parent, prefix=f".{dest.name}.", suffix=".part", delete=False
+                ) as f,
+                tqdm(
+                    total=total,
+                    desc=dest.name,
+                    unit="B",
+                    unit_scale=True,
+                    unit_divisor=1024,
+                    file=sys.stderr,
+                    disable=not progress,
+                    leave=False,
+                ) as bar,
+            ):
                 tmp = Path(f.name)
                 for chunk in iter(lambda: r.read(CHUNK), b""):
                     h.update(chunk)

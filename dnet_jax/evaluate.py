@@ -43,6 +43,7 @@ seven metrics per frame). The ``benchmark`` split has no ground truth: it writes
 
 Importable: :func:`evaluate_predictions` (arrays in, results out) and :func:`evaluate` (a config).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,11 +67,22 @@ STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stere
 # Monodepth2's normalised average KITTI intrinsics: rows 0/1 are multiplied by W/H.
 BENCHMARK_SIZE = (352, 1216)
 SCALE_SCOPES = ("frame", "drive")
-DGC_MIN_DEPTH, DGC_MAX_DEPTH = 1e-6, 1e4  # DGC's input depth is clipped to this range  # (H, W) of the KITTI depth-prediction benchmark images
+DGC_MIN_DEPTH, DGC_MAX_DEPTH = (
+    1e-6,
+    1e4,
+)  # DGC's input depth is clipped to this range  # (H, W) of the KITTI depth-prediction benchmark images
 SPLITS = ("synthetic", "eigen", "eigen_benchmark", "benchmark", "odom_9", "odom_10")
 CROP_SPLITS = ("eigen", "synthetic")  # splits scored with the Eigen protocol (range + Garg crop)
-CSV_FIELDS = ("frame", "name", "ground_ratio", "dgc_scale", "gt_scale", "dgc_valid", "scale",
-              "num_pixels") + M.METRIC_NAMES
+CSV_FIELDS = (
+    "frame",
+    "name",
+    "ground_ratio",
+    "dgc_scale",
+    "gt_scale",
+    "dgc_valid",
+    "scale",
+    "num_pixels",
+) + M.METRIC_NAMES
 
 
 class EvalError(ValueError):
@@ -127,10 +139,10 @@ HELP = {
     "eval_split": "which split to run eval on",
     "data_path": "dataset root (default: the synthetic set, generated when absent)",
     "splits_dir": "new: folder of split files (default: <data_path>/splits for synthetic, else ./splits "
-                  "as fetched by `python -m dnet_jax.data.splits`)",
+    "as fetched by `python -m dnet_jax.data.splits`)",
     "png": "if set, reads raw KITTI png files (instead of jpgs)",
     "resize_filter": "new: area (cv2 INTER_AREA) or lanczos (PIL's Lanczos chained, as the "
-                     "reference) (default: area for --eval_split synthetic, else lanczos)",
+    "reference) (default: area for --eval_split synthetic, else lanczos)",
     "height": "network input height (default: the weights', else 192)",
     "width": "network input width (default: the weights', else 640)",
     "batch_size": "new: evaluation batch size (network and DGC)",
@@ -141,11 +153,11 @@ HELP = {
     "scaling": "which scaling method to run eval on",
     "cam_height": "camera height h_R through calibration (metres)",
     "dgc_intrinsics": "new: K given to DGC: 'average' (Monodepth2's normalised K, as DNet) or 'calib' "
-                      "(the drive's P_rect), both at ground-truth resolution",
+    "(the drive's P_rect), both at ground-truth resolution",
     "s_max_deg": "new: DGC ground-normal tolerance S_max (degrees)",
     "dgc_min_ground_ratio": "new: DGC frames under this ground-point ratio count as invalid (default 0)",
     "scale_scope": "new: 'frame' (one scale per frame, the protocol) or 'drive' (each frame takes the "
-                   "median of its drive's per-frame scales)",
+    "median of its drive's per-frame scales)",
     "no_dgc_report": "new: skip DGC when --scaling is not dgc (CSV dgc columns empty)",
     "post_process": "flip post-processing from the original monodepth paper",
     "ext_disp_to_eval": "optional path to a .npy disparities file (N, h, w) to evaluate",
@@ -161,11 +173,18 @@ HELP = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    choices = {"eval_split": SPLITS, "resize_filter": ("", "area", "lanczos"),
-               "scaling": ("gt", "dgc", "disable"), "scale_scope": SCALE_SCOPES,
-               "dgc_intrinsics": ("average", "calib"), "decoder": ("", "dcp", "baseline"),
-               "num_layers": (0, 18, 34, 50, 101, 152)}
-    return parser_from_dataclass(EvalConfig, "python -m dnet_jax.evaluate", __doc__.splitlines()[0], HELP, choices)
+    choices = {
+        "eval_split": SPLITS,
+        "resize_filter": ("", "area", "lanczos"),
+        "scaling": ("gt", "dgc", "disable"),
+        "scale_scope": SCALE_SCOPES,
+        "dgc_intrinsics": ("average", "calib"),
+        "decoder": ("", "dcp", "baseline"),
+        "num_layers": (0, 18, 34, 50, 101, 152),
+    }
+    return parser_from_dataclass(
+        EvalConfig, "python -m dnet_jax.evaluate", __doc__.splitlines()[0], HELP, choices
+    )
 
 
 def parse_args(argv=None) -> EvalConfig:
@@ -192,7 +211,9 @@ def batch_post_process_disparity(l_disp: np.ndarray, r_disp: np.ndarray) -> np.n
     l_disp = np.asarray(l_disp)
     r_disp = np.asarray(r_disp)
     if l_disp.shape != r_disp.shape or l_disp.ndim != 3:
-        raise ValueError(f"post-processing needs two (N, H, W) disparities, got {l_disp.shape} and {r_disp.shape}")
+        raise ValueError(
+            f"post-processing needs two (N, H, W) disparities, got {l_disp.shape} and {r_disp.shape}"
+        )
     w = l_disp.shape[2]
     x = np.linspace(0.0, 1.0, w)
     m_l = 1.0 - np.clip(20.0 * (x - 0.05), 0.0, 1.0)
@@ -213,11 +234,23 @@ def ratio_stats(ratios) -> dict[str, float]:
     """Monodepth2's ``Scaling ratios | med | std`` (std of ratios / med) plus mean, min, max, n."""
     r = np.asarray([x for x in ratios if np.isfinite(x)], np.float64)
     if r.size == 0:
-        return {"median": float("nan"), "std": float("nan"), "mean": float("nan"),
-                "min": float("nan"), "max": float("nan"), "n": 0}
+        return {
+            "median": float("nan"),
+            "std": float("nan"),
+            "mean": float("nan"),
+            "min": float("nan"),
+            "max": float("nan"),
+            "n": 0,
+        }
     med = float(np.median(r))
-    return {"median": med, "std": float(np.std(r / med)), "mean": float(r.mean()),
-            "min": float(r.min()), "max": float(r.max()), "n": int(r.size)}
+    return {
+        "median": med,
+        "std": float(np.std(r / med)),
+        "mean": float(r.mean()),
+        "min": float(r.min()),
+        "max": float(r.max()),
+        "n": int(r.size),
+    }
 
 
 def drive_medians(scales, names: Sequence[str], fallback: float) -> np.ndarray:
@@ -240,8 +273,16 @@ def _as_list(x, n: int, what: str) -> list:
     return x
 
 
-def _dgc_pass(pred_disps, gt_shapes, scale_factor, intrinsics, cam_height, s_max_deg,
-              min_ground_ratio, batch_size):
+def _dgc_pass(
+    pred_disps,
+    gt_shapes,
+    scale_factor,
+    intrinsics,
+    cam_height,
+    s_max_deg,
+    min_ground_ratio,
+    batch_size,
+):
     """DGC on ``D = scale_factor / resize(disp)`` at each ground-truth size, frames batched by shape.
 
     Returns (scale, ground_ratio, valid) arrays (N,).
@@ -259,15 +300,23 @@ def _dgc_pass(pred_disps, gt_shapes, scale_factor, intrinsics, cam_height, s_max
         while j < n and j - i < batch_size and gt_shapes[j] == shape:
             j += 1
         with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.stack([scale_factor / resize_disp(pred_disps[k], *shape) for k in range(i, j)])
+            depth = np.stack(
+                [scale_factor / resize_disp(pred_disps[k], *shape) for k in range(i, j)]
+            )
         # zero / infinite disparities (e.g. sky in 1/gt) must not invalidate the whole frame
-        depth = np.clip(np.nan_to_num(depth, nan=DGC_MAX_DEPTH, posinf=DGC_MAX_DEPTH), DGC_MIN_DEPTH, DGC_MAX_DEPTH)
+        depth = np.clip(
+            np.nan_to_num(depth, nan=DGC_MAX_DEPTH, posinf=DGC_MAX_DEPTH),
+            DGC_MIN_DEPTH,
+            DGC_MAX_DEPTH,
+        )
         K = np.stack([intrinsics[k] for k in range(i, j)]).astype(np.float32)
         pad = batch_size - (j - i) if n > batch_size else 0  # one compiled batch size per shape
         if pad:
             depth = np.concatenate([depth, np.repeat(depth[-1:], pad, 0)])
             K = np.concatenate([K, np.repeat(K[-1:], pad, 0)])
-        res = dgc.dgc_scale(depth, K, cam_height, s_max_deg=s_max_deg, min_ground_ratio=min_ground_ratio)
+        res = dgc.dgc_scale(
+            depth, K, cam_height, s_max_deg=s_max_deg, min_ground_ratio=min_ground_ratio
+        )
         m = j - i
         scale[i:j] = np.asarray(res.scale)[:m]
         ratio[i:j] = np.asarray(res.ground_ratio)[:m]
@@ -276,12 +325,25 @@ def _dgc_pass(pred_disps, gt_shapes, scale_factor, intrinsics, cam_height, s_max
     return scale, ratio, valid
 
 
-def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scaling: str = "gt",
-                         pred_depth_scale_factor: float = 1.0, object_masks=None, intrinsics=None,
-                         cam_height: float = 1.65, report_dgc: bool | None = None,
-                         s_max_deg: float = 5.0, dgc_min_ground_ratio: float = 0.0,
-                         batch_size: int = 16, frame_names: Sequence[str] | None = None,
-                         scale_scope: str = "frame", min_depth: float = M.MIN_DEPTH, max_depth: float = M.MAX_DEPTH) -> dict[str, Any]:
+def evaluate_predictions(
+    pred_disps,
+    gt_depths,
+    *,
+    use_crop: bool = True,
+    scaling: str = "gt",
+    pred_depth_scale_factor: float = 1.0,
+    object_masks=None,
+    intrinsics=None,
+    cam_height: float = 1.65,
+    report_dgc: bool | None = None,
+    s_max_deg: float = 5.0,
+    dgc_min_ground_ratio: float = 0.0,
+    batch_size: int = 16,
+    frame_names: Sequence[str] | None = None,
+    scale_scope: str = "frame",
+    min_depth: float = M.MIN_DEPTH,
+    max_depth: float = M.MAX_DEPTH,
+) -> dict[str, Any]:
     """Score predicted disparities against ground-truth depth (the protocol of the module docstring).
 
     Args:
@@ -306,7 +368,9 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
     if scale_scope not in SCALE_SCOPES:
         raise EvalError(f"--scale_scope {scale_scope!r} is not one of {', '.join(SCALE_SCOPES)}")
     if scale_scope == "drive" and frame_names is None:
-        raise EvalError("--scale_scope drive needs the frames' names (split lines) to group them by drive")
+        raise EvalError(
+            "--scale_scope drive needs the frames' names (split lines) to group them by drive"
+        )
     n = len(pred_disps)
     if n == 0:
         raise EvalError("no predicted frames to evaluate")
@@ -319,20 +383,28 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
         gt_shapes.append(g.shape)
     for i, d in enumerate(pred_disps[:1]):
         if np.asarray(d).ndim != 2:
-            raise EvalError(f"predicted disparities must be (N, h, w), got frames of shape {np.shape(d)}")
-    for i, d in enumerate(pred_disps):  # a NaN / negative prediction must not turn into a silent NaN table
+            raise EvalError(
+                f"predicted disparities must be (N, h, w), got frames of shape {np.shape(d)}"
+            )
+    for i, d in enumerate(
+        pred_disps
+    ):  # a NaN / negative prediction must not turn into a silent NaN table
         d = np.asarray(d)
         bad = int(np.sum(~np.isfinite(d) | (d < 0)))
         if bad or not np.any(d > 0):
             what = f"{bad} NaN, inf or negative values" if bad else "no positive value"
             name = f" ({frame_names[i]})" if frame_names is not None else ""
-            raise EvalError(f"predicted disparity of frame {i}{name} has {what}: disparities must be "
-                            f"finite and >= 0")
+            raise EvalError(
+                f"predicted disparity of frame {i}{name} has {what}: disparities must be "
+                f"finite and >= 0"
+            )
     if object_masks is not None:
         object_masks = _as_list(object_masks, n, "object_masks")
         for i, m in enumerate(object_masks):
             if np.shape(m) != gt_shapes[i]:
-                raise EvalError(f"object mask {i} has shape {np.shape(m)}, its ground truth {gt_shapes[i]}")
+                raise EvalError(
+                    f"object mask {i} has shape {np.shape(m)}, its ground truth {gt_shapes[i]}"
+                )
     names = list(frame_names) if frame_names is not None else [""] * n
 
     run_dgc = scaling == "dgc" if report_dgc is None else (report_dgc or scaling == "dgc")
@@ -351,8 +423,16 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
                 Ks = list(intrinsics)
             else:
                 raise EvalError(f"intrinsics must be (3, 3) or ({n}, 3, 3), got {intrinsics.shape}")
-        dgc_scale, ground_ratio, dgc_valid = _dgc_pass(pred_disps, gt_shapes, pred_depth_scale_factor, Ks,
-                                                       cam_height, s_max_deg, dgc_min_ground_ratio, batch_size)
+        dgc_scale, ground_ratio, dgc_valid = _dgc_pass(
+            pred_disps,
+            gt_shapes,
+            pred_depth_scale_factor,
+            Ks,
+            cam_height,
+            s_max_deg,
+            dgc_min_ground_ratio,
+            batch_size,
+        )
         dgc_scale = np.where(dgc_valid, dgc_scale, np.nan)
         fallback = float(np.median(dgc_scale[dgc_valid])) if dgc_valid.any() else 1.0
 
@@ -370,8 +450,11 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
         preset = [M.median_scale(g[m], p[m]) for g, p, m in map(depth_and_mask, range(n))]
         scales = drive_medians(preset, names, fallback)
     elif scaling == "dgc":
-        scales = (drive_medians(np.where(dgc_valid, dgc_scale, np.nan), names, fallback)
-                  if scale_scope == "drive" else np.where(dgc_valid, dgc_scale, fallback))
+        scales = (
+            drive_medians(np.where(dgc_valid, dgc_scale, np.nan), names, fallback)
+            if scale_scope == "drive"
+            else np.where(dgc_valid, dgc_scale, fallback)
+        )
 
     records, errors, applied, gt_ratios = [], [], [], []
     for i in range(n):
@@ -386,9 +469,16 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
         if object_masks is not None:
             mask = mask & np.asarray(object_masks[i], bool)
         npix = int(mask.sum())
-        rec = {"frame": i, "name": names[i], "ground_ratio": float(ground_ratio[i]),
-               "dgc_scale": float(dgc_scale[i]), "gt_scale": float(gt_scale),
-               "dgc_valid": bool(dgc_valid[i]), "scale": float(scale), "num_pixels": npix}
+        rec = {
+            "frame": i,
+            "name": names[i],
+            "ground_ratio": float(ground_ratio[i]),
+            "dgc_scale": float(dgc_scale[i]),
+            "gt_scale": float(gt_scale),
+            "dgc_valid": bool(dgc_valid[i]),
+            "scale": float(scale),
+            "num_pixels": npix,
+        }
         if npix > 0 and np.isfinite(scale):
             e = M.compute_errors(gt[mask], M.clip_depth(pred[mask] * scale, min_depth, max_depth))
             errors.append(e)
@@ -402,18 +492,28 @@ def evaluate_predictions(pred_disps, gt_depths, *, use_crop: bool = True, scalin
     if run_dgc:
         rel = np.abs(dgc_scale - np.asarray(gt_ratios)) / np.asarray(gt_ratios)
         dgc_summary = {
-            "num_valid": int(dgc_valid.sum()), "num_invalid": int(n - dgc_valid.sum()),
-            "fallback_scale": fallback, "scale_stats": ratio_stats(dgc_scale[dgc_valid]),
+            "num_valid": int(dgc_valid.sum()),
+            "num_invalid": int(n - dgc_valid.sum()),
+            "fallback_scale": fallback,
+            "scale_stats": ratio_stats(dgc_scale[dgc_valid]),
             "ground_ratio_median": float(np.nanmedian(ground_ratio)),
             "ground_ratio_min": float(np.nanmin(ground_ratio)),
             "frames_over_1.03pct": int(np.sum(ground_ratio > 0.0103)),
-            "median_abs_rel_scale_error_vs_gt": float(np.nanmedian(rel)) if np.isfinite(rel).any() else float("nan"),
+            "median_abs_rel_scale_error_vs_gt": float(np.nanmedian(rel))
+            if np.isfinite(rel).any()
+            else float("nan"),
         }
     return {
-        "metrics": M.metrics_dict(mean), "mean_errors": mean, "num_frames": n,
-        "num_evaluated": len(errors), "scaling": scaling, "scale_scope": scale_scope,
-        "scale_ratios": ratio_stats(applied), "gt_scale_ratios": ratio_stats(gt_ratios),
-        "dgc": dgc_summary, "per_frame": records,
+        "metrics": M.metrics_dict(mean),
+        "mean_errors": mean,
+        "num_frames": n,
+        "num_evaluated": len(errors),
+        "scaling": scaling,
+        "scale_scope": scale_scope,
+        "scale_ratios": ratio_stats(applied),
+        "gt_scale_ratios": ratio_stats(gt_ratios),
+        "dgc": dgc_summary,
+        "per_frame": records,
     }
 
 
@@ -437,7 +537,9 @@ def _json_safe(x):
     return x
 
 
-def write_results(result: dict, out_dir: str | Path, settings: dict | None = None) -> tuple[Path, Path]:
+def write_results(
+    result: dict, out_dir: str | Path, settings: dict | None = None
+) -> tuple[Path, Path]:
     """``metrics.json`` (everything but the per-frame records, plus ``settings``) and ``per_frame.csv``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -450,8 +552,12 @@ def write_results(result: dict, out_dir: str | Path, settings: dict | None = Non
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         w.writeheader()
         for rec in result["per_frame"]:
-            w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
-                        for k, v in rec.items()})
+            w.writerow(
+                {
+                    k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
+                    for k, v in rec.items()
+                }
+            )
     return json_path, csv_path
 
 
@@ -477,8 +583,10 @@ def print_results(result: dict, log: Callable[[str], None] = print) -> None:
         log(" Scaling ratios | med: {:0.3f} | std: {:0.3f}".format(s["median"], s["std"]))
     if result.get("dgc"):
         d = result["dgc"]
-        log(f" DGC | valid frames: {d['num_valid']}/{result['num_frames']} | median ground ratio: "
-            f"{d['ground_ratio_median']:.4f} | median |f_dgc - f_gt|/f_gt: {d['median_abs_rel_scale_error_vs_gt']:.4f}")
+        log(
+            f" DGC | valid frames: {d['num_valid']}/{result['num_frames']} | median ground ratio: "
+            f"{d['ground_ratio_median']:.4f} | median |f_dgc - f_gt|/f_gt: {d['median_abs_rel_scale_error_vs_gt']:.4f}"
+        )
     log("\n" + M.format_table(result["mean_errors"]))
 
 
@@ -488,8 +596,10 @@ def print_results(result: dict, log: Callable[[str], None] = print) -> None:
 
 def _readlines(path: Path) -> list[str]:
     if not path.is_file():
-        raise EvalError(f"split file {path} does not exist (check --splits_dir / --eval_split; KITTI "
-                        f"splits: python -m dnet_jax.data.splits --download {path.parent.parent})")
+        raise EvalError(
+            f"split file {path} does not exist (check --splits_dir / --eval_split; KITTI "
+            f"splits: python -m dnet_jax.data.splits --download {path.parent.parent})"
+        )
     lines = [line.rstrip("\n") for line in path.read_text().splitlines() if line.strip()]
     for i, line in enumerate(lines, 1):  # 'folder frame [side]' (benchmark: 'image N')
         parts = line.split()
@@ -502,6 +612,7 @@ def _data_root(cfg: EvalConfig) -> Path:
     if cfg.data_path:
         return Path(cfg.data_path).expanduser()
     from .config import DEFAULT_DATA_ROOT
+
     return Path(DEFAULT_DATA_ROOT)
 
 
@@ -519,13 +630,17 @@ def _split_files(cfg: EvalConfig, splits: Path) -> Path:
 
 def _load_gt(path: Path) -> list[np.ndarray]:
     if not path.is_file():
-        raise EvalError(f"ground-truth file {path} does not exist (export it with "
-                        f"`python -m dnet_jax.data.export_gt`)")
+        raise EvalError(
+            f"ground-truth file {path} does not exist (export it with "
+            f"`python -m dnet_jax.data.export_gt`)"
+        )
     try:
         with np.load(path, fix_imports=True, encoding="latin1", allow_pickle=True) as z:
             data = z["data"]
     except Exception as exc:  # noqa: BLE001 - any unreadable file is one bad-input message
-        raise EvalError(f"ground-truth file {path} is unreadable ({type(exc).__name__}: {exc})") from None
+        raise EvalError(
+            f"ground-truth file {path} is unreadable ({type(exc).__name__}: {exc})"
+        ) from None
     return [np.asarray(d, np.float32) for d in data]
 
 
@@ -539,13 +654,17 @@ def _load_ext_disps(path: Path) -> np.ndarray:
     if disps.ndim == 4 and disps.shape[-1] == 1:
         disps = disps[..., 0]
     if disps.ndim != 3 or not np.issubdtype(disps.dtype, np.number):
-        raise EvalError(f"--ext_disp_to_eval {path} must hold (N, H, W) disparities, got {disps.dtype} "
-                        f"{disps.shape}")
+        raise EvalError(
+            f"--ext_disp_to_eval {path} must hold (N, H, W) disparities, got {disps.dtype} "
+            f"{disps.shape}"
+        )
     bad = ~np.isfinite(disps) | (disps < 0)
     if bad.any():
         i = int(np.argmax(bad.any(axis=(1, 2))))
-        raise EvalError(f"--ext_disp_to_eval {path}: frame {i} has {int(bad[i].sum())} NaN, inf or negative "
-                        f"disparities ({int(bad.sum())} in all); disparities must be finite and >= 0")
+        raise EvalError(
+            f"--ext_disp_to_eval {path}: frame {i} has {int(bad[i].sum())} NaN, inf or negative "
+            f"disparities ({int(bad.sum())} in all); disparities must be finite and >= 0"
+        )
     return disps.astype(np.float32)
 
 
@@ -557,6 +676,7 @@ def _load_object_masks(mask_dir: Path | None, lines: list[str], root: Path) -> l
         folder, frame = line.split()[:2]
         if mask_dir is None:
             from .data import synthetic
+
             try:
                 masks.append(synthetic.load_object_mask(root, folder, int(frame)) > 0)
             except FileNotFoundError as exc:
@@ -575,18 +695,23 @@ def _load_object_masks(mask_dir: Path | None, lines: list[str], root: Path) -> l
 def _synthetic_truth_gt(root: Path, lines: list[str]) -> list[np.ndarray]:
     """Ground truth of synthetic lines from the dataset's exact dense truth (0 = sky)."""
     from .data import synthetic
+
     gt = []
     for line in lines:
         parts = line.split()
         try:
-            t = synthetic.load_truth(root, parts[0], int(parts[1]), parts[2] if len(parts) > 2 else "l")
+            t = synthetic.load_truth(
+                root, parts[0], int(parts[1]), parts[2] if len(parts) > 2 else "l"
+            )
         except FileNotFoundError as exc:
             raise EvalError(str(exc)) from None
         gt.append(np.asarray(t["depth"], np.float32))
     return gt
 
 
-def _calib_intrinsics(root: Path, lines: list[str], gt_shapes, odometry: bool = False) -> np.ndarray:
+def _calib_intrinsics(
+    root: Path, lines: list[str], gt_shapes, odometry: bool = False
+) -> np.ndarray:
     """Each line's real calibration at its ground-truth size, (N, 3, 3).
 
     KITTI raw (and the synthetic set): ``P_rect_0{2,3}`` of ``<root>/<date>/calib_cam_to_cam.txt``
@@ -594,6 +719,7 @@ def _calib_intrinsics(root: Path, lines: list[str], gt_shapes, odometry: bool = 
     ``sequences/XX/calib.txt`` in pixels of the native image. Rows 0/1 are rescaled to the gt size.
     """
     from .data import kitti
+
     cache: dict = {}
     Ks = []
     for line, (gh, gw) in zip(lines, gt_shapes):
@@ -604,7 +730,9 @@ def _calib_intrinsics(root: Path, lines: list[str], gt_shapes, odometry: bool = 
             if odometry:
                 path = root / "sequences" / f"{int(folder):02d}" / "calib.txt"
                 P = kitti.calib_matrix(kitti.read_calib_file(path), f"P{cam}", (3, 4), path)
-                img = root / "sequences" / f"{int(folder):02d}" / f"image_{cam}" / f"{frame:06d}.png"
+                img = (
+                    root / "sequences" / f"{int(folder):02d}" / f"image_{cam}" / f"{frame:06d}.png"
+                )
                 h, w = kitti.read_image(img).shape[:2]
             else:
                 path = root / key[0] / "calib_cam_to_cam.txt"
@@ -624,16 +752,17 @@ def _calib_intrinsics(root: Path, lines: list[str], gt_shapes, odometry: bool = 
 class _BenchmarkImages:
     """The KITTI depth-prediction test images: line ``image N`` -> ``<root>/image/%010d.png``."""
 
-    def __init__(self, root: Path, lines: list[str], height: int, width: int,
-                 resize_filter: str):
+    def __init__(self, root: Path, lines: list[str], height: int, width: int, resize_filter: str):
         self.resize_filter = resize_filter
         self.paths = []
         for line in lines:
             folder, frame = line.split()[:2]
             p = root / folder / f"{int(frame):010d}.png"
             if not p.is_file():
-                raise EvalError(f"benchmark image {p} does not exist (--data_path should be "
-                                "depth_selection/test_depth_prediction_anonymous)")
+                raise EvalError(
+                    f"benchmark image {p} does not exist (--data_path should be "
+                    "depth_selection/test_depth_prediction_anonymous)"
+                )
             self.paths.append(p)
         self.height, self.width = height, width
 
@@ -642,14 +771,28 @@ class _BenchmarkImages:
 
     def __getitem__(self, i):
         from .data import kitti, pipeline
+
         raw = kitti.read_image(self.paths[i])
-        return {"color_0": pipeline.resize_pyramid(raw, self.height, self.width, 1,
-                                                   resize_filter=self.resize_filter)[0][None]}
+        return {
+            "color_0": pipeline.resize_pyramid(
+                raw, self.height, self.width, 1, resize_filter=self.resize_filter
+            )[0][None]
+        }
 
 
-def predict_disparities(weights: dict, dataset, *, height: int, width: int, batch_size: int,
-                        post_process: bool, min_depth: float, max_depth: float, num_layers: int,
-                        dcp: bool) -> np.ndarray:
+def predict_disparities(
+    weights: dict,
+    dataset,
+    *,
+    height: int,
+    width: int,
+    batch_size: int,
+    post_process: bool,
+    min_depth: float,
+    max_depth: float,
+    num_layers: int,
+    dcp: bool,
+) -> np.ndarray:
     """Network disparities ``1/D_rel`` (N, height, width) for every sample of ``dataset``.
 
     One jitted forward per batch (padded to ``batch_size``); with ``post_process`` the flipped
@@ -657,8 +800,9 @@ def predict_disparities(weights: dict, dataset, *, height: int, width: int, batc
     """
     from .inference import Predictor
 
-    predictor = Predictor(weights["depth"], num_layers=num_layers, dcp=dcp, min_depth=min_depth,
-                          max_depth=max_depth)
+    predictor = Predictor(
+        weights["depth"], num_layers=num_layers, dcp=dcp, min_depth=min_depth, max_depth=max_depth
+    )
     out = []
     n = len(dataset)
     for start in range(0, n, batch_size):
@@ -693,16 +837,28 @@ def _make_dataset(cfg: EvalConfig, root: Path, lines: list[str], height: int, wi
     if cfg.eval_split == "benchmark":
         return _BenchmarkImages(root, lines, height, width, resize_filter)
     from .data import kitti
+
     odom = cfg.eval_split in ("odom_9", "odom_10")
     cls = kitti.KITTIOdomDataset if odom else kitti.KITTIRAWDataset
     png = cfg.png or odom
     if cfg.eval_split == "synthetic" and not png:
         from .data import synthetic
+
         png = bool((synthetic.read_marker(root) or {}).get("png", False))
     ext = ".png" if png else ".jpg"
     try:
-        return cls(str(root), lines, height, width, frame_ids=(0,), num_scales=1, is_train=False,
-                   img_ext=ext, load_depth=False, resize_filter=resize_filter)
+        return cls(
+            str(root),
+            lines,
+            height,
+            width,
+            frame_ids=(0,),
+            num_scales=1,
+            is_train=False,
+            img_ext=ext,
+            load_depth=False,
+            resize_filter=resize_filter,
+        )
     except (FileNotFoundError, ValueError) as exc:
         raise EvalError(str(exc).splitlines()[0]) from None
 
@@ -713,17 +869,23 @@ def _check(cfg: EvalConfig) -> EvalConfig:
     if cfg.eval_split not in SPLITS:
         raise EvalError(f"--eval_split {cfg.eval_split!r} is not one of {', '.join(SPLITS)}")
     if cfg.scale_scope not in SCALE_SCOPES:
-        raise EvalError(f"--scale_scope {cfg.scale_scope!r} is not one of {', '.join(SCALE_SCOPES)}")
+        raise EvalError(
+            f"--scale_scope {cfg.scale_scope!r} is not one of {', '.join(SCALE_SCOPES)}"
+        )
     if cfg.batch_size <= 0:
         raise EvalError(f"--batch_size {cfg.batch_size} must be positive")
     if not 0 < cfg.min_depth < cfg.max_depth:
-        raise EvalError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
+        raise EvalError(
+            f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max"
+        )
     if not (math.isfinite(cfg.cam_height) and cfg.cam_height > 0):
         raise EvalError(f"--cam_height {cfg.cam_height} must be a positive number of metres")
     if not (math.isfinite(cfg.pred_depth_scale_factor) and cfg.pred_depth_scale_factor > 0):
         raise EvalError(f"--pred_depth_scale_factor {cfg.pred_depth_scale_factor} must be positive")
     if cfg.eval_eigen_to_benchmark and not cfg.ext_disp_to_eval:
-        raise EvalError("--eval_eigen_to_benchmark needs --ext_disp_to_eval (eigen-split predictions)")
+        raise EvalError(
+            "--eval_eigen_to_benchmark needs --ext_disp_to_eval (eigen-split predictions)"
+        )
     if cfg.eval_stereo:
         cfg = cfg.replace(scaling="disable", pred_depth_scale_factor=STEREO_SCALE_FACTOR)
     return cfg
@@ -739,6 +901,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
     root = _data_root(cfg)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
         from .data import synthetic
+
         if synthetic.read_marker(root) is None:  # never regenerate a set someone else made
             log(f"-> Generating the synthetic dataset in {root}")
             synthetic.ensure_dataset(root)
@@ -756,23 +919,32 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
                 raise EvalError(f"{ids_path} does not exist (needed by --eval_eigen_to_benchmark)")
             ids = np.load(ids_path)
             if ids.max(initial=-1) >= len(pred_disps):
-                raise EvalError(f"--ext_disp_to_eval {ext} has {len(pred_disps)} frames; "
-                                f"{ids_path} indexes up to {int(ids.max())} (need eigen-split predictions)")
+                raise EvalError(
+                    f"--ext_disp_to_eval {ext} has {len(pred_disps)} frames; "
+                    f"{ids_path} indexes up to {int(ids.max())} (need eigen-split predictions)"
+                )
             pred_disps = pred_disps[ids]
         default_out = ext.parent
     else:
         if not cfg.load_weights_folder:
-            raise EvalError("give --load_weights_folder (a checkpoint) or --ext_disp_to_eval (a .npy)")
+            raise EvalError(
+                "give --load_weights_folder (a checkpoint) or --ext_disp_to_eval (a .npy)"
+            )
         from .checkpoint import load_weights_checked
+
         try:
-            weights = load_weights_checked(cfg.load_weights_folder, cfg.num_layers or None,
-                                           {"dcp": True, "baseline": False}.get(cfg.decoder))
+            weights = load_weights_checked(
+                cfg.load_weights_folder,
+                cfg.num_layers or None,
+                {"dcp": True, "baseline": False}.get(cfg.decoder),
+            )
         except (FileNotFoundError, ValueError) as exc:
             raise EvalError(str(exc)) from None
         meta = weights["meta"]
         height = cfg.height or meta.get("height") or 192
         width = cfg.width or meta.get("width") or 640
         from .inference import check_size
+
         try:
             check_size(height, width)
         except ValueError as exc:
@@ -780,18 +952,30 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         log(f"-> Loading weights from {cfg.load_weights_folder}")
         dataset = _make_dataset(cfg, root, lines, height, width)
         log(f"-> Computing predictions with size {width}x{height}")
-        pred_disps = predict_disparities(weights, dataset, height=height, width=width,
-                                         batch_size=cfg.batch_size, post_process=cfg.post_process,
-                                         min_depth=cfg.min_depth, max_depth=cfg.max_depth,
-                                         num_layers=meta["num_layers"], dcp=meta["dcp"])
+        pred_disps = predict_disparities(
+            weights,
+            dataset,
+            height=height,
+            width=width,
+            batch_size=cfg.batch_size,
+            post_process=cfg.post_process,
+            min_depth=cfg.min_depth,
+            max_depth=cfg.max_depth,
+            num_layers=meta["num_layers"],
+            dcp=meta["dcp"],
+        )
         default_out = Path(cfg.load_weights_folder).expanduser()
 
-    tag = (f"eval_{split_name}_{cfg.scaling}" + ("_drive" if cfg.scale_scope == "drive" else "")
-           + ("_object" if cfg.eval_object else ""))
+    tag = (
+        f"eval_{split_name}_{cfg.scaling}"
+        + ("_drive" if cfg.scale_scope == "drive" else "")
+        + ("_object" if cfg.eval_object else "")
+    )
     out_dir = Path(cfg.out_dir).expanduser() if cfg.out_dir else default_out / tag
     if len(pred_disps) != len(lines) and cfg.eval_split != "benchmark":
-        raise EvalError(f"{len(pred_disps)} predicted frames for {len(lines)} lines of the "
-                        f"{split_name} split")
+        raise EvalError(
+            f"{len(pred_disps)} predicted frames for {len(lines)} lines of the {split_name} split"
+        )
 
     if cfg.save_pred_disps:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -803,21 +987,35 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         return {"pred_disps": pred_disps, "out_dir": out_dir}
     if cfg.eval_split == "benchmark":
         if cfg.scale_scope == "drive":
-            raise EvalError("--scale_scope drive: the benchmark split's lines name no drive; use frame")
+            raise EvalError(
+                "--scale_scope drive: the benchmark split's lines name no drive; use frame"
+            )
         scale = STEREO_SCALE_FACTOR if cfg.eval_stereo else cfg.pred_depth_scale_factor
         if cfg.scaling == "dgc":
             h, w = BENCHMARK_SIZE
-            s, _, ok = _dgc_pass(pred_disps, [BENCHMARK_SIZE] * len(pred_disps), 1.0,
-                                 [average_intrinsics(h, w)] * len(pred_disps), cfg.cam_height,
-                                 cfg.s_max_deg, cfg.dgc_min_ground_ratio, cfg.batch_size)
-            scale = np.where(ok, s, np.median(s[ok]) if ok.any() else 1.0)  # metric: replaces the factor
+            s, _, ok = _dgc_pass(
+                pred_disps,
+                [BENCHMARK_SIZE] * len(pred_disps),
+                1.0,
+                [average_intrinsics(h, w)] * len(pred_disps),
+                cfg.cam_height,
+                cfg.s_max_deg,
+                cfg.dgc_min_ground_ratio,
+                cfg.batch_size,
+            )
+            scale = np.where(
+                ok, s, np.median(s[ok]) if ok.any() else 1.0
+            )  # metric: replaces the factor
         save_dir = write_benchmark_pngs(pred_disps, out_dir, scale)
-        log(f"-> Saved benchmark predictions to {save_dir}; no ground truth for the benchmark, not evaluating.")
+        log(
+            f"-> Saved benchmark predictions to {save_dir}; no ground truth for the benchmark, not evaluating."
+        )
         return {"benchmark_dir": save_dir, "out_dir": out_dir}
 
     gt_path = splits / split_name / "gt_depths.npz"
     if split_name == "synthetic" and not gt_path.is_file():
         from .data import export_gt
+
         try:
             gt_path = export_gt.export(root, "synthetic", splits)
             log(f"-> Exported the synthetic truth to {gt_path}")
@@ -825,8 +1023,10 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
             gt_path = None
     gt_depths = _load_gt(gt_path) if gt_path is not None else _synthetic_truth_gt(root, lines)
     if len(gt_depths) != len(pred_disps):
-        raise EvalError(f"{splits / split_name / 'gt_depths.npz'} has {len(gt_depths)} frames, "
-                        f"the predictions {len(pred_disps)}")
+        raise EvalError(
+            f"{splits / split_name / 'gt_depths.npz'} has {len(gt_depths)} frames, "
+            f"the predictions {len(pred_disps)}"
+        )
     object_masks = None
     if cfg.eval_object:
         mask_dir = Path(cfg.object_mask_dir).expanduser() if cfg.object_mask_dir else None
@@ -837,19 +1037,34 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
     intrinsics = None
     if run_dgc and cfg.dgc_intrinsics == "calib":
         try:
-            intrinsics = _calib_intrinsics(root, lines, [g.shape for g in gt_depths],
-                                           odometry=split_name.startswith("odom"))
+            intrinsics = _calib_intrinsics(
+                root, lines, [g.shape for g in gt_depths], odometry=split_name.startswith("odom")
+            )
         except (FileNotFoundError, ValueError, KeyError) as exc:
             raise EvalError(f"--dgc_intrinsics calib: {exc}") from None
     log("-> Evaluating" + ("" if cfg.eval_stereo else f" (mono, scaling: {cfg.scaling})"))
     result = evaluate_predictions(
-        pred_disps, gt_depths, use_crop=split_name in CROP_SPLITS, scaling=cfg.scaling,
-        pred_depth_scale_factor=cfg.pred_depth_scale_factor, object_masks=object_masks,
-        intrinsics=intrinsics, cam_height=cfg.cam_height, report_dgc=run_dgc, s_max_deg=cfg.s_max_deg,
-        dgc_min_ground_ratio=cfg.dgc_min_ground_ratio, batch_size=cfg.batch_size,
-        frame_names=lines, scale_scope=cfg.scale_scope)
-    settings = dict(dataclasses.asdict(cfg), data_path=str(root), splits_dir=str(splits),
-                    protocol="eigen (1e-3 < D* < 80, Garg crop)" if split_name in CROP_SPLITS else "D* > 0")
+        pred_disps,
+        gt_depths,
+        use_crop=split_name in CROP_SPLITS,
+        scaling=cfg.scaling,
+        pred_depth_scale_factor=cfg.pred_depth_scale_factor,
+        object_masks=object_masks,
+        intrinsics=intrinsics,
+        cam_height=cfg.cam_height,
+        report_dgc=run_dgc,
+        s_max_deg=cfg.s_max_deg,
+        dgc_min_ground_ratio=cfg.dgc_min_ground_ratio,
+        batch_size=cfg.batch_size,
+        frame_names=lines,
+        scale_scope=cfg.scale_scope,
+    )
+    settings = dict(
+        dataclasses.asdict(cfg),
+        data_path=str(root),
+        splits_dir=str(splits),
+        protocol="eigen (1e-3 < D* < 80, Garg crop)" if split_name in CROP_SPLITS else "D* > 0",
+    )
     json_path, csv_path = write_results(result, out_dir, settings)
     print_results(result, print)
     log(f"-> Wrote {json_path} and {csv_path}")

@@ -29,6 +29,7 @@ cut into runs of consecutive frames of one folder; snippets never cross runs.
 Outputs in ``--out_dir`` (default ``<weights>/pose_<split>``): ``poses.npy`` (N, 4, 4) predicted
 local poses (unscaled), and ``pose_metrics.json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,13 +60,17 @@ def load_kitti_poses(path: str | Path) -> np.ndarray:
     """KITTI odometry ``poses/XX.txt`` (one 3×4 row-major matrix a line) -> (N, 4, 4) float64."""
     path = Path(path)
     if not path.is_file():
-        raise PoseEvalError(f"ground-truth poses {path} do not exist (KITTI odometry data_odometry_poses)")
+        raise PoseEvalError(
+            f"ground-truth poses {path} do not exist (KITTI odometry data_odometry_poses)"
+        )
     try:
         raw = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as exc:
         raise PoseEvalError(f"ground-truth poses {path} are unreadable ({exc})") from None
     if raw.shape[1] != 12:
-        raise PoseEvalError(f"ground-truth poses {path}: expected 12 numbers a line, got {raw.shape[1]}")
+        raise PoseEvalError(
+            f"ground-truth poses {path}: expected 12 numbers a line, got {raw.shape[1]}"
+        )
     out = np.tile(np.eye(4), (raw.shape[0], 1, 1))
     out[:, :3, :] = raw.reshape(-1, 3, 4)
     return out
@@ -91,7 +96,7 @@ def alignment_scale(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> float:
     """Least-squares ``s = Σ p·(p̂ + o) / Σ ‖p̂ + o‖²`` after aligning the first points (``o = p_0 − p̂_0``)."""
     gt = np.asarray(gt_xyz, np.float64)
     pred = np.asarray(pred_xyz, np.float64) + (gt[0] - np.asarray(pred_xyz, np.float64)[0])
-    den = float(np.sum(pred ** 2))
+    den = float(np.sum(pred**2))
     return float(np.sum(gt * pred) / den) if den > 0 else 1.0
 
 
@@ -110,17 +115,30 @@ def compute_ate(gt_xyz: np.ndarray, pred_xyz: np.ndarray, align_scale: bool = Tr
     return float(np.sqrt(np.sum((s * pred - gt) ** 2)) / gt.shape[0])
 
 
-def snippet_ates(pred_local: np.ndarray, gt_local: np.ndarray, track_length: int = TRACK_LENGTH,
-                 align_scale: bool = True) -> np.ndarray:
+def snippet_ates(
+    pred_local: np.ndarray,
+    gt_local: np.ndarray,
+    track_length: int = TRACK_LENGTH,
+    align_scale: bool = True,
+) -> np.ndarray:
     """ATE of every snippet ``i = 0 .. n−1`` of one run of consecutive local poses (n, 4, 4)."""
     pred_local = np.asarray(pred_local, np.float64)
     gt_local = np.asarray(gt_local, np.float64)
     if pred_local.shape != gt_local.shape:
-        raise ValueError(f"{len(pred_local)} predicted and {len(gt_local)} ground-truth local poses")
+        raise ValueError(
+            f"{len(pred_local)} predicted and {len(gt_local)} ground-truth local poses"
+        )
     n = len(gt_local)
-    return np.array([compute_ate(snippet_xyz(gt_local[i:i + track_length - 1]),
-                                 snippet_xyz(pred_local[i:i + track_length - 1]), align_scale)
-                     for i in range(n)])
+    return np.array(
+        [
+            compute_ate(
+                snippet_xyz(gt_local[i : i + track_length - 1]),
+                snippet_xyz(pred_local[i : i + track_length - 1]),
+                align_scale,
+            )
+            for i in range(n)
+        ]
+    )
 
 
 def scale_translations(poses: np.ndarray, scales) -> np.ndarray:
@@ -137,8 +155,13 @@ def _mean_std(x) -> dict[str, float]:
     return {"mean": float(x.mean()), "std": float(x.std()), "n": int(x.size)}
 
 
-def evaluate_trajectory(pred_local: np.ndarray, gt_local: np.ndarray, runs: Sequence[slice] | None = None,
-                        metric_scales=None, track_length: int = TRACK_LENGTH) -> dict[str, Any]:
+def evaluate_trajectory(
+    pred_local: np.ndarray,
+    gt_local: np.ndarray,
+    runs: Sequence[slice] | None = None,
+    metric_scales=None,
+    track_length: int = TRACK_LENGTH,
+) -> dict[str, Any]:
     """Aligned ATE (and metric ATE with ``metric_scales``) over the snippets of every run.
 
     Args:
@@ -156,14 +179,20 @@ def evaluate_trajectory(pred_local: np.ndarray, gt_local: np.ndarray, runs: Sequ
     for r in runs:
         p, g = pred_local[r], gt_local[r]
         aligned.append(snippet_ates(p, g, track_length, True))
-        scales += [alignment_scale(snippet_xyz(g[i:i + track_length - 1]), snippet_xyz(p[i:i + track_length - 1]))
-                   for i in range(len(g))]
+        scales += [
+            alignment_scale(
+                snippet_xyz(g[i : i + track_length - 1]), snippet_xyz(p[i : i + track_length - 1])
+            )
+            for i in range(len(g))
+        ]
         if metric is not None:
             unaligned.append(snippet_ates(metric[r], g, track_length, False))
     cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
-    return {"ate_aligned": _mean_std(cat(aligned)),
-            "ate_metric": _mean_std(cat(unaligned)) if metric is not None else None,
-            "alignment_scale_median": float(np.median(scales)) if scales else float("nan")}
+    return {
+        "ate_aligned": _mean_std(cat(aligned)),
+        "ate_metric": _mean_std(cat(unaligned)) if metric is not None else None,
+        "alignment_scale_median": float(np.median(scales)) if scales else float("nan"),
+    }
 
 
 def consecutive_runs(lines: Sequence[tuple[str, int]]) -> list[slice]:
@@ -229,7 +258,9 @@ HELP = {
 
 def build_parser() -> argparse.ArgumentParser:
     choices = {"eval_split": SPLITS, "dgc_intrinsics": ("average", "calib")}
-    return parser_from_dataclass(PoseEvalConfig, "python -m dnet_jax.evaluate_pose", __doc__.splitlines()[0], HELP, choices)
+    return parser_from_dataclass(
+        PoseEvalConfig, "python -m dnet_jax.evaluate_pose", __doc__.splitlines()[0], HELP, choices
+    )
 
 
 def parse_args(argv=None) -> PoseEvalConfig:
@@ -248,7 +279,9 @@ def _check(cfg: PoseEvalConfig) -> None:
     if not (math.isfinite(cfg.cam_height) and cfg.cam_height > 0):
         raise PoseEvalError(f"--cam_height {cfg.cam_height} must be a positive number of metres")
     if not 0 < cfg.min_depth < cfg.max_depth:
-        raise PoseEvalError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
+        raise PoseEvalError(
+            f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max"
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -259,6 +292,7 @@ def _data_root(cfg: PoseEvalConfig) -> Path:
     if cfg.data_path:
         return Path(cfg.data_path).expanduser()
     from .config import DEFAULT_DATA_ROOT
+
     return Path(DEFAULT_DATA_ROOT)
 
 
@@ -272,8 +306,10 @@ def _split_file(cfg: PoseEvalConfig, root: Path) -> Path:
 
 def _read_lines(path: Path) -> list[str]:
     if not path.is_file():
-        raise PoseEvalError(f"split file {path} does not exist (check --splits_dir / --eval_split; KITTI "
-                            f"splits: python -m dnet_jax.data.splits --download {path.parent.parent})")
+        raise PoseEvalError(
+            f"split file {path} does not exist (check --splits_dir / --eval_split; KITTI "
+            f"splits: python -m dnet_jax.data.splits --download {path.parent.parent})"
+        )
     return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
 
@@ -281,33 +317,49 @@ def _make_dataset(cfg: PoseEvalConfig, root: Path, lines: list[str], height: int
     import warnings
 
     from .data import kitti
+
     odom = cfg.eval_split != "synthetic"
     png = cfg.png or odom
     if not odom:
         from .data import synthetic
+
         png = png or bool((synthetic.read_marker(root) or {}).get("png", False))
     cls = kitti.KITTIOdomDataset if odom else kitti.KITTIRAWDataset
     try:
         with warnings.catch_warnings():  # the last frame of a run has no +1 neighbour: dropped
             warnings.simplefilter("ignore")
-            return cls(str(root), lines, height, width, frame_ids=(0, 1), num_scales=1, is_train=False,
-                       img_ext=".png" if png else ".jpg", load_depth=False,
-                       use_calib_intrinsics=cfg.dgc_intrinsics == "calib")
+            return cls(
+                str(root),
+                lines,
+                height,
+                width,
+                frame_ids=(0, 1),
+                num_scales=1,
+                is_train=False,
+                img_ext=".png" if png else ".jpg",
+                load_depth=False,
+                use_calib_intrinsics=cfg.dgc_intrinsics == "calib",
+            )
     except (FileNotFoundError, ValueError) as exc:
         raise PoseEvalError(str(exc).splitlines()[0]) from None
 
 
-def ground_truth_local_poses(cfg: PoseEvalConfig, root: Path, pairs: list[tuple[str, int]]) -> np.ndarray:
+def ground_truth_local_poses(
+    cfg: PoseEvalConfig, root: Path, pairs: list[tuple[str, int]]
+) -> np.ndarray:
     """``L`` for each kept (folder, frame) line: from ``poses/XX.txt`` or the synthetic truth."""
     out = []
     if cfg.eval_split == "synthetic":
         from .data import synthetic
+
         cache: dict = {}
 
         def G(folder, frame):
             if (folder, frame) not in cache:
                 try:
-                    cache[(folder, frame)] = synthetic.load_truth(root, folder, frame)["pose"].astype(np.float64)
+                    cache[(folder, frame)] = synthetic.load_truth(root, folder, frame)[
+                        "pose"
+                    ].astype(np.float64)
                 except FileNotFoundError as exc:
                     raise PoseEvalError(str(exc)) from None
             return cache[(folder, frame)]
@@ -321,9 +373,11 @@ def ground_truth_local_poses(cfg: PoseEvalConfig, root: Path, pairs: list[tuple[
             seqs[folder] = load_kitti_poses(root / "poses" / f"{int(folder):02d}.txt")
         G = seqs[folder]
         if frame + 1 >= len(G):
-            raise PoseEvalError(f"{root / 'poses' / f'{int(folder):02d}.txt'} has {len(G)} poses; "
-                                f"the split needs frame {frame + 1}")
-        out.append(local_poses(G[frame:frame + 2])[0])
+            raise PoseEvalError(
+                f"{root / 'poses' / f'{int(folder):02d}.txt'} has {len(G)} poses; "
+                f"the split needs frame {frame + 1}"
+            )
+        out.append(local_poses(G[frame : frame + 2])[0])
     return np.stack(out)
 
 
@@ -331,8 +385,15 @@ def ground_truth_local_poses(cfg: PoseEvalConfig, root: Path, pairs: list[tuple[
 # Networks
 
 
-def predict_local_poses(weights: dict, dataset, *, batch_size: int, dgc_cfg: dict | None = None,
-                        min_depth: float = 0.1, max_depth: float = 100.0):
+def predict_local_poses(
+    weights: dict,
+    dataset,
+    *,
+    batch_size: int,
+    dgc_cfg: dict | None = None,
+    min_depth: float = 0.1,
+    max_depth: float = 100.0,
+):
     """Pose-net ``T_i`` for every sample (frames (i, i+1)), and with ``dgc_cfg`` the DGC of frame i.
 
     ``dgc_cfg``: ``{"cam_height", "s_max_deg", "min_ground_ratio"}``. Returns
@@ -350,14 +411,22 @@ def predict_local_poses(weights: dict, dataset, *, batch_size: int, dgc_cfg: dic
     if weights.get("pose") is None or pm is None:
         raise PoseEvalError(f"{meta.get('source', 'the weights')} hold no pose network")
     if pm["num_input_frames"] != 2:
-        raise PoseEvalError(f"the pose network sees {pm['num_input_frames']} frames; this evaluation "
-                            "(as Monodepth2's) needs --pose_model_input pairs")
-    pose_net = PoseNet(pm["pose_model_type"], pm.get("num_layers") or meta["num_layers"], 2,
-                       pm["num_frames_to_predict_for"])
+        raise PoseEvalError(
+            f"the pose network sees {pm['num_input_frames']} frames; this evaluation "
+            "(as Monodepth2's) needs --pose_model_input pairs"
+        )
+    pose_net = PoseNet(
+        pm["pose_model_type"],
+        pm.get("num_layers") or meta["num_layers"],
+        2,
+        pm["num_frames_to_predict_for"],
+    )
     depth_net = DepthNet(meta["num_layers"], meta["dcp"])
     shared = pm["pose_model_type"] == "shared"
     need_depth = dgc_cfg is not None or shared
-    variables = jax.tree_util.tree_map(jnp.asarray, {"depth": weights["depth"], "pose": weights["pose"]})
+    variables = jax.tree_util.tree_map(
+        jnp.asarray, {"depth": weights["depth"], "pose": weights["pose"]}
+    )
 
     def depth_and_features(v, x):
         disps, feats = depth_net.apply(v, x, train=False)
@@ -389,17 +458,24 @@ def predict_local_poses(weights: dict, dataset, *, batch_size: int, dgc_cfg: dic
         T, depth = forward(variables, jnp.asarray(x[:, 0]), jnp.asarray(x[:, 1]))
         poses.append(np.asarray(T, np.float64)[:m])
         if dgc_cfg is not None:
-            res = dgc.dgc_scale(depth, K, dgc_cfg["cam_height"], s_max_deg=dgc_cfg["s_max_deg"],
-                                min_ground_ratio=dgc_cfg["min_ground_ratio"])
+            res = dgc.dgc_scale(
+                depth,
+                K,
+                dgc_cfg["cam_height"],
+                s_max_deg=dgc_cfg["s_max_deg"],
+                min_ground_ratio=dgc_cfg["min_ground_ratio"],
+            )
             scale.append(np.asarray(res.scale)[:m])
             ratio.append(np.asarray(res.ground_ratio)[:m])
             valid.append(np.asarray(res.valid)[:m])
     poses = np.concatenate(poses)
     if dgc_cfg is None:
         return poses, None
-    return poses, {"scale": np.concatenate(scale).astype(np.float64),
-                   "ground_ratio": np.concatenate(ratio).astype(np.float64),
-                   "valid": np.concatenate(valid).astype(bool)}
+    return poses, {
+        "scale": np.concatenate(scale).astype(np.float64),
+        "ground_ratio": np.concatenate(ratio).astype(np.float64),
+        "valid": np.concatenate(valid).astype(bool),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -429,12 +505,14 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
     root = _data_root(cfg)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
         from .data import synthetic
+
         if synthetic.read_marker(root) is None:
             log(f"-> Generating the synthetic dataset in {root}")
             synthetic.ensure_dataset(root)
     lines = _read_lines(_split_file(cfg, root))
 
     from .checkpoint import load_weights_checked
+
     try:
         weights = load_weights_checked(cfg.load_weights_folder)
     except (FileNotFoundError, ValueError) as exc:
@@ -446,15 +524,33 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
         raise PoseEvalError(f"--height {height} / --width {width} must be multiples of 32")
     dataset = _make_dataset(cfg, root, lines, height, width)
     if len(dataset) == 0:
-        raise PoseEvalError(f"no split line of {cfg.eval_split} has its frame and the next one on disk")
-    pairs = [kitti.parse_split_line(l)[:2] for l in dataset.filenames]
+        raise PoseEvalError(
+            f"no split line of {cfg.eval_split} has its frame and the next one on disk"
+        )
+    pairs = [kitti.parse_split_line(ln)[:2] for ln in dataset.filenames]
     gt_local = ground_truth_local_poses(cfg, root, pairs)
 
-    log(f"-> Predicting {len(dataset)} frame pairs at {width}x{height}" + (" with DGC" if cfg.dgc else ""))
-    dgc_cfg = ({"cam_height": cfg.cam_height, "s_max_deg": cfg.s_max_deg,
-                "min_ground_ratio": cfg.dgc_min_ground_ratio} if cfg.dgc else None)
-    pred_local, dgc_out = predict_local_poses(weights, dataset, batch_size=cfg.batch_size, dgc_cfg=dgc_cfg,
-                                              min_depth=cfg.min_depth, max_depth=cfg.max_depth)
+    log(
+        f"-> Predicting {len(dataset)} frame pairs at {width}x{height}"
+        + (" with DGC" if cfg.dgc else "")
+    )
+    dgc_cfg = (
+        {
+            "cam_height": cfg.cam_height,
+            "s_max_deg": cfg.s_max_deg,
+            "min_ground_ratio": cfg.dgc_min_ground_ratio,
+        }
+        if cfg.dgc
+        else None
+    )
+    pred_local, dgc_out = predict_local_poses(
+        weights,
+        dataset,
+        batch_size=cfg.batch_size,
+        dgc_cfg=dgc_cfg,
+        min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth,
+    )
     runs = consecutive_runs(pairs)
     scales = None
     dgc_summary = None
@@ -462,15 +558,27 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
         ok = dgc_out["valid"]
         fallback = float(np.median(dgc_out["scale"][ok])) if ok.any() else 1.0
         scales = np.where(ok, dgc_out["scale"], fallback)
-        dgc_summary = {"num_valid": int(ok.sum()), "num_invalid": int((~ok).sum()), "fallback_scale": fallback,
-                       "scale_median": float(np.median(scales)),
-                       "ground_ratio_median": float(np.median(dgc_out["ground_ratio"]))}
+        dgc_summary = {
+            "num_valid": int(ok.sum()),
+            "num_invalid": int((~ok).sum()),
+            "fallback_scale": fallback,
+            "scale_median": float(np.median(scales)),
+            "ground_ratio_median": float(np.median(dgc_out["ground_ratio"])),
+        }
     result = evaluate_trajectory(pred_local, gt_local, runs, scales, cfg.track_length)
-    result.update(num_pairs=len(pairs), num_runs=len(runs), dgc=dgc_summary, eval_split=cfg.eval_split,
-                  settings=dict(dataclasses.asdict(cfg), data_path=str(root), height=height, width=width))
+    result.update(
+        num_pairs=len(pairs),
+        num_runs=len(runs),
+        dgc=dgc_summary,
+        eval_split=cfg.eval_split,
+        settings=dict(dataclasses.asdict(cfg), data_path=str(root), height=height, width=width),
+    )
 
-    out_dir = (Path(cfg.out_dir).expanduser() if cfg.out_dir
-               else Path(cfg.load_weights_folder).expanduser() / f"pose_{cfg.eval_split}")
+    out_dir = (
+        Path(cfg.out_dir).expanduser()
+        if cfg.out_dir
+        else Path(cfg.load_weights_folder).expanduser() / f"pose_{cfg.eval_split}"
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     np.save(out_dir / "poses.npy", pred_local.astype(np.float32))
     (out_dir / "pose_metrics.json").write_text(json.dumps(_json_safe(result), indent=1))
@@ -478,7 +586,11 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
     print("\n   Trajectory error: {:0.3f}, std: {:0.3f}\n".format(a["mean"], a["std"]))
     if result["ate_metric"] is not None:
         m = result["ate_metric"]
-        print("   Metric trajectory error (DGC scale, no alignment): {:0.3f}, std: {:0.3f}\n".format(m["mean"], m["std"]))
+        print(
+            "   Metric trajectory error (DGC scale, no alignment): {:0.3f}, std: {:0.3f}\n".format(
+                m["mean"], m["std"]
+            )
+        )
     log(f"-> Wrote {out_dir / 'pose_metrics.json'} and {out_dir / 'poses.npy'}")
     return dict(result, out_dir=str(out_dir))
 

@@ -6,6 +6,7 @@ Conventions (design.md):
   * sampling matches ``grid_sample(padding_mode="border", align_corners=True)``: coordinates are
     clamped to ``[0, W−1] × [0, H−1]`` and interpolated bilinearly between pixel centres.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -58,7 +59,9 @@ def scale_intrinsics(K, sx: float, sy: float):
 
 def pixel_grid(height: int, width: int, dtype=jnp.float32):
     """Homogeneous pixel coordinates ``p = (u, v, 1)``: shape (H, W, 3)."""
-    v, u = jnp.meshgrid(jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype), indexing="ij")
+    v, u = jnp.meshgrid(
+        jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype), indexing="ij"
+    )
     return jnp.stack([u, v, jnp.ones_like(u)], axis=-1)
 
 

@@ -11,6 +11,7 @@ Compilation happens once per input shape; later calls of the same shape reuse it
 ``export_predictor`` serialises the function with ``jax.export`` (StableHLO, weights embedded)
 and ``load_exported`` reads it back.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -29,9 +30,11 @@ def check_size(height: int, width: int) -> None:
     """Raise ValueError naming the nearest valid sizes when H or W is not a multiple of 32."""
     bad = [(n, v) for n, v in (("height", height), ("width", width)) if v % 32 or v <= 0]
     if bad:
+
         def near(v):
             lo = max(32, v // 32 * 32)
             return f"{lo} or {lo + 32}" if lo < v else f"{lo}"
+
         msg = "; ".join(f"{n} {v} is not a multiple of 32 (nearest: {near(v)})" for n, v in bad)
         raise ValueError(f"image size {height}x{width}: {msg}")
 
@@ -52,16 +55,25 @@ def to_float_images(images) -> np.ndarray:
         raise ValueError(f"images hold {int(np.sum(~np.isfinite(x)))} NaN or inf values")
     lo, hi = float(x.min()), float(x.max())
     if lo < -1e-3 or hi > 1 + 1e-3:
-        raise ValueError(f"float images must be in [0, 1], got values in [{lo:g}, {hi:g}]"
-                         + (" (uint8-range data: pass it as uint8, or divide by 255)" if hi > 2 else ""))
+        raise ValueError(
+            f"float images must be in [0, 1], got values in [{lo:g}, {hi:g}]"
+            + (" (uint8-range data: pass it as uint8, or divide by 255)" if hi > 2 else "")
+        )
     return x
 
 
 class Predictor:
     """Callable holding the depth-net variables and the jitted inference functions."""
 
-    def __init__(self, depth_variables: dict, num_layers: int = 18, dcp: bool = True,
-                 min_depth: float = 0.1, max_depth: float = 100.0, s_max_deg: float = 5.0):
+    def __init__(
+        self,
+        depth_variables: dict,
+        num_layers: int = 18,
+        dcp: bool = True,
+        min_depth: float = 0.1,
+        max_depth: float = 100.0,
+        s_max_deg: float = 5.0,
+    ):
         self.variables = jax.tree_util.tree_map(jnp.asarray, depth_variables)
         self.net = DepthNet(num_layers, dcp)
         self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
@@ -89,8 +101,10 @@ class Predictor:
             return {"disp": disp, "depth": depth}
         K = np.asarray(K, np.float32)
         if K.shape[-2:] not in ((3, 3), (4, 4)):
-            raise ValueError(f"K must be 3x3 or 4x4 (pixels of the {x.shape[1]}x{x.shape[2]} input), "
-                             f"got shape {K.shape}")
+            raise ValueError(
+                f"K must be 3x3 or 4x4 (pixels of the {x.shape[1]}x{x.shape[2]} input), "
+                f"got shape {K.shape}"
+            )
         if not np.isfinite(cam_height) or cam_height <= 0:
             raise ValueError(f"cam_height must be a positive number of metres, got {cam_height}")
         disp, depth, metric, res = self._metric(self.variables, x, K, jnp.float32(cam_height))
@@ -102,6 +116,7 @@ def make_predictor(weights, **kw) -> Predictor:
     variables dict, or a path (DNet checkpoint directory or folder of reference .pth files)."""
     if isinstance(weights, (str, Path)):
         from .checkpoint import load_weights_checked
+
         weights = load_weights_checked(weights, flag="weights")
     if "depth" in weights:
         meta = weights.get("meta", {})

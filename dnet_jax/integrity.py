@@ -10,6 +10,7 @@ the same damage first, so a damaged checkpoint never reaches orbax.
 Cost: one extra sequential read of the item (a ResNet-18 DepthNet is about 60 MB: well under a
 second from the page cache).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -36,4 +37,6 @@ def verify_readable(item_dir: str | Path) -> None:
     except Exception as e:  # noqa: BLE001 - tensorstore raises ValueError/bare Exception on bad data
         what = f"value {key.decode(errors='replace')!r}" if key is not None else "its index"
         detail = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"{item_dir}: cannot read {what} (truncated or corrupt?): {detail}") from None
+        raise ValueError(
+            f"{item_dir}: cannot read {what} (truncated or corrupt?): {detail}"
+        ) from None

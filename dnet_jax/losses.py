@@ -7,6 +7,7 @@ Per-pixel terms follow Monodepth2's ``compute_reprojection_loss`` / ``get_smooth
 channel means, 3×3 mean-pooled SSIM over reflection-padded inputs, and identity-reprojection
 auto-masking with 1e-5 noise drawn from an explicit ``jax.random`` key.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +39,8 @@ def _mean_pool3(xp):
     Separable: a 3-row sum, then a 3-column sum, divided by 9.
     """
     h, w = xp.shape[1] - 2, xp.shape[2] - 2
-    rows = xp[:, 0:h] + xp[:, 1:h + 1] + xp[:, 2:h + 2]
-    return (rows[:, :, 0:w] + rows[:, :, 1:w + 1] + rows[:, :, 2:w + 2]) / 9.0
+    rows = xp[:, 0:h] + xp[:, 1 : h + 1] + xp[:, 2 : h + 2]
+    return (rows[:, :, 0:w] + rows[:, :, 1 : w + 1] + rows[:, :, 2 : w + 2]) / 9.0
 
 
 def _fold_reflection(t, axis: int):
@@ -49,12 +50,26 @@ def _fold_reflection(t, axis: int):
     t[0] onto x[1] and t[n+1] onto x[n−2].
     """
     n = t.shape[axis] - 2
-    take = lambda a, b: jax.lax.slice_in_dim(t, a, b, axis=axis)
+
+    def take(a, b):
+        return jax.lax.slice_in_dim(t, a, b, axis=axis)
+
     if n < 4:  # the two folded rows meet or touch the ends: add them onto a zero-padded copy
-        pad = lambda a, i: jnp.pad(a, [(i, n - 1 - i) if d == axis else (0, 0) for d in range(t.ndim)])
+
+        def pad(a, i):
+            return jnp.pad(a, [(i, n - 1 - i) if d == axis else (0, 0) for d in range(t.ndim)])
+
         return take(1, n + 1) + pad(take(0, 1), 1) + pad(take(n + 1, n + 2), n - 2)
-    return jnp.concatenate([take(1, 2), take(2, 3) + take(0, 1), take(3, n - 1),
-                            take(n - 1, n) + take(n + 1, n + 2), take(n, n + 1)], axis=axis)
+    return jnp.concatenate(
+        [
+            take(1, 2),
+            take(2, 3) + take(0, 1),
+            take(3, n - 1),
+            take(n - 1, n) + take(n + 1, n + 2),
+            take(n, n + 1),
+        ],
+        axis=axis,
+    )
 
 
 @jax.custom_vjp
@@ -97,7 +112,7 @@ def ssim(x, y):
     c = x.shape[-1]
     # One pooling pass over the five statistics stacked on the channel axis (smaller XLA graph).
     stats = box3_reflect(jnp.concatenate([x, y, x * x, y * y, x * y], axis=-1))
-    mu_x, mu_y, e_xx, e_yy, e_xy = (stats[..., i * c:(i + 1) * c] for i in range(5))
+    mu_x, mu_y, e_xx, e_yy, e_xy = (stats[..., i * c : (i + 1) * c] for i in range(5))
     sigma_x = e_xx - mu_x * mu_x
     sigma_y = e_yy - mu_y * mu_y
     sigma_xy = e_xy - mu_x * mu_y
@@ -122,8 +137,9 @@ def photometric_error(pred, target, no_ssim: bool = False, alpha: float = 0.85):
     return alpha * jnp.mean(ssim(pred, target), axis=-1, keepdims=True) + (1.0 - alpha) * l1
 
 
-def min_reprojection(reprojection_errors, identity_errors, key=None, avg_reprojection: bool = False,
-                     identity_on=None):
+def min_reprojection(
+    reprojection_errors, identity_errors, key=None, avg_reprojection: bool = False, identity_on=None
+):
     """Per-pixel minimum reprojection with identity auto-masking (eq. L_p).
 
     ``L_p = min(PE(I_{t'}, I_t) + ε, PE(I_{t'→t}, I_t))`` over every source ``t'``, with
@@ -155,7 +171,9 @@ def min_reprojection(reprojection_errors, identity_errors, key=None, avg_reproje
         n_identity = 0
     else:
         if key is None:
-            raise ValueError("min_reprojection: auto-masking (identity_errors given) needs a jax.random key")
+            raise ValueError(
+                "min_reprojection: auto-masking (identity_errors given) needs a jax.random key"
+            )
         ident = identity_errors
         if avg_reprojection:
             ident = jnp.mean(ident, axis=-1, keepdims=True)
@@ -195,7 +213,9 @@ def upsample_bilinear(x, height: int, width: int):
     align_corners=False)``: half-pixel centres, border samples clamped, no anti-aliasing."""
     if x.shape[1:3] == (height, width):
         return x
-    return jax.image.resize(x, (x.shape[0], height, width, x.shape[3]), method="bilinear", antialias=False)
+    return jax.image.resize(
+        x, (x.shape[0], height, width, x.shape[3]), method="bilinear", antialias=False
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -232,15 +252,27 @@ class LossConfig:
         object.__setattr__(self, "frame_ids", tuple(self.frame_ids))
         object.__setattr__(self, "scales", tuple(int(s) for s in self.scales))
         if len(self.frame_ids) < 2 or self.frame_ids[0] != 0:
-            raise ValueError(f"LossConfig.frame_ids must start with the target 0 and name at least one "
-                             f"source, got {self.frame_ids}")
-        if not self.scales or any(s < 0 for s in self.scales) or len(set(self.scales)) != len(self.scales):
-            raise ValueError(f"LossConfig.scales must be distinct non-negative ints, got {self.scales}")
+            raise ValueError(
+                f"LossConfig.frame_ids must start with the target 0 and name at least one "
+                f"source, got {self.frame_ids}"
+            )
+        if (
+            not self.scales
+            or any(s < 0 for s in self.scales)
+            or len(set(self.scales)) != len(self.scales)
+        ):
+            raise ValueError(
+                f"LossConfig.scales must be distinct non-negative ints, got {self.scales}"
+            )
         if self.full_res_multiscale and 0 not in self.scales:
-            raise ValueError(f"LossConfig.full_res_multiscale needs scale 0 in scales, got {self.scales}")
+            raise ValueError(
+                f"LossConfig.full_res_multiscale needs scale 0 in scales, got {self.scales}"
+            )
         if not 0.0 < self.min_depth < self.max_depth:
-            raise ValueError(f"LossConfig needs 0 < min_depth < max_depth, got min_depth={self.min_depth}, "
-                             f"max_depth={self.max_depth}")
+            raise ValueError(
+                f"LossConfig needs 0 < min_depth < max_depth, got min_depth={self.min_depth}, "
+                f"max_depth={self.max_depth}"
+            )
 
 
 def _per_scale(name: str, value, scales: tuple[int, ...]) -> list:
@@ -248,14 +280,18 @@ def _per_scale(name: str, value, scales: tuple[int, ...]) -> list:
     if isinstance(value, Mapping):
         missing = [s for s in scales if s not in value]
         if missing:
-            raise ValueError(f"total_loss: {name} has no entry for scale(s) {missing}; keys {sorted(value)}")
+            raise ValueError(
+                f"total_loss: {name} has no entry for scale(s) {missing}; keys {sorted(value)}"
+            )
         return [value[s] for s in scales]
     if isinstance(value, Sequence) and not isinstance(value, str):
         if len(value) != len(scales):
             raise ValueError(f"total_loss: {name} has {len(value)} entries but scales={scales}")
         return list(value)
-    raise ValueError(f"total_loss: {name} must be a sequence aligned with scales={scales} or a "
-                     f"{{scale: array}} mapping, got {type(value).__name__}")
+    raise ValueError(
+        f"total_loss: {name} must be a sequence aligned with scales={scales} or a "
+        f"{{scale: array}} mapping, got {type(value).__name__}"
+    )
 
 
 def _check_shapes(disps, colors, poses, cfg: LossConfig):
@@ -263,18 +299,26 @@ def _check_shapes(disps, colors, poses, cfg: LossConfig):
     b = disps[0].shape[0]
     for s, d, c in zip(cfg.scales, disps, colors):
         if d.ndim != 4 or d.shape[-1] != 1:
-            raise ValueError(f"total_loss: disparity at scale {s} must be (B, H_s, W_s, 1), got {d.shape}")
+            raise ValueError(
+                f"total_loss: disparity at scale {s} must be (B, H_s, W_s, 1), got {d.shape}"
+            )
         expect = (b, n_frames) + d.shape[1:3] + (3,)
         if c.shape != expect:
-            raise ValueError(f"total_loss: colors at scale {s} must be (B, F={n_frames}, H_s, W_s, 3) = "
-                             f"{expect} for frame_ids {cfg.frame_ids}, got {c.shape}")
+            raise ValueError(
+                f"total_loss: colors at scale {s} must be (B, F={n_frames}, H_s, W_s, 3) = "
+                f"{expect} for frame_ids {cfg.frame_ids}, got {c.shape}"
+            )
     full = [(d.shape[1] * 2**s, d.shape[2] * 2**s) for s, d in zip(cfg.scales, disps)]
     if len(set(full)) != 1:
-        raise ValueError(f"total_loss: disparity sizes {[d.shape[1:3] for d in disps]} are not H/2^s, W/2^s "
-                         f"of one full resolution for scales {cfg.scales}")
+        raise ValueError(
+            f"total_loss: disparity sizes {[d.shape[1:3] for d in disps]} are not H/2^s, W/2^s "
+            f"of one full resolution for scales {cfg.scales}"
+        )
     if poses.shape != (b, n_frames - 1, 4, 4):
-        raise ValueError(f"total_loss: poses must be (B, F-1={n_frames - 1}, 4, 4) target->source, one per "
-                         f"source in frame_ids {cfg.frame_ids[1:]}, got {poses.shape}")
+        raise ValueError(
+            f"total_loss: poses must be (B, F-1={n_frames - 1}, 4, 4) target->source, one per "
+            f"source in frame_ids {cfg.frame_ids[1:]}, got {poses.shape}"
+        )
     return full[0]
 
 
@@ -325,21 +369,34 @@ def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=No
     target, sources = colors[:, 0], colors[:, 1:]
     inv_K = jnp.linalg.inv(K)
     # One traced warp / PE, mapped over the source axis (keeps compile time flat in F).
-    warped = jax.vmap(inverse_warp, in_axes=(1, None, 1, None, None), out_axes=1)(sources, depth, poses, K, inv_K)
-    pe = jax.vmap(lambda a: photometric_error(a, target, cfg.no_ssim, cfg.alpha), in_axes=1, out_axes=-1)
+    warped = jax.vmap(inverse_warp, in_axes=(1, None, 1, None, None), out_axes=1)(
+        sources, depth, poses, K, inv_K
+    )
+    pe = jax.vmap(
+        lambda a: photometric_error(a, target, cfg.no_ssim, cfg.alpha), in_axes=1, out_axes=-1
+    )
     n = sources.shape[1]
     if cfg.disable_automasking:
         reproj, identity = pe(warped)[..., 0, :], None
     else:  # one PE pass over [warped…, unwarped…]
         both = pe(jnp.concatenate([warped, sources], axis=1))[..., 0, :]
         reproj, identity = both[..., :n], both[..., n:]
-    min_error, automask, _ = min_reprojection(reproj, identity, key, cfg.avg_reprojection,
-                                              automask_on)
+    min_error, automask, _ = min_reprojection(
+        reproj, identity, key, cfg.avg_reprojection, automask_on
+    )
     return jnp.mean(min_error), automask, warped
 
 
-def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = None,
-               automask_on=None, **overrides: Any):
+def total_loss(
+    disps,
+    colors,
+    poses,
+    K,
+    key=None,
+    config: LossConfig | None = None,
+    automask_on=None,
+    **overrides: Any,
+):
     """Multi-scale self-supervised loss.
 
     DNet's form (default, eq. overall_loss_function_ours, μ = 1):
@@ -392,7 +449,9 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
     if key is None and not cfg.disable_automasking:
-        raise ValueError("total_loss: auto-masking needs a jax.random key (or set disable_automasking=True)")
+        raise ValueError(
+            "total_loss: auto-masking needs a jax.random key (or set disable_automasking=True)"
+        )
     disps = [jnp.asarray(d) for d in _per_scale("disps", disps, cfg.scales)]
     colors = [jnp.asarray(c) for c in _per_scale("colors", colors, cfg.scales)]
     poses = jnp.asarray(poses)
@@ -412,12 +471,14 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
         w_s = 1.0 / 2**s
         if cfg.full_res_multiscale:
             disp_full = upsample_bilinear(disps[i], *full_hw)
-            lp, mask, warp = _photometric_at(disp_full, colors[i0], poses, Ks[i0], keys[i], cfg,
-                                             automask_on)
+            lp, mask, warp = _photometric_at(
+                disp_full, colors[i0], poses, Ks[i0], keys[i], cfg, automask_on
+            )
             v_s = 1.0
         else:
-            lp, mask, warp = _photometric_at(disps[i], colors[i], poses, Ks[i], keys[i], cfg,
-                                             automask_on)
+            lp, mask, warp = _photometric_at(
+                disps[i], colors[i], poses, Ks[i], keys[i], cfg, automask_on
+            )
             v_s = w_s
         ls = smoothness(disps[i], colors[i][:, 0])
         if s == 0:
@@ -427,8 +488,12 @@ def total_loss(disps, colors, poses, K, key=None, config: LossConfig | None = No
         per_scale.append(v_s * lp + lam * w_s * ls)
     per_scale = jnp.stack(per_scale)
     loss = jnp.sum(per_scale) / len(cfg.scales)
-    aux = {"photometric": jnp.stack(photo), "smoothness": jnp.stack(smooth), "per_scale": per_scale,
-           "automask": automask}
+    aux = {
+        "photometric": jnp.stack(photo),
+        "smoothness": jnp.stack(smooth),
+        "per_scale": per_scale,
+        "automask": automask,
+    }
     if cfg.return_warped:
         aux["warped"] = warped
     return loss, aux

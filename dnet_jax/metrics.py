@@ -20,6 +20,7 @@ Each frame's metrics are computed on its own and then averaged over frames (Mono
 Evaluation runs on the host, so the protocol functions are numpy. ``masked_errors`` is a
 ``jax.numpy`` form with a mask argument (fixed shapes, jit-able) for validation during training.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -44,21 +45,25 @@ def compute_errors(gt, pred) -> np.ndarray:
     gt = np.asarray(gt, np.float64).ravel()
     pred = np.asarray(pred, np.float64).ravel()
     if gt.shape != pred.shape:
-        raise ValueError(f"gt and pred must have the same number of pixels, got {gt.size} and {pred.size}")
+        raise ValueError(
+            f"gt and pred must have the same number of pixels, got {gt.size} and {pred.size}"
+        )
     if gt.size == 0:
         raise ValueError("compute_errors needs at least one valid pixel, got 0")
     ratio = np.maximum(gt / pred, pred / gt)
     diff = gt - pred
     log_diff = np.log(gt) - np.log(pred)
-    return np.array([
-        np.mean(np.abs(diff) / gt),
-        np.mean(diff ** 2 / gt),
-        np.sqrt(np.mean(diff ** 2)),
-        np.sqrt(np.mean(log_diff ** 2)),
-        np.mean(ratio < 1.25),
-        np.mean(ratio < 1.25 ** 2),
-        np.mean(ratio < 1.25 ** 3),
-    ])
+    return np.array(
+        [
+            np.mean(np.abs(diff) / gt),
+            np.mean(diff**2 / gt),
+            np.sqrt(np.mean(diff**2)),
+            np.sqrt(np.mean(log_diff**2)),
+            np.mean(ratio < 1.25),
+            np.mean(ratio < 1.25**2),
+            np.mean(ratio < 1.25**3),
+        ]
+    )
 
 
 def garg_crop(height: int, width: int) -> tuple[int, int, int, int]:
@@ -68,9 +73,12 @@ def garg_crop(height: int, width: int) -> tuple[int, int, int, int]:
     reference's ``astype(np.int32)``. At 375×1242 this is rows 153:371, columns 44:1197.
     """
     f = GARG_CROP_FRACTIONS
-    top, bottom, left, right = (int(v) for v in
-                                np.array([f[0] * height, f[1] * height, f[2] * width, f[3] * width]
-                                         ).astype(np.int32))
+    top, bottom, left, right = (
+        int(v)
+        for v in np.array([f[0] * height, f[1] * height, f[2] * width, f[3] * width]).astype(
+            np.int32
+        )
+    )
     return top, bottom, left, right
 
 
@@ -82,8 +90,9 @@ def crop_mask(height: int, width: int) -> np.ndarray:
     return mask
 
 
-def valid_mask(gt_depth, use_crop: bool, min_depth: float = MIN_DEPTH,
-               max_depth: float = MAX_DEPTH) -> np.ndarray:
+def valid_mask(
+    gt_depth, use_crop: bool, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH
+) -> np.ndarray:
     """Pixels that count for one (H, W) ground-truth map.
 
     ``use_crop=True`` (eigen protocol): ``min_depth < D* < max_depth`` and inside the Garg crop.
@@ -136,15 +145,17 @@ def masked_errors(gt, pred, mask):
     ratio = jnp.maximum(safe_gt / safe_pred, safe_pred / safe_gt)
     diff = safe_gt - safe_pred
     log_diff = jnp.log(safe_gt) - jnp.log(safe_pred)
-    return jnp.stack([
-        mean(jnp.abs(diff) / safe_gt),
-        mean(diff ** 2 / safe_gt),
-        jnp.sqrt(mean(diff ** 2)),
-        jnp.sqrt(mean(log_diff ** 2)),
-        mean((ratio < 1.25).astype(jnp.float32)),
-        mean((ratio < 1.25 ** 2).astype(jnp.float32)),
-        mean((ratio < 1.25 ** 3).astype(jnp.float32)),
-    ])
+    return jnp.stack(
+        [
+            mean(jnp.abs(diff) / safe_gt),
+            mean(diff**2 / safe_gt),
+            jnp.sqrt(mean(diff**2)),
+            jnp.sqrt(mean(log_diff**2)),
+            mean((ratio < 1.25).astype(jnp.float32)),
+            mean((ratio < 1.25**2).astype(jnp.float32)),
+            mean((ratio < 1.25**3).astype(jnp.float32)),
+        ]
+    )
 
 
 def metrics_dict(values) -> dict[str, float]:

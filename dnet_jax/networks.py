@@ -18,6 +18,7 @@ each scale's mean inverse depth (``losses.scale_pose_translations``, set by
 ``train_step.loss_config``). With ``all``, source j keeps its own, uninverted pose j; Monodepth2's
 posecnn branch instead rebuilds every source's pose from the first prediction, inverted for t' < 0.
 """
+
 from __future__ import annotations
 
 import jax
@@ -76,7 +77,10 @@ class Networks:
         return jax.tree_util.tree_map(lambda a: a.astype(self.compute_dtype), tree)
 
     def _encode(self, params, stats, x, train):
-        v = {"params": self._cast(params["depth"]["encoder"]), "batch_stats": stats["depth"]["encoder"]}
+        v = {
+            "params": self._cast(params["depth"]["encoder"]),
+            "batch_stats": stats["depth"]["encoder"],
+        }
         if train:
             feats, upd = self.encoder.apply(v, x, train=True, mutable=["batch_stats"])
             return feats, upd["batch_stats"]
@@ -122,7 +126,7 @@ class Networks:
             tf = [f for f in frames if f != "s"]
             stacked = jnp.concatenate([by_frame[f] for f in tf], axis=0)
             all_feats, enc_stats = self._encode(params, stats, stacked, train)
-            feats_of = {f: [x[i * b:(i + 1) * b] for x in all_feats] for i, f in enumerate(tf)}
+            feats_of = {f: [x[i * b : (i + 1) * b] for x in all_feats] for i, f in enumerate(tf)}
             feats = feats_of[0]
         else:
             feats, enc_stats = self._encode(params, stats, by_frame[0], train)
@@ -135,12 +139,16 @@ class Networks:
             pstats = stats
             if cfg.pose_model_input == "all":
                 tf = [f for f in frames if f != "s"]
-                inputs = ([feats_of[f] for f in tf] if cfg.pose_model_type == "shared"
-                          else jnp.concatenate([by_frame[f] for f in tf], axis=-1))
+                inputs = (
+                    [feats_of[f] for f in tf]
+                    if cfg.pose_model_type == "shared"
+                    else jnp.concatenate([by_frame[f] for f in tf], axis=-1)
+                )
                 aa, t, ps = self._pose(params, pstats, inputs, train)
                 for i, f in enumerate(tf[1:]):
-                    poses[f] = transformation_from_parameters(aa[:, i].astype(jnp.float32),
-                                                              t[:, i].astype(jnp.float32))
+                    poses[f] = transformation_from_parameters(
+                        aa[:, i].astype(jnp.float32), t[:, i].astype(jnp.float32)
+                    )
                 new_stats["pose"] = ps
             else:
                 for f in self.temporal:
@@ -151,9 +159,9 @@ class Networks:
                         inputs = jnp.concatenate([by_frame[pair[0]], by_frame[pair[1]]], axis=-1)
                     aa, t, ps = self._pose(params, pstats, inputs, train)
                     pstats = {"depth": stats["depth"], "pose": ps}
-                    poses[f] = transformation_from_parameters(aa[:, 0].astype(jnp.float32),
-                                                              t[:, 0].astype(jnp.float32),
-                                                              invert=f < 0)
+                    poses[f] = transformation_from_parameters(
+                        aa[:, 0].astype(jnp.float32), t[:, 0].astype(jnp.float32), invert=f < 0
+                    )
                 new_stats["pose"] = pstats["pose"]
         if "s" in frames:
             poses["s"] = batch["stereo_T"].astype(jnp.float32)

@@ -16,6 +16,7 @@ average KITTI K scaled to the input size. DGC runs at the network resolution wit
 Frames are resized to the network input with ``--resize_filter`` (default PIL's Lanczos, as the
 reference's ``test_simple.py``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,24 +36,49 @@ class PredictError(RuntimeError):
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="python -m dnet_jax.predict", description=__doc__.splitlines()[0])
-    p.add_argument("--image_path", required=True, help="image file, folder of images, or video file")
-    p.add_argument("--load_weights_folder", default="",
-                   help="DNet checkpoint (dnet_jax.convert / training 'weights') or folder of .pth files; "
-                        "without it the network has random weights (a warning says so)")
+    p = argparse.ArgumentParser(
+        prog="python -m dnet_jax.predict", description=__doc__.splitlines()[0]
+    )
+    p.add_argument(
+        "--image_path", required=True, help="image file, folder of images, or video file"
+    )
+    p.add_argument(
+        "--load_weights_folder",
+        default="",
+        help="DNet checkpoint (dnet_jax.convert / training 'weights') or folder of .pth files; "
+        "without it the network has random weights (a warning says so)",
+    )
     p.add_argument("--out_dir", default="", help="output folder (default: beside the input)")
-    p.add_argument("--height", type=int, default=0, help="network input height (default: the weights')")
-    p.add_argument("--width", type=int, default=0, help="network input width (default: the weights')")
+    p.add_argument(
+        "--height", type=int, default=0, help="network input height (default: the weights')"
+    )
+    p.add_argument(
+        "--width", type=int, default=0, help="network input width (default: the weights')"
+    )
     p.add_argument("--num_layers", type=int, default=18)
     p.add_argument("--cam_height", type=float, default=1.65, help="camera height h_R in metres")
-    p.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,
-                   help="pinhole intrinsics in pixels of the input image")
+    p.add_argument(
+        "--intrinsics",
+        type=float,
+        nargs=4,
+        metavar=("FX", "FY", "CX", "CY"),
+        default=None,
+        help="pinhole intrinsics in pixels of the input image",
+    )
     p.add_argument("--min_depth", type=float, default=0.1)
     p.add_argument("--max_depth", type=float, default=100.0)
-    p.add_argument("--resize_filter", default="lanczos", choices=["area", "lanczos"],
-                   help="how a frame is resized to the network input: lanczos (PIL's, as the "
-                        "reference's test_simple.py) or area (cv2 INTER_AREA)")
-    p.add_argument("--skip_bad", action="store_true", help="skip unreadable images (counted) instead of failing")
+    p.add_argument(
+        "--resize_filter",
+        default="lanczos",
+        choices=["area", "lanczos"],
+        help="how a frame is resized to the network input: lanczos (PIL's, as the "
+        "reference's test_simple.py) or area (cv2 INTER_AREA)",
+    )
+    p.add_argument(
+        "--skip_bad",
+        action="store_true",
+        help="skip unreadable images (counted) instead of failing",
+    )
     p.add_argument("--no_progress", action="store_true")
     return p
 
@@ -60,11 +86,15 @@ def _parser():
 def iter_frames(path: Path, skip_bad: bool, counter: dict):
     """Yield ``(name, rgb uint8 (H,W,3))`` for an image file, a folder of images or a video."""
     import cv2
+
     if not path.exists():
         raise PredictError(f"--image_path {path} does not exist")
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTS
-                       and not p.stem.endswith("_disp"))
+        files = sorted(
+            p
+            for p in path.iterdir()
+            if p.suffix.lower() in IMAGE_EXTS and not p.stem.endswith("_disp")
+        )
         if not files:
             raise PredictError(f"--image_path {path}: no images ({', '.join(sorted(IMAGE_EXTS))})")
     elif path.suffix.lower() in VIDEO_EXTS:
@@ -86,6 +116,7 @@ def iter_frames(path: Path, skip_bad: bool, counter: dict):
         files = [path]
     from .data.kitti import read_image
     from .data.pipeline import BadSampleError
+
     for f in files:
         try:  # read_image also catches truncated JPEGs, which cv2.imread fills with grey silently
             rgb = read_image(f)
@@ -104,6 +135,7 @@ def count_frames(path: Path) -> int | None:
         return sum(1 for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTS)
     if path.suffix.lower() in VIDEO_EXTS:
         import cv2
+
         cap = cv2.VideoCapture(str(path))
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         cap.release()
@@ -114,6 +146,7 @@ def count_frames(path: Path) -> int | None:
 def save_disp_png(disp: np.ndarray, path: Path) -> None:
     import cv2
     from .run_log import colormap_disparity
+
     rgb = (colormap_disparity(disp) * 255).astype(np.uint8)
     if not cv2.imwrite(str(path), rgb[..., ::-1]):
         raise PredictError(f"cannot write {path}")
@@ -132,12 +165,18 @@ def run(args) -> int:
         raise PredictError(f"--cam_height {args.cam_height} must be > 0 (metres)")
     if args.load_weights_folder:
         from .checkpoint import load_weights_checked
+
         weights = load_weights_checked(args.load_weights_folder)
         meta = weights.get("meta", {})
     else:
         print("warning: no --load_weights_folder: the network has random weights", file=sys.stderr)
-        variables = jax.jit(DepthNet(args.num_layers).init)(jax.random.PRNGKey(0), np.zeros((1, 64, 64, 3), np.float32))
-        weights, meta = {"depth": variables, "meta": {"num_layers": args.num_layers, "dcp": True}}, {}
+        variables = jax.jit(DepthNet(args.num_layers).init)(
+            jax.random.PRNGKey(0), np.zeros((1, 64, 64, 3), np.float32)
+        )
+        weights, meta = (
+            {"depth": variables, "meta": {"num_layers": args.num_layers, "dcp": True}},
+            {},
+        )
     height = args.height or meta.get("height") or 192
     width = args.width or meta.get("width") or 640
     try:
@@ -147,11 +186,17 @@ def run(args) -> int:
     predictor = make_predictor(weights, min_depth=args.min_depth, max_depth=args.max_depth)
 
     src = Path(args.image_path).expanduser()
-    out_dir = Path(args.out_dir).expanduser() if args.out_dir else (src if src.is_dir() else src.parent)
+    out_dir = (
+        Path(args.out_dir).expanduser() if args.out_dir else (src if src.is_dir() else src.parent)
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     counter = {"skipped": 0, "done": 0}
-    bar = tqdm(total=count_frames(src) if src.exists() else None, disable=args.no_progress,
-               desc="predict", file=sys.stderr)
+    bar = tqdm(
+        total=count_frames(src) if src.exists() else None,
+        disable=args.no_progress,
+        desc="predict",
+        file=sys.stderr,
+    )
     for name, rgb in iter_frames(src, args.skip_bad, counter):
         h0, w0 = rgb.shape[:2]
         if args.intrinsics:
@@ -172,8 +217,11 @@ def run(args) -> int:
         np.save(out_dir / f"{name}_depth.npy", depth_full.astype(np.float32))
         counter["done"] += 1
         bar.update(1)
-        tqdm.write(f"frame={name} scale={float(res.scale[0]):.4f} ground_ratio={float(res.ground_ratio[0]):.4f} "
-                   f"valid={valid} units={'m' if valid else 'relative'}", file=sys.stdout)
+        tqdm.write(
+            f"frame={name} scale={float(res.scale[0]):.4f} ground_ratio={float(res.ground_ratio[0]):.4f} "
+            f"valid={valid} units={'m' if valid else 'relative'}",
+            file=sys.stdout,
+        )
     bar.close()
     if counter["skipped"]:
         print(f"skipped {counter['skipped']} unreadable image(s)", file=sys.stderr)

@@ -21,6 +21,7 @@ with :class:`UnsafeCheckpointError`, naming the global and the file, before anyt
 Public API: :func:`load` (object with tensors as ``np.ndarray``) and :func:`load_state_dict`
 (the same, checked to be a flat ``{str: array | value}`` mapping).
 """
+
 from __future__ import annotations
 
 import collections
@@ -137,12 +138,16 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
     def persistent_load(self, pid):
         if self._storages is None:
-            raise CheckpointFormatError(f"{self._source}: unexpected persistent id {pid!r} in a header pickle")
+            raise CheckpointFormatError(
+                f"{self._source}: unexpected persistent id {pid!r} in a header pickle"
+            )
         if not (isinstance(pid, tuple) and len(pid) in (5, 6) and pid[0] == "storage"):
             raise CheckpointFormatError(f"{self._source}: unsupported persistent id {pid!r}")
         stype, key, _location, numel = pid[1], str(pid[2]), pid[3], pid[4]
         if not isinstance(stype, _StorageType):
-            raise CheckpointFormatError(f"{self._source}: storage {key} has unsupported type {stype!r}")
+            raise CheckpointFormatError(
+                f"{self._source}: storage {key} has unsupported type {stype!r}"
+            )
         storage = self._storages.setdefault(key, _Storage(stype, key, numel))
         view = pid[5] if len(pid) == 6 else None
         if view is not None:  # legacy view: (view_key, offset, view_numel)
@@ -157,8 +162,10 @@ def _unpickle(data: bytes | io.BufferedIOBase, source: str, storages=None):
     except CheckpointFormatError:
         raise
     except Exception as exc:  # EOFError, UnpicklingError, struct errors on a damaged stream
-        raise CheckpointFormatError(f"{source}: cannot unpickle ({type(exc).__name__}: {exc}); "
-                                    "the file is truncated or not a torch checkpoint") from exc
+        raise CheckpointFormatError(
+            f"{source}: cannot unpickle ({type(exc).__name__}: {exc}); "
+            "the file is truncated or not a torch checkpoint"
+        ) from exc
 
 
 def _storage_array(raw: bytes, storage: _Storage, little_endian: bool, source: str) -> np.ndarray:
@@ -167,7 +174,8 @@ def _storage_array(raw: bytes, storage: _Storage, little_endian: bool, source: s
     if len(raw) < need:
         raise CheckpointFormatError(
             f"{source}: storage {storage.key} holds {len(raw)} bytes, expected {need} "
-            f"({storage.numel} x {storage.stype.name}); the file is truncated")
+            f"({storage.numel} x {storage.stype.name}); the file is truncated"
+        )
     arr = np.frombuffer(raw, dtype=dtype, count=storage.numel)
     if not little_endian and dtype.itemsize > 1:
         arr = arr.byteswap()
@@ -188,11 +196,16 @@ def _resolve(obj, source: str):
         if any(n == 0 for n in obj.size):
             return np.zeros(obj.size, flat.dtype)
         if obj.offset < 0 or any(s < 0 for s in obj.stride) or last >= flat.size:
-            raise CheckpointFormatError(f"{source}: tensor view (offset {obj.offset}, size {obj.size}, "
-                                        f"stride {obj.stride}) exceeds storage {base.key} of {flat.size}")
+            raise CheckpointFormatError(
+                f"{source}: tensor view (offset {obj.offset}, size {obj.size}, "
+                f"stride {obj.stride}) exceeds storage {base.key} of {flat.size}"
+            )
         view = np.lib.stride_tricks.as_strided(
-            flat[start + obj.offset:], shape=obj.size,
-            strides=tuple(s * flat.itemsize for s in obj.stride), writeable=False)
+            flat[start + obj.offset :],
+            shape=obj.size,
+            strides=tuple(s * flat.itemsize for s in obj.stride),
+            writeable=False,
+        )
         return np.array(view)
     if isinstance(obj, collections.OrderedDict):
         return collections.OrderedDict((k, _resolve(v, source)) for k, v in obj.items())
@@ -208,12 +221,16 @@ def _resolve(obj, source: str):
 def _load_legacy(f, source: str):
     magic = _unpickle(f, source)
     if magic != LEGACY_MAGIC:
-        raise CheckpointFormatError(f"{source}: not a torch checkpoint (bad magic number {magic!r})")
+        raise CheckpointFormatError(
+            f"{source}: not a torch checkpoint (bad magic number {magic!r})"
+        )
     protocol = _unpickle(f, source)
     if protocol != LEGACY_PROTOCOL:
         raise CheckpointFormatError(f"{source}: unsupported legacy protocol version {protocol!r}")
     sys_info = _unpickle(f, source)
-    little_endian = bool(sys_info.get("little_endian", True)) if isinstance(sys_info, dict) else True
+    little_endian = (
+        bool(sys_info.get("little_endian", True)) if isinstance(sys_info, dict) else True
+    )
     storages: dict[str, _Storage] = {}
     obj = _unpickle(f, source, storages)
     keys = _unpickle(f, source)
@@ -226,11 +243,14 @@ def _load_legacy(f, source: str):
         storage = storages[key]
         header = f.read(8)
         if len(header) < 8:
-            raise CheckpointFormatError(f"{source}: file ends before storage {key}; the file is truncated")
+            raise CheckpointFormatError(
+                f"{source}: file ends before storage {key}; the file is truncated"
+            )
         numel = int.from_bytes(header, "little" if little_endian else "big", signed=True)
         if numel != storage.numel:
-            raise CheckpointFormatError(f"{source}: storage {key} records {numel} elements, "
-                                        f"the pickle says {storage.numel}")
+            raise CheckpointFormatError(
+                f"{source}: storage {key} records {numel} elements, the pickle says {storage.numel}"
+            )
         raw = f.read(numel * storage.stype.dtype.itemsize)
         storage.data = _storage_array(raw, storage, little_endian, source)
     return _resolve(obj, source)
@@ -240,12 +260,16 @@ def _load_zip(path: Path, source: str):
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
-        raise CheckpointFormatError(f"{source}: damaged zip checkpoint ({exc}); the file is truncated?") from exc
+        raise CheckpointFormatError(
+            f"{source}: damaged zip checkpoint ({exc}); the file is truncated?"
+        ) from exc
     with zf:
         names = zf.namelist()
         pkl = [n for n in names if n == "data.pkl" or n.endswith("/data.pkl")]
         if len(pkl) != 1:
-            raise CheckpointFormatError(f"{source}: zip checkpoint must hold exactly one data.pkl, found {pkl}")
+            raise CheckpointFormatError(
+                f"{source}: zip checkpoint must hold exactly one data.pkl, found {pkl}"
+            )
         prefix = pkl[0][: -len("data.pkl")]
         little_endian = True
         if prefix + "byteorder" in names:
@@ -292,6 +316,7 @@ def load_state_dict(path: str | Path) -> dict[str, Any]:
     if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):
-        raise CheckpointFormatError(f"{path}: expected a state dict (mapping of names to tensors), "
-                                    f"got {type(obj).__name__}")
+        raise CheckpointFormatError(
+            f"{path}: expected a state dict (mapping of names to tensors), got {type(obj).__name__}"
+        )
     return dict(obj)

@@ -9,10 +9,10 @@ Multi-host: start one process per host with ``--num_processes N --process_id i
 --coordinator_address host:port`` (or under SLURM with ``--num_processes N`` alone); every
 process loads its own slice of each global batch, only process 0 writes checkpoints and logs.
 """
+
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -32,6 +32,7 @@ def init_distributed(cfg: Config) -> None:
     """``jax.distributed`` for ``--num_processes > 1`` (gloo collectives on CPU): see
     :func:`dnet_jax.distributed.initialize`."""
     from .distributed import initialize
+
     initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
 
 
@@ -49,10 +50,14 @@ def check_log_dir(path: Path) -> None:
 def build_datasets(cfg: Config):
     """Train and val datasets of ``cfg`` (the synthetic set is generated when absent)."""
     from .data import kitti, splits
+
     root = cfg.resolved_data_path
     if cfg.dataset == "synthetic":
         from .data import synthetic
-        if synthetic.read_marker(root) is None:  # absent or interrupted: (re)generate the default set
+
+        if (
+            synthetic.read_marker(root) is None
+        ):  # absent or interrupted: (re)generate the default set
             print(f"generating the synthetic dataset under {root} ...", file=sys.stderr)
             synthetic.generate(root)
     if not root.exists():
@@ -65,12 +70,20 @@ def build_datasets(cfg: Config):
             raise TrainError(f"--use_stereo: {root / folder} has no right camera (image_03)")
     ext = ".png" if cfg.png else ".jpg"
     cls = kitti.KITTIOdomDataset if cfg.dataset == "kitti_odom" else kitti.KITTIRAWDataset
-    common = dict(height=cfg.height, width=cfg.width, frame_ids=cfg.loader_frame_ids, num_scales=4,
-                  img_ext=ext, use_calib_intrinsics=cfg.use_calib_intrinsics,
-                  resize_filter=cfg.resolved_resize_filter)
+    common = dict(
+        height=cfg.height,
+        width=cfg.width,
+        frame_ids=cfg.loader_frame_ids,
+        num_scales=4,
+        img_ext=ext,
+        use_calib_intrinsics=cfg.use_calib_intrinsics,
+        resize_filter=cfg.resolved_resize_filter,
+    )
     made = []
-    for name, files, kw in (("train", train_files, dict(is_train=True, load_depth=False)),
-                            ("val", val_files, dict(is_train=False, load_depth=True))):
+    for name, files, kw in (
+        ("train", train_files, dict(is_train=True, load_depth=False)),
+        ("val", val_files, dict(is_train=False, load_depth=True)),
+    ):
         try:
             made.append(cls(str(root), files, **kw, **common))
         except ValueError as e:  # a malformed split line: say which split file it came from
@@ -96,8 +109,10 @@ def imagenet_weights_path(cfg: Config) -> Path | None:
     if cfg.resolved_weights_init != "pretrained":
         return None
     from . import convert
-    return convert.resolve_imagenet_weights(cfg.imagenet_weights or None, cfg.num_layers,
-                                            progress=not cfg.no_progress)
+
+    return convert.resolve_imagenet_weights(
+        cfg.imagenet_weights or None, cfg.num_layers, progress=not cfg.no_progress
+    )
 
 
 def initial_variables(cfg: Config, nets, key, imagenet_path: Path | None = None):
@@ -108,25 +123,29 @@ def initial_variables(cfg: Config, nets, key, imagenet_path: Path | None = None)
     pretrained there is no silent fallback: a missing or undownloadable file raises
     FileNotFoundError (one line naming ``--imagenet_weights``)."""
     import jax
+
     if imagenet_path is None:
         imagenet_path = imagenet_weights_path(cfg)
     loaded = ref = None
     if cfg.load_weights_folder:  # read and check it first: a wrong file fails before the slow init
         from .checkpoint import load_weights_checked
+
         loaded = load_weights_checked(cfg.load_weights_folder)
         ref = jax.eval_shape(lambda: nets.init(key))
         load_parts(cfg, jax.tree_util.tree_map(lambda a: a, ref), loaded, ref=ref, quiet=True)
     variables = nets.init(key)
     if cfg.resolved_weights_init == "pretrained":
         from . import convert, torch_pickle
+
         path = str(imagenet_path)
         state = torch_pickle.load_state_dict(path)
         enc = convert.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
         variables["params"]["depth"]["encoder"] = enc["params"]
         variables["batch_stats"]["depth"]["encoder"] = enc["batch_stats"]
         if nets.pose is not None and cfg.pose_model_type == "separate_resnet":
-            penc = convert.imagenet_encoder_variables(state, cfg.num_layers, cfg.num_pose_frames,
-                                                      source=path)
+            penc = convert.imagenet_encoder_variables(
+                state, cfg.num_layers, cfg.num_pose_frames, source=path
+            )
             variables["params"]["pose"]["encoder"] = penc["params"]
             variables["batch_stats"]["pose"]["encoder"] = penc["batch_stats"]
         print(f"ImageNet weights loaded from {path}")
@@ -135,13 +154,15 @@ def initial_variables(cfg: Config, nets, key, imagenet_path: Path | None = None)
     return jax.tree_util.tree_map(np.asarray, variables)
 
 
-def load_parts(cfg: Config, variables: dict, loaded: dict | None = None, ref=None,
-               quiet: bool = False) -> dict:
+def load_parts(
+    cfg: Config, variables: dict, loaded: dict | None = None, ref=None, quiet: bool = False
+) -> dict:
     """Lay the ``--models_to_load`` parts of ``--load_weights_folder`` (``loaded``: its
     ``weights.load_weights`` dict, read when None) over ``variables``; ``ref``: the model's
     abstract variables, for the shape check."""
     if loaded is None:
         from .checkpoint import load_weights_checked
+
         loaded = load_weights_checked(cfg.load_weights_folder)
     depth = loaded.get("depth")
     pose = loaded.get("pose")
@@ -155,7 +176,9 @@ def load_parts(cfg: Config, variables: dict, loaded: dict | None = None, ref=Non
             p["depth"]["decoder"] = depth["params"]["decoder"]
         elif part == "pose_encoder" and pose is not None and "encoder" in pose["params"]:
             p["pose"]["encoder"] = pose["params"]["encoder"]
-            s["pose"]["encoder"] = pose.get("batch_stats", {}).get("encoder", s["pose"].get("encoder"))
+            s["pose"]["encoder"] = pose.get("batch_stats", {}).get(
+                "encoder", s["pose"].get("encoder")
+            )
         elif part == "pose" and pose is not None:
             for k, v in pose["params"].items():
                 if k != "encoder":
@@ -172,6 +195,7 @@ def load_parts(cfg: Config, variables: dict, loaded: dict | None = None, ref=Non
 def _check_same_shapes(variables, cfg, ref=None):
     import jax
     from .networks import Networks
+
     if ref is None:
         ref = jax.eval_shape(lambda: Networks(cfg).init(jax.random.PRNGKey(0)))
     flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
@@ -179,9 +203,11 @@ def _check_same_shapes(variables, cfg, ref=None):
         r = flat_ref.get(path)
         if r is None or tuple(r.shape) != tuple(np.shape(a)):
             name = "/".join(str(getattr(k, "key", k)) for k in path)
-            raise TrainError(f"--load_weights_folder {cfg.load_weights_folder}: {name} has shape "
-                             f"{np.shape(a)}, the --num_layers {cfg.num_layers} model needs "
-                             f"{None if r is None else tuple(r.shape)}")
+            raise TrainError(
+                f"--load_weights_folder {cfg.load_weights_folder}: {name} has shape "
+                f"{np.shape(a)}, the --num_layers {cfg.num_layers} model needs "
+                f"{None if r is None else tuple(r.shape)}"
+            )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -190,11 +216,14 @@ def validation_metrics(disp0: np.ndarray, depth_gt: np.ndarray, cfg: Config) -> 
     import cv2
     from . import metrics
     from .geometry import disp_to_depth
+
     out = []
     for j in range(depth_gt.shape[0]):
         gt = np.asarray(depth_gt[j])
         h, w = gt.shape
-        pred = cv2.resize(np.asarray(disp0[j, ..., 0], np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        pred = cv2.resize(
+            np.asarray(disp0[j, ..., 0], np.float32), (w, h), interpolation=cv2.INTER_LINEAR
+        )
         pred = np.asarray(disp_to_depth(pred, cfg.min_depth, cfg.max_depth)[1])
         mask = metrics.valid_mask(gt, use_crop=True)
         if mask.sum() < 10:
@@ -227,15 +256,19 @@ def run(cfg: Config) -> dict:
     if primary:
         check_log_dir(log_path)
     if cfg.batch_size % jax.device_count() or cfg.batch_size % nproc:
-        raise TrainError(f"--batch_size {cfg.batch_size} must be divisible by the number of devices "
-                         f"({jax.device_count()}) and of processes ({nproc})")
+        raise TrainError(
+            f"--batch_size {cfg.batch_size} must be divisible by the number of devices "
+            f"({jax.device_count()}) and of processes ({nproc})"
+        )
     train_set, val_set = build_datasets(cfg)
     check_first_samples(train_set, val_set)
     local_bs = cfg.batch_size // nproc
     steps_per_epoch = len(train_set) // cfg.batch_size
     if steps_per_epoch == 0:
-        raise TrainError(f"--batch_size {cfg.batch_size} is larger than the {len(train_set)} "
-                         f"training samples of split {cfg.resolved_split}")
+        raise TrainError(
+            f"--batch_size {cfg.batch_size} is larger than the {len(train_set)} "
+            f"training samples of split {cfg.resolved_split}"
+        )
     total_steps = cfg.steps or cfg.num_epochs * steps_per_epoch
     imagenet = imagenet_weights_path(cfg)  # cached or downloaded now; offline: one line, no init
 
@@ -259,8 +292,16 @@ def run(cfg: Config) -> dict:
 
     def save(step, epoch):
         try:
-            ckpt.save(step, state, {"step": step, "epoch": epoch, "steps_per_epoch": steps_per_epoch,
-                                    "config": cfg.to_dict()})
+            ckpt.save(
+                step,
+                state,
+                {
+                    "step": step,
+                    "epoch": epoch,
+                    "steps_per_epoch": steps_per_epoch,
+                    "config": cfg.to_dict(),
+                },
+            )
             if primary:
                 export_weights(cfg, state, log_path / "weights")
         except (CheckpointError, OSError) as e:
@@ -268,16 +309,30 @@ def run(cfg: Config) -> dict:
 
     val_iter = None
     last_loss = float("nan")
-    bar = tqdm(total=total_steps, initial=start, disable=(not primary) or cfg.no_progress,
-               dynamic_ncols=True, desc="train")
+    bar = tqdm(
+        total=total_steps,
+        initial=start,
+        disable=(not primary) or cfg.no_progress,
+        dynamic_ncols=True,
+        desc="train",
+    )
     step = start
     t_last, n_last = time.time(), 0
     try:
         while step < total_steps:
             epoch = step // steps_per_epoch
-            loader = Loader(train_set, batch_size=local_bs, shuffle=True, seed=cfg.seed, epoch=epoch,
-                            num_workers=cfg.num_workers, drop_last=True, process_index=pid,
-                            process_count=nproc, start_step=step % steps_per_epoch)
+            loader = Loader(
+                train_set,
+                batch_size=local_bs,
+                shuffle=True,
+                seed=cfg.seed,
+                epoch=epoch,
+                num_workers=cfg.num_workers,
+                drop_last=True,
+                process_index=pid,
+                process_count=nproc,
+                start_step=step % steps_per_epoch,
+            )
             for batch in loader:
                 if step >= total_steps:
                     break
@@ -287,18 +342,25 @@ def run(cfg: Config) -> dict:
                 step += 1
                 loss = float(m["loss"])
                 if not bool(m["finite"]):
-                    raise TrainError(f"non-finite loss ({loss}) at step {step}: the update was not "
-                                     f"applied; the last good checkpoint under {ckpt.directory} is intact")
+                    raise TrainError(
+                        f"non-finite loss ({loss}) at step {step}: the update was not "
+                        f"applied; the last good checkpoint under {ckpt.directory} is intact"
+                    )
                 last_loss = loss
                 n_last += cfg.batch_size
                 bar.update(1)
                 if step % 10 == 0 or step == total_steps:
-                    bar.set_postfix(loss=f"{loss:.4f}", sps=f"{n_last / max(time.time() - t_last, 1e-9):.1f}")
+                    bar.set_postfix(
+                        loss=f"{loss:.4f}", sps=f"{n_last / max(time.time() - t_last, 1e-9):.1f}"
+                    )
                 if step % cfg.log_frequency == 0 or step == total_steps:
                     sps = n_last / max(time.time() - t_last, 1e-9)
                     t_last, n_last = time.time(), 0
-                    vals = {"loss": loss, "samples_per_sec": sps,
-                            "learning_rate": float(tx_lr(cfg, steps_per_epoch, step))}
+                    vals = {
+                        "loss": loss,
+                        "samples_per_sec": sps,
+                        "learning_rate": float(tx_lr(cfg, steps_per_epoch, step)),
+                    }
                     for i, s in enumerate(cfg.scales):
                         vals[f"loss/scale_{s}"] = float(m["per_scale"][i])
                     if "dgc_loss" in m:
@@ -311,15 +373,25 @@ def run(cfg: Config) -> dict:
                     disp0 = process_local(out["disp_0"])
                     vvals = {"loss": float(out["loss"])}
                     if "depth_gt" in vb and primary:
-                        vvals.update(validation_metrics(disp0[:len(vb["depth_gt"])], vb["depth_gt"], cfg))
+                        vvals.update(
+                            validation_metrics(disp0[: len(vb["depth_gt"])], vb["depth_gt"], cfg)
+                        )
                     log.scalars("val", step, vvals)
                     automask = out.get("automask")
-                    log.images("val", step, vb, disp0, None if automask is None else process_local(automask))
+                    log.images(
+                        "val",
+                        step,
+                        vb,
+                        disp0,
+                        None if automask is None else process_local(automask),
+                    )
                     log.flush()
                 end_of_epoch = step % steps_per_epoch == 0
-                if (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0) or \
-                        (cfg.save_step_frequency and step % cfg.save_step_frequency == 0) or \
-                        step == total_steps:
+                if (
+                    (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0)
+                    or (cfg.save_step_frequency and step % cfg.save_step_frequency == 0)
+                    or step == total_steps
+                ):
                     save(step, step // steps_per_epoch)
         if primary and _exported_step(log_path / "weights") != step:
             # e.g. killed between the checkpoint and the weights export: export what was restored
@@ -328,8 +400,12 @@ def run(cfg: Config) -> dict:
         bar.close()
         log.close()
         ckpt.close()
-    return {"step": step, "loss": last_loss, "log_path": str(log_path),
-            "checkpoints": str(log_path / "models")}
+    return {
+        "step": step,
+        "loss": last_loss,
+        "log_path": str(log_path),
+        "checkpoints": str(log_path / "models"),
+    }
 
 
 def export_weights(cfg: Config, state, dest: Path) -> None:
@@ -339,6 +415,7 @@ def export_weights(cfg: Config, state, dest: Path) -> None:
 
     import jax
     from .weights import save_weights
+
     params = jax.device_get(state.params)
     stats = jax.device_get(state.batch_stats)
     depth = {"params": params["depth"], "batch_stats": stats["depth"]}
@@ -348,13 +425,25 @@ def export_weights(cfg: Config, state, dest: Path) -> None:
         if stats["pose"]:
             pose["batch_stats"] = stats["pose"]
     n = cfg.num_pose_frames
-    meta = {"num_layers": cfg.num_layers, "dcp": cfg.dcp, "height": cfg.height, "width": cfg.width,
-            "use_stereo": cfg.use_stereo, "step": int(jax.device_get(state.step)),
-            "pose": None if pose is None else {
-                "pose_model_type": cfg.pose_model_type, "num_layers": cfg.num_layers,
-                "num_input_frames": n,
-                "num_frames_to_predict_for": 2 if cfg.pose_model_type == "separate_resnet" and n == 2 else n - 1},
-            "source": str(cfg.log_path)}
+    meta = {
+        "num_layers": cfg.num_layers,
+        "dcp": cfg.dcp,
+        "height": cfg.height,
+        "width": cfg.width,
+        "use_stereo": cfg.use_stereo,
+        "step": int(jax.device_get(state.step)),
+        "pose": None
+        if pose is None
+        else {
+            "pose_model_type": cfg.pose_model_type,
+            "num_layers": cfg.num_layers,
+            "num_input_frames": n,
+            "num_frames_to_predict_for": 2
+            if cfg.pose_model_type == "separate_resnet" and n == 2
+            else n - 1,
+        },
+        "source": str(cfg.log_path),
+    }
     tmp = dest.with_name(dest.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -378,16 +467,26 @@ def _exported_step(dest: Path):
 
 def tx_lr(cfg: Config, steps_per_epoch: int, step: int) -> float:
     from .train_state import learning_rate_schedule
+
     return learning_rate_schedule(cfg, steps_per_epoch)(step)
 
 
 def _cycle(dataset, bs, cfg, pid, nproc):
     from .data.pipeline import Loader
+
     epoch = 0
     while True:
-        yield from Loader(dataset, batch_size=bs, shuffle=True, seed=cfg.seed + 1, epoch=epoch,
-                          num_workers=min(cfg.num_workers, 2), drop_last=True, process_index=pid,
-                          process_count=nproc)
+        yield from Loader(
+            dataset,
+            batch_size=bs,
+            shuffle=True,
+            seed=cfg.seed + 1,
+            epoch=epoch,
+            num_workers=min(cfg.num_workers, 2),
+            drop_last=True,
+            process_index=pid,
+            process_count=nproc,
+        )
         epoch += 1
 
 
@@ -398,7 +497,10 @@ def main(argv=None) -> int:
     except (ConfigError, TrainError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except (OSError, ValueError) as e:  # FileNotFoundError, disk full, bad data: one line, no traceback
+    except (
+        OSError,
+        ValueError,
+    ) as e:  # FileNotFoundError, disk full, bad data: one line, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -4,6 +4,7 @@
 statistics of both networks, Adam's moments, and the base PRNG key. Per-step keys are
 ``fold_in(key, step)``, so a resumed run draws the same auto-mask noise as an uninterrupted one.
 """
+
 from __future__ import annotations
 
 import flax.struct
@@ -16,18 +17,19 @@ from .config import Config
 
 @flax.struct.dataclass
 class TrainState:
-    step: jnp.ndarray          # () int32
-    params: dict               # {'depth': ..., 'pose': ...}
-    batch_stats: dict          # {'depth': ..., 'pose': ...}
+    step: jnp.ndarray  # () int32
+    params: dict  # {'depth': ..., 'pose': ...}
+    batch_stats: dict  # {'depth': ..., 'pose': ...}
     opt_state: optax.OptState
-    key: jnp.ndarray           # (2,) uint32 base key
+    key: jnp.ndarray  # (2,) uint32 base key
 
 
 def learning_rate_schedule(cfg: Config, steps_per_epoch: int) -> optax.Schedule:
     """Monodepth2's StepLR: ``lr = lr₀ · 0.1^⌊epoch / scheduler_step_size⌋``, counted in steps."""
     boundary = max(1, cfg.scheduler_step_size * steps_per_epoch)
-    return optax.exponential_decay(cfg.learning_rate, transition_steps=boundary, decay_rate=0.1,
-                                   staircase=True)
+    return optax.exponential_decay(
+        cfg.learning_rate, transition_steps=boundary, decay_rate=0.1, staircase=True
+    )
 
 
 def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
@@ -43,7 +45,10 @@ def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransform
     lr = learning_rate_schedule(cfg, steps_per_epoch)
     if cfg.pose_warmup_steps <= 0:
         return optax.adam(lr, b1=0.9, b2=0.999, eps=1e-8)
-    labels = lambda params: {net: jax.tree_util.tree_map(lambda _: net, sub) for net, sub in params.items()}
+
+    def labels(params):
+        return {net: jax.tree_util.tree_map(lambda _: net, sub) for net, sub in params.items()}
+
     per_net = {net: optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8) for net in ("depth", "pose")}
     return optax.chain(optax.partition(per_net, labels), optax.scale_by_learning_rate(lr))
 
@@ -53,14 +58,19 @@ def hold_depth_optimizer(new: optax.OptState, old: optax.OptState, frozen) -> op
     moments and update count — taken from ``old`` where ``frozen`` (a traced bool) holds."""
     part, rest = new[0], new[1:]
     inner = dict(part.inner_states)
-    inner["depth"] = jax.tree_util.tree_map(lambda n, o: jnp.where(frozen, o, n), inner["depth"],
-                                            old[0].inner_states["depth"])
+    inner["depth"] = jax.tree_util.tree_map(
+        lambda n, o: jnp.where(frozen, o, n), inner["depth"], old[0].inner_states["depth"]
+    )
     return (part._replace(inner_states=inner), *rest)
 
 
 def create_state(variables: dict, tx: optax.GradientTransformation, seed: int) -> TrainState:
     """Fresh state from network variables (see ``Networks.init``)."""
     params = variables["params"]
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                      batch_stats=variables["batch_stats"], opt_state=tx.init(params),
-                      key=jax.random.PRNGKey(seed))
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        batch_stats=variables["batch_stats"],
+        opt_state=tx.init(params),
+        key=jax.random.PRNGKey(seed),
+    )

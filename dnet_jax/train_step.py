@@ -28,6 +28,7 @@ NaN guard: when the loss or any gradient is not finite the update is skipped ins
 state stays the previous, good one) and ``metrics['finite']`` is False; the host loop stops with
 a message naming the step.
 """
+
 from __future__ import annotations
 
 import functools
@@ -56,11 +57,17 @@ def loss_config(cfg: Config) -> "losses.LossConfig":
     poses and the stereo pose are used as predicted / given.
     """
     return losses.LossConfig(
-        frame_ids=cfg.loader_frame_ids, scales=tuple(cfg.scales), min_depth=cfg.min_depth,
-        max_depth=cfg.max_depth, disparity_smoothness=cfg.disparity_smoothness, no_ssim=cfg.no_ssim,
-        avg_reprojection=cfg.avg_reprojection, disable_automasking=cfg.disable_automasking,
+        frame_ids=cfg.loader_frame_ids,
+        scales=tuple(cfg.scales),
+        min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth,
+        disparity_smoothness=cfg.disparity_smoothness,
+        no_ssim=cfg.no_ssim,
+        avg_reprojection=cfg.avg_reprojection,
+        disable_automasking=cfg.disable_automasking,
         full_res_multiscale=cfg.full_res_multiscale,
-        scale_translation_by_inv_depth=cfg.pose_model_type == "posecnn")
+        scale_translation_by_inv_depth=cfg.pose_model_type == "posecnn",
+    )
 
 
 def dgc_loss_term(cfg: Config, disp0, K0):
@@ -75,9 +82,14 @@ def dgc_loss_term(cfg: Config, disp0, K0):
       |log(h_est / h_R)|`` (0 when no frame passes).
     """
     _, depth0 = disp_to_depth(disp0, cfg.min_depth, cfg.max_depth)
-    l_dgc, _ = dgc_scale_loss(depth0, K0, cfg.cam_height, s_max_deg=cfg.dgc_loss_s_max_deg,
-                              min_ground_ratio=cfg.dgc_loss_min_ground_ratio,
-                              scale_only=cfg.dgc_loss_scale_only)
+    l_dgc, _ = dgc_scale_loss(
+        depth0,
+        K0,
+        cfg.cam_height,
+        s_max_deg=cfg.dgc_loss_s_max_deg,
+        min_ground_ratio=cfg.dgc_loss_min_ground_ratio,
+        scale_only=cfg.dgc_loss_scale_only,
+    )
     return l_dgc
 
 
@@ -89,8 +101,15 @@ def objective(nets: Networks, params, stats, batch, key, train: bool = True, aut
     scales = tuple(cfg.scales)
     colors = {s: batch[f"color_{s}"] for s in scales}
     Ks = {s: batch[f"K_{s}"] for s in scales}
-    loss, aux = losses.total_loss({s: disps[s] for s in scales}, colors, poses, Ks, key,
-                                  loss_config(cfg), automask_on=automask_on)
+    loss, aux = losses.total_loss(
+        {s: disps[s] for s in scales},
+        colors,
+        poses,
+        Ks,
+        key,
+        loss_config(cfg),
+        automask_on=automask_on,
+    )
     aux = dict(aux)
     if cfg.dgc_loss_weight > 0:
         l_dgc = dgc_loss_term(cfg, disps[0], batch["K_0"])
@@ -107,15 +126,28 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     warmup = nets.cfg.resolved_automask_warmup_steps
     if warmup > 0 and not nets.cfg.disable_automasking:
         automask_on = state.step >= warmup
-    (loss, (aux, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, True,
-                                              automask_on)
-    finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
-        [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
-    if nets.cfg.pose_warmup_steps > 0:  # depth frozen: zero gradients (Adam's moments stay 0), old stats
+    (loss, (aux, new_stats)), grads = grad_fn(
+        state.params, state.batch_stats, batch, key, True, automask_on
+    )
+    finite = jnp.isfinite(loss) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
+    )
+    if (
+        nets.cfg.pose_warmup_steps > 0
+    ):  # depth frozen: zero gradients (Adam's moments stay 0), old stats
         frozen = state.step < nets.cfg.pose_warmup_steps
-        grads = {**grads, "depth": jax.tree_util.tree_map(lambda g: jnp.where(frozen, 0.0, g), grads["depth"])}
-        new_stats = {**new_stats, "depth": jax.tree_util.tree_map(
-            lambda new, old: jnp.where(frozen, old, new), new_stats["depth"], state.batch_stats["depth"])}
+        grads = {
+            **grads,
+            "depth": jax.tree_util.tree_map(lambda g: jnp.where(frozen, 0.0, g), grads["depth"]),
+        }
+        new_stats = {
+            **new_stats,
+            "depth": jax.tree_util.tree_map(
+                lambda new, old: jnp.where(frozen, old, new),
+                new_stats["depth"],
+                state.batch_stats["depth"],
+            ),
+        }
 
     def apply(_):
         updates, new_opt = tx.update(grads, state.opt_state, state.params)
@@ -128,9 +160,16 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
 
     # A branch rather than a select over the whole state: the Adam update only runs when finite.
     params, stats, opt_state = jax.lax.cond(finite, apply, skip, None)
-    new_state = state.replace(step=state.step + 1, params=params, batch_stats=stats, opt_state=opt_state)
-    metrics = {"loss": loss, "finite": finite, "per_scale": aux["per_scale"],
-               "photometric": aux["photometric"], "smoothness": aux["smoothness"]}
+    new_state = state.replace(
+        step=state.step + 1, params=params, batch_stats=stats, opt_state=opt_state
+    )
+    metrics = {
+        "loss": loss,
+        "finite": finite,
+        "per_scale": aux["per_scale"],
+        "photometric": aux["photometric"],
+        "smoothness": aux["smoothness"],
+    }
     if "dgc_loss" in aux:
         metrics["dgc_loss"] = aux["dgc_loss"]
     return new_state, metrics
@@ -154,20 +193,27 @@ def make_mesh(devices=None) -> Mesh:
 
 def device_batch(batch: dict) -> dict:
     """The arrays the step consumes (images, intrinsics, stereo pose), as float32."""
-    return {k: np.asarray(v, np.float32) for k, v in batch.items() if k.startswith(DEVICE_KEYS_PREFIX)}
+    return {
+        k: np.asarray(v, np.float32) for k, v in batch.items() if k.startswith(DEVICE_KEYS_PREFIX)
+    }
 
 
 def shard_batch(batch: dict, mesh: Mesh) -> dict:
     """Per-process numpy batch -> global arrays sharded over the mesh's 'data' axis."""
     sharding = NamedSharding(mesh, P("data"))
-    return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in device_batch(batch).items()}
+    return {
+        k: jax.make_array_from_process_local_data(sharding, v)
+        for k, v in device_batch(batch).items()
+    }
 
 
 def compile_train_step(nets: Networks, tx, mesh: Mesh):
     """jit of ``train_step`` with the state donated, state replicated and batch sharded."""
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     fn = functools.partial(train_step, nets=nets, tx=tx)
-    return jax.jit(fn, in_shardings=(repl, data, repl), out_shardings=(repl, repl), donate_argnums=0)
+    return jax.jit(
+        fn, in_shardings=(repl, data, repl), out_shardings=(repl, repl), donate_argnums=0
+    )
 
 
 def compile_eval_step(nets: Networks, mesh: Mesh):
@@ -180,4 +226,6 @@ def replicate(tree, mesh: Mesh):
     """Place a host pytree on every device of the mesh (fully replicated)."""
     repl = NamedSharding(mesh, P())
     return jax.tree_util.tree_map(
-        lambda a: jax.make_array_from_callback(np.shape(a), repl, lambda idx: np.asarray(a)[idx]), tree)
+        lambda a: jax.make_array_from_callback(np.shape(a), repl, lambda idx: np.asarray(a)[idx]),
+        tree,
+    )

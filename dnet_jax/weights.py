@@ -18,6 +18,7 @@ On disk (:func:`save_weights`) a checkpoint is a directory with ``dnet_weights.j
 ``pose/``. :func:`load_weights` reads such a directory, a folder of reference ``.pth`` files, or a
 training checkpoint (``<step>/state`` TrainState written by :mod:`dnet_jax.checkpoint`).
 """
+
 from __future__ import annotations
 
 import json
@@ -39,9 +40,13 @@ FORMAT_VERSION = 1
 
 def _checkpointer():
     import orbax.checkpoint as ocp
+
     pid = jax.process_index()  # process-local: only process 0 exports, so no cross-process barrier
-    return ocp.StandardCheckpointer(multiprocessing_options=ocp.options.MultiprocessingOptions(
-        primary_host=pid, active_processes={pid}))
+    return ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(
+            primary_host=pid, active_processes={pid}
+        )
+    )
 
 
 def save_weights(path: str | Path, weights: dict[str, Any], overwrite: bool = False) -> Path:
@@ -50,13 +55,17 @@ def save_weights(path: str | Path, weights: dict[str, Any], overwrite: bool = Fa
     An existing ``path`` is replaced only with ``overwrite=True`` and only if it is a DNet checkpoint.
     """
     if not isinstance(weights, dict) or "depth" not in weights or "meta" not in weights:
-        raise ValueError("save_weights expects {'depth': variables, 'pose': variables|None, 'meta': {...}}")
+        raise ValueError(
+            "save_weights expects {'depth': variables, 'pose': variables|None, 'meta': {...}}"
+        )
     path = Path(path).expanduser().resolve()
     if path.exists():
         if not overwrite:
             raise FileExistsError(f"--out {path} already exists (pass --overwrite to replace it)")
         if not (path / META_FILE).is_file():
-            raise FileExistsError(f"--out {path} exists and is not a DNet checkpoint; refusing to replace it")
+            raise FileExistsError(
+                f"--out {path} exists and is not a DNet checkpoint; refusing to replace it"
+            )
         shutil.rmtree(path)
     path.mkdir(parents=True)
     ckpt = _checkpointer()
@@ -76,26 +85,39 @@ def _json_default(v):
 
 
 def _check_against_model(variables, abstract, what: str, source: Path) -> None:
-    want = {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_leaves_with_path(abstract)}
-    have = {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in jax.tree_util.tree_leaves_with_path(variables)}
+    want = {
+        jax.tree_util.keystr(k): tuple(v.shape)
+        for k, v in jax.tree_util.tree_leaves_with_path(abstract)
+    }
+    have = {
+        jax.tree_util.keystr(k): tuple(np.shape(v))
+        for k, v in jax.tree_util.tree_leaves_with_path(variables)
+    }
     missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
     if missing or extra:
-        raise ValueError(f"{source}: {what} variables do not match the model recorded in {META_FILE}: "
-                         f"missing {missing[:3]}, unexpected {extra[:3]}")
+        raise ValueError(
+            f"{source}: {what} variables do not match the model recorded in {META_FILE}: "
+            f"missing {missing[:3]}, unexpected {extra[:3]}"
+        )
     for k in want:
         if want[k] != have[k]:
-            raise ValueError(f"{source}: {what} variable {k} has shape {have[k]}, the model expects {want[k]}")
+            raise ValueError(
+                f"{source}: {what} variable {k} has shape {have[k]}, the model expects {want[k]}"
+            )
 
 
 def _load_orbax(path: Path) -> dict[str, Any]:
-    from .models import DepthNet, PoseNet
+    from .models import DepthNet
+
     try:
         meta = json.loads((path / META_FILE).read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path / META_FILE}: unreadable checkpoint metadata ({exc})") from exc
     if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path / META_FILE}: format_version {meta.get('format_version')!r}, "
-                         f"this dnet_jax reads {FORMAT_VERSION}")
+        raise ValueError(
+            f"{path / META_FILE}: format_version {meta.get('format_version')!r}, "
+            f"this dnet_jax reads {FORMAT_VERSION}"
+        )
     meta.pop("format_version")
     ckpt = _checkpointer()
     if not (path / "depth").is_dir():
@@ -103,12 +125,18 @@ def _load_orbax(path: Path) -> dict[str, Any]:
     verify_readable(path / "depth")
     depth = ckpt.restore(path / "depth")
     net = DepthNet(meta["num_layers"], meta["dcp"])
-    _check_against_model(depth, jax.eval_shape(net.init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))),
-                         "depth", path)
+    _check_against_model(
+        depth,
+        jax.eval_shape(net.init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))),
+        "depth",
+        path,
+    )
     pose = None
     if meta.get("pose") is not None:
         if not (path / "pose").is_dir():
-            raise FileNotFoundError(f"{path / 'pose'} missing though {META_FILE} describes a pose network")
+            raise FileNotFoundError(
+                f"{path / 'pose'} missing though {META_FILE} describes a pose network"
+            )
         verify_readable(path / "pose")
         pose = ckpt.restore(path / "pose")
         _check_against_model(pose, _pose_abstract(meta["pose"], meta["num_layers"]), "pose", path)
@@ -118,8 +146,13 @@ def _load_orbax(path: Path) -> dict[str, Any]:
 def _pose_abstract(cfg: dict, depth_num_layers: int):
     """Abstract PoseNet(**cfg) variables (shapes only)."""
     from .models import PoseNet, num_ch_enc
-    net = PoseNet(cfg["pose_model_type"], cfg.get("num_layers") or depth_num_layers, cfg["num_input_frames"],
-                  cfg["num_frames_to_predict_for"])
+
+    net = PoseNet(
+        cfg["pose_model_type"],
+        cfg.get("num_layers") or depth_num_layers,
+        cfg["num_input_frames"],
+        cfg["num_frames_to_predict_for"],
+    )
     n = cfg["num_input_frames"]
     if cfg["pose_model_type"] == "shared":
         x = [jnp.zeros((1, 2, 2, num_ch_enc(depth_num_layers)[-1]))] * n
@@ -144,22 +177,35 @@ def infer_meta(depth: dict, pose: dict | None) -> dict[str, Any]:
                 return n
         raise ValueError(f"encoder with blocks per stage {counts} matches no ResNet depth")
 
-    meta: dict[str, Any] = {"num_layers": layers(depth["params"]["encoder"]),
-                            "dcp": "dcpconv_0" in depth["params"]["decoder"], "pose": None}
+    meta: dict[str, Any] = {
+        "num_layers": layers(depth["params"]["encoder"]),
+        "dcp": "dcpconv_0" in depth["params"]["decoder"],
+        "pose": None,
+    }
     params = (pose or {}).get("params") or {}
     if "encoder" in params:
         n = np.shape(params["encoder"]["conv1"]["kernel"])[2] // 3
-        meta["pose"] = {"pose_model_type": "separate_resnet", "num_layers": layers(params["encoder"]),
-                        "num_input_frames": n,
-                        "num_frames_to_predict_for": np.shape(params["decoder"]["pose_2"]["kernel"])[-1] // 6}
+        meta["pose"] = {
+            "pose_model_type": "separate_resnet",
+            "num_layers": layers(params["encoder"]),
+            "num_input_frames": n,
+            "num_frames_to_predict_for": np.shape(params["decoder"]["pose_2"]["kernel"])[-1] // 6,
+        }
     elif "posecnn" in params:
         n = np.shape(params["posecnn"]["conv_0"]["kernel"])[2] // 3
-        meta["pose"] = {"pose_model_type": "posecnn", "num_layers": None, "num_input_frames": n,
-                        "num_frames_to_predict_for": n - 1}
+        meta["pose"] = {
+            "pose_model_type": "posecnn",
+            "num_layers": None,
+            "num_input_frames": n,
+            "num_frames_to_predict_for": n - 1,
+        }
     elif "decoder" in params:
-        meta["pose"] = {"pose_model_type": "shared", "num_layers": None,
-                        "num_input_frames": np.shape(params["decoder"]["pose_0"]["kernel"])[2] // 256,
-                        "num_frames_to_predict_for": np.shape(params["decoder"]["pose_2"]["kernel"])[-1] // 6}
+        meta["pose"] = {
+            "pose_model_type": "shared",
+            "num_layers": None,
+            "num_input_frames": np.shape(params["decoder"]["pose_0"]["kernel"])[2] // 256,
+            "num_frames_to_predict_for": np.shape(params["decoder"]["pose_2"]["kernel"])[-1] // 6,
+        }
     return meta
 
 
@@ -168,8 +214,15 @@ def _training_step_dirs(path: Path) -> list[Path]:
     for root in (path, path / "models"):
         if (root / "state").is_dir():
             return [root]
-        steps = [d for d in root.iterdir() if d.is_dir() and d.name.isdigit() and (d / "state").is_dir()] \
-            if root.is_dir() else []
+        steps = (
+            [
+                d
+                for d in root.iterdir()
+                if d.is_dir() and d.name.isdigit() and (d / "state").is_dir()
+            ]
+            if root.is_dir()
+            else []
+        )
         if steps:
             return sorted(steps, key=lambda d: int(d.name), reverse=True)
     return []
@@ -190,20 +243,29 @@ def _load_training(step_dir: Path) -> dict[str, Any]:
             pose["batch_stats"] = stats["pose"]
     meta = infer_meta(depth, pose)
     cfg: dict[str, Any] = {}
-    meta_file = next((p for p in (step_dir / "meta").glob("*") if p.is_file()), None) \
-        if (step_dir / "meta").is_dir() else None
+    meta_file = (
+        next((p for p in (step_dir / "meta").glob("*") if p.is_file()), None)
+        if (step_dir / "meta").is_dir()
+        else None
+    )
     if meta_file is not None:
         try:
             raw = json.loads(meta_file.read_text())
             cfg = raw.get("config", raw) if isinstance(raw, dict) else {}
         except (OSError, json.JSONDecodeError):
             cfg = {}
-    meta.update(height=cfg.get("height"), width=cfg.get("width"), use_stereo=cfg.get("use_stereo"),
-                source=str(step_dir))
+    meta.update(
+        height=cfg.get("height"),
+        width=cfg.get("width"),
+        use_stereo=cfg.get("use_stereo"),
+        source=str(step_dir),
+    )
     return {"depth": depth, "pose": pose, "meta": meta}
 
 
-def load_weights(path: str | Path, num_layers: int | None = None, dcp: bool | None = None) -> dict[str, Any]:
+def load_weights(
+    path: str | Path, num_layers: int | None = None, dcp: bool | None = None
+) -> dict[str, Any]:
     """Read weights from any of:
 
     * a checkpoint directory written by :func:`save_weights` (e.g. by ``python -m dnet_jax.convert``);
@@ -219,17 +281,24 @@ def load_weights(path: str | Path, num_layers: int | None = None, dcp: bool | No
         raise FileNotFoundError(f"--load_weights_folder {path} does not exist")
     if (path / "encoder.pth").is_file():
         from .convert import load_pth_folder
+
         return load_pth_folder(path, num_layers, dcp)
     if (path / META_FILE).is_file():
         weights = _load_orbax(path.resolve())
     elif path.is_dir() and (steps := _training_step_dirs(path.resolve())):
         weights = _load_training(steps[0])
     else:
-        raise FileNotFoundError(f"--load_weights_folder {path}: neither a DNet checkpoint ({META_FILE}), "
-                                "a training checkpoint (<step>/state), nor a folder with encoder.pth and depth.pth")
+        raise FileNotFoundError(
+            f"--load_weights_folder {path}: neither a DNet checkpoint ({META_FILE}), "
+            "a training checkpoint (<step>/state), nor a folder with encoder.pth and depth.pth"
+        )
     meta = weights["meta"]
     if num_layers is not None and num_layers != meta["num_layers"]:
-        raise ValueError(f"{path}: holds ResNet-{meta['num_layers']} weights, but num_layers={num_layers}")
+        raise ValueError(
+            f"{path}: holds ResNet-{meta['num_layers']} weights, but num_layers={num_layers}"
+        )
     if dcp is not None and dcp != meta["dcp"]:
-        raise ValueError(f"{path}: holds a {'DCP' if meta['dcp'] else 'baseline'} decoder, but dcp={dcp}")
+        raise ValueError(
+            f"{path}: holds a {'DCP' if meta['dcp'] else 'baseline'} decoder, but dcp={dcp}"
+        )
     return weights

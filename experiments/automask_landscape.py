@@ -9,6 +9,7 @@ candidates and once without (``losses.total_loss(automask_on=False)``). With the
 lowers the loss at small a and a sideways one most: the cause of the monocular collapse that
 ``--automask_warmup_steps`` avoids (``docs/experiments.md``, 2026-12-15).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,12 +37,18 @@ def directional_loss(batch: dict, disp: float, config: losses.LossConfig):
     def loss(t, identity_on):
         disps = {s: jnp.full((n, h // 2**s, w // 2**s, 1), disp) for s in range(4)}
         aa, tt = jnp.zeros((n, 3)), jnp.tile(t[None], (n, 1))
-        poses = jnp.stack([transformation_from_parameters(aa, tt, invert=True),
-                           transformation_from_parameters(aa, tt)], axis=1)
+        poses = jnp.stack(
+            [
+                transformation_from_parameters(aa, tt, invert=True),
+                transformation_from_parameters(aa, tt),
+            ],
+            axis=1,
+        )
         colors = {s: batch[f"color_{s}"] for s in range(4)}
         Ks = {s: batch[f"K_{s}"] for s in range(4)}
-        return losses.total_loss(disps, colors, poses, Ks, jax.random.PRNGKey(0), config,
-                                 automask_on=identity_on)[0]
+        return losses.total_loss(
+            disps, colors, poses, Ks, jax.random.PRNGKey(0), config, automask_on=identity_on
+        )[0]
 
     return loss
 
@@ -54,16 +61,27 @@ def main(argv=None) -> None:
     cfg = Config(height=64, width=192, weights_init="scratch").validate()
     root = synthetic.ensure_dataset(cfg.resolved_data_path)
     lines = splits.read_split(root / "splits", "synthetic", "train")
-    ds = kitti.KITTIRAWDataset(str(root), lines, cfg.height, cfg.width, frame_ids=(0, -1, 1),
-                               num_scales=4, load_depth=False)
+    ds = kitti.KITTIRAWDataset(
+        str(root),
+        lines,
+        cfg.height,
+        cfg.width,
+        frame_ids=(0, -1, 1),
+        num_scales=4,
+        load_depth=False,
+    )
     idx = np.random.default_rng(0).choice(len(ds), args.samples, replace=False)
     samples = [ds.get(int(i)) for i in idx]
-    batch = {k: np.stack([s[k] for s in samples]) for k in samples[0] if k.startswith(("color_", "K_"))}
+    batch = {
+        k: np.stack([s[k] for s in samples]) for k in samples[0] if k.startswith(("color_", "K_"))
+    }
     loss = directional_loss(batch, args.disp, loss_config(cfg))
 
     depth = float(disp_to_depth(jnp.asarray(args.disp), cfg.min_depth, cfg.max_depth)[1])
-    print(f"uniform disparity {args.disp} (depth {depth:.3f}); loss with / without identity "
-          "candidates")
+    print(
+        f"uniform disparity {args.disp} (depth {depth:.3f}); loss with / without identity "
+        "candidates"
+    )
     for a in (0.0, 0.002, 0.005, 0.01, 0.02, 0.05):
         row = []
         for name, d in DIRECTIONS.items():

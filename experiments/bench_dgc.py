@@ -9,6 +9,7 @@ sort. The input is a synthetic road scene (ground plane 1.65 m below a KITTI-lik
 wall at 40 m, 0.5 % multiplicative depth noise), so the script needs no data.
 For scale: the reference PyTorch ScaleRecovery takes about 685 ms at 375x1242 on a 2-core CPU.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,7 +20,6 @@ import re
 import sys
 import time
 
-import numpy as np
 
 from dnet_jax.bench import road_depth, timed
 
@@ -29,7 +29,9 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
     for item in text.split(","):
         m = re.fullmatch(r"\s*(\d+)x(\d+)\s*", item)
         if not m or int(m.group(1)) < 4 or int(m.group(2)) < 4:
-            raise ValueError(f"--sizes: expected HxW items (H, W >= 4) separated by commas, got {item!r}")
+            raise ValueError(
+                f"--sizes: expected HxW items (H, W >= 4) separated by commas, got {item!r}"
+            )
         sizes.append((int(m.group(1)), int(m.group(2))))
     return sizes
 
@@ -59,7 +61,12 @@ def bench_size(height: int, width: int, batch: int, runs: int) -> dict:
     median = jax.jit(dgc.masked_lower_median)
     jax.block_until_ready(median(hs, ms))
 
-    out = {"size": f"{height}x{width}", "batch": batch, "runs": runs, "compile_s": round(compile_s, 2)}
+    out = {
+        "size": f"{height}x{width}",
+        "batch": batch,
+        "runs": runs,
+        "compile_s": round(compile_s, 2),
+    }
     out["dgc_scale"] = timed(lambda: dgc.dgc_scale(depth, K, 1.65), runs, warmup=0)
     out["median_selection_only"] = timed(lambda: median(hs, ms), runs, warmup=0)
     out["hlo_has_sort"] = bool(re.search(r"\bsort\(", hlo))
@@ -71,7 +78,9 @@ def bench_size(height: int, width: int, batch: int, runs: int) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", type=int, default=30, help="timed calls per size after compiling (>= 1)")
+    ap.add_argument(
+        "--runs", type=int, default=30, help="timed calls per size after compiling (>= 1)"
+    )
     ap.add_argument("--sizes", default="375x1242,192x640", help="comma-separated HxW list")
     ap.add_argument("--batch", type=int, default=1, help="frames per call (>= 1)")
     args = ap.parse_args(argv)

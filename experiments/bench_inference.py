@@ -17,6 +17,7 @@ Prints one JSON object:
 Usage: ``python experiments/bench_inference.py [--load_weights_folder DIR] [--batches 1 8]``.
 Random weights are used when no folder is given (latency does not depend on the values).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,7 +32,9 @@ import numpy as np
 
 from dnet_jax.bench import cpu_model, flops_of, matmul_peak, timed
 
-REFERENCE_PYTORCH_MS = 224.0  # reference PyTorch DNet, batch 1, 192x640, this 2-core CPU (measured 2026-12-13)
+REFERENCE_PYTORCH_MS = (
+    224.0  # reference PyTorch DNet, batch 1, 192x640, this 2-core CPU (measured 2026-12-13)
+)
 TARGET_MS = 93.0
 
 
@@ -42,8 +45,10 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
 
 def depth_variables(args):
     from dnet_jax.models import DepthNet
+
     if args.load_weights_folder:
         from dnet_jax.weights import load_weights
+
         w = load_weights(args.load_weights_folder)
         return w["depth"], DepthNet(w["meta"]["num_layers"], w["meta"]["dcp"])
     net = DepthNet(args.num_layers, not args.baseline)
@@ -65,10 +70,21 @@ def main(argv=None) -> int:
     peak_before = matmul_peak_gflops()
     variables, net = depth_variables(args)
     forward = jax.jit(lambda v, x: net.apply(v, x, False)[0])
-    result = {"backend": jax.default_backend(), "cpu": cpu_model(), "cores": os.cpu_count(),
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "height": args.height, "width": args.width,
-              "model": f"ResNet-{net.num_layers} {'DCP' if net.dcp else 'baseline'}",
-              "latency_ms": {}, "min_ms": {}, "cpu_ms": {}, "ms_per_image": {}, "achieved_gflops": {}, "compile_s": {}}
+    result = {
+        "backend": jax.default_backend(),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "height": args.height,
+        "width": args.width,
+        "model": f"ResNet-{net.num_layers} {'DCP' if net.dcp else 'baseline'}",
+        "latency_ms": {},
+        "min_ms": {},
+        "cpu_ms": {},
+        "ms_per_image": {},
+        "achieved_gflops": {},
+        "compile_s": {},
+    }
     rng = np.random.default_rng(0)
     for b in args.batches:
         x = jnp.asarray(rng.uniform(size=(b, args.height, args.width, 3)), jnp.float32)

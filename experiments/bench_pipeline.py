@@ -9,6 +9,7 @@ in ``dnet_jax.bench`` (one place); this script keeps its CLI. Prints one JSON ob
 worker count (threads) and the single-thread CPU milliseconds per sample
 (``1000 / cpu_ms_per_sample`` samples/s per core is the ceiling for perfect thread scaling).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,12 +36,17 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", type=int, default=20)
     ap.add_argument("--height", type=int, default=192)
     ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--data_path", default=None, help="KITTI raw root (default: a cached synthetic drive)")
+    ap.add_argument(
+        "--data_path", default=None, help="KITTI raw root (default: a cached synthetic drive)"
+    )
     ap.add_argument("--split", default="eigen_zhou")
     ap.add_argument("--splits_dir", default=None)
     ap.add_argument("--png", action="store_true")
     ap.add_argument("--load_depth", action="store_true", help="also build depth_gt per sample")
-    ap.add_argument("--cache", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "dnet_jax_bench_synthetic"))
+    ap.add_argument(
+        "--cache",
+        default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "dnet_jax_bench_synthetic"),
+    )
     a = ap.parse_args(argv)
     if a.data_path is None:
         root = ensure_dataset(a.cache, drives=2, frames=20, height=375, width=1242, seed=0)
@@ -50,13 +56,40 @@ def main(argv=None) -> int:
         data = Path(a.data_path)
         lines = read_split(a.splits_dir or data / "splits", a.split, "train")
         source = f"KITTI {a.split}"
-    ds = KITTIRAWDataset(data, lines, a.height, a.width, frame_ids=(0, -1, 1), num_scales=4, is_train=True,
-                         img_ext=".png" if a.png else ".jpg", load_depth=a.load_depth, skip_bad=True)
+    ds = KITTIRAWDataset(
+        data,
+        lines,
+        a.height,
+        a.width,
+        frame_ids=(0, -1, 1),
+        num_scales=4,
+        is_train=True,
+        img_ext=".png" if a.png else ".jpg",
+        load_depth=a.load_depth,
+        skip_bad=True,
+    )
     cpu_ms = cpu_ms_per_sample(ds)
-    results = [dict(num_workers=w, samples_per_s=round(measure(ds, a.batch_size, w, a.batches), 2)) for w in a.workers]
-    print(json.dumps(dict(height=a.height, width=a.width, frames=3, scales=4, batch_size=a.batch_size,
-                          load_depth=a.load_depth, source=source, samples=len(ds), cpu_count=os.cpu_count(),
-                          cpu_ms_per_sample=round(cpu_ms, 2), results=results)))
+    results = [
+        dict(num_workers=w, samples_per_s=round(measure(ds, a.batch_size, w, a.batches), 2))
+        for w in a.workers
+    ]
+    print(
+        json.dumps(
+            dict(
+                height=a.height,
+                width=a.width,
+                frames=3,
+                scales=4,
+                batch_size=a.batch_size,
+                load_depth=a.load_depth,
+                source=source,
+                samples=len(ds),
+                cpu_count=os.cpu_count(),
+                cpu_ms_per_sample=round(cpu_ms, 2),
+                results=results,
+            )
+        )
+    )
     return 0
 
 

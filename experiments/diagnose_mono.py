@@ -18,6 +18,7 @@ every ``--every`` steps, records on a fixed probe of 32 unaugmented training sam
 One JSON line per probe goes to ``--out`` and one line is printed. With ``--weights_out`` the
 final weights are exported there and scored by ``dnet_jax.evaluate`` (median and DGC scaling).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -76,35 +77,68 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--every", type=int, default=38)
     ap.add_argument("--out", type=Path, default=Path("experiments/results/diagnose/run.jsonl"))
-    ap.add_argument("--drives_exclude_jam", action="store_true",
-                    help="train only on the drives without a traffic jam")
+    ap.add_argument(
+        "--drives_exclude_jam",
+        action="store_true",
+        help="train only on the drives without a traffic jam",
+    )
     ap.add_argument("--pose_lr_mult", type=float, default=1.0, help="pose net learning-rate factor")
-    ap.add_argument("--no_grad_share", action="store_true",
-                    help="skip the per-scale gradient shares (four more compilations)")
-    ap.add_argument("--weights_out", type=Path, default=None,
-                    help="export the final weights here and score them with dnet_jax.evaluate")
+    ap.add_argument(
+        "--no_grad_share",
+        action="store_true",
+        help="skip the per-scale gradient shares (four more compilations)",
+    )
+    ap.add_argument(
+        "--weights_out",
+        type=Path,
+        default=None,
+        help="export the final weights here and score them with dnet_jax.evaluate",
+    )
     args, rest = ap.parse_known_args(argv)
-    base = dict(height=64, width=192, batch_size=4, steps=456, weights_init="scratch", num_workers=2,
-                no_progress=True, log_frequency=10**9, save_frequency=10**6)
+    base = dict(
+        height=64,
+        width=192,
+        batch_size=4,
+        steps=456,
+        weights_init="scratch",
+        num_workers=2,
+        no_progress=True,
+        log_frequency=10**9,
+        save_frequency=10**6,
+    )
     cfg = Config.from_args(rest)
-    cfg = cfg.replace(**{k: v for k, v in base.items()
-                         if getattr(cfg, k) == getattr(Config(), k)}).validate()
+    cfg = cfg.replace(
+        **{k: v for k, v in base.items() if getattr(cfg, k) == getattr(Config(), k)}
+    ).validate()
     root = cfg.resolved_data_path
     synthetic.ensure_dataset(root)
     tmp = Path(tempfile.mkdtemp())
-    cfg = cfg.replace(splits_dir=str(_filtered_splits(root, args.drives_exclude_jam, tmp)),
-                      log_dir=str(tmp)).validate()
+    cfg = cfg.replace(
+        splits_dir=str(_filtered_splits(root, args.drives_exclude_jam, tmp)), log_dir=str(tmp)
+    ).validate()
     train_set, _ = train.build_datasets(cfg)
     test_lines = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")
-    test_set = kitti.KITTIRAWDataset(str(root), test_lines, cfg.height, cfg.width, frame_ids=(0,),
-                                     num_scales=4, is_train=False, load_depth=True)
+    test_set = kitti.KITTIRAWDataset(
+        str(root),
+        test_lines,
+        cfg.height,
+        cfg.width,
+        frame_ids=(0,),
+        num_scales=4,
+        is_train=False,
+        load_depth=True,
+    )
     rng = np.random.default_rng(123)
     probe_idx = rng.choice(len(train_set), PROBE, replace=False)
     probe = [train_set.get(int(i)) for i in probe_idx]
     probe_lines = [train_set.filenames[int(i)] for i in probe_idx]
     probe_drive = [ln.split()[0].split("/")[1] for ln in probe_lines]
     t_true = np.stack([_truth_translation(root, ln) for ln in probe_lines])
-    pb = {k: np.stack([p[k] for p in probe]) for k in probe[0] if k.startswith(("color", "K_", "stereo"))}
+    pb = {
+        k: np.stack([p[k] for p in probe])
+        for k in probe[0]
+        if k.startswith(("color", "K_", "stereo"))
+    }
     tb = [test_set.get(i) for i in range(len(test_set))]
     test_imgs = np.stack([t["color_0"][0] for t in tb])
     test_gt = np.stack([t["depth_gt"] for t in tb])
@@ -114,9 +148,14 @@ def main(argv=None) -> int:
     tx = make_optimizer(cfg, steps_per_epoch)
     if args.pose_lr_mult != 1.0:
         import optax
-        tx = optax.chain(tx, optax.transforms.partition(
-            {"depth": optax.identity(), "pose": optax.scale(args.pose_lr_mult)},
-            lambda p: {k: jax.tree_util.tree_map(lambda _, k=k: k, v) for k, v in p.items()}))
+
+        tx = optax.chain(
+            tx,
+            optax.transforms.partition(
+                {"depth": optax.identity(), "pose": optax.scale(args.pose_lr_mult)},
+                lambda p: {k: jax.tree_util.tree_map(lambda _, k=k: k, v) for k, v in p.items()},
+            ),
+        )
     mesh = make_mesh()
     variables = train.initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed))
     state = replicate(create_state(variables, tx, cfg.seed), mesh)
@@ -149,32 +188,49 @@ def main(argv=None) -> int:
         key = jax.random.PRNGKey(999)
         poses, disp0, automask = jax.device_get(probe_fn(params, stats, device_batch(pb), key))
         t_pred = poses[:, cfg.frame_ids[1:].index(1), :3, 3]
-        cos = np.sum(t_pred * t_true, 1) / (np.linalg.norm(t_pred, axis=1) * np.linalg.norm(t_true, axis=1) + 1e-12)
+        cos = np.sum(t_pred * t_true, 1) / (
+            np.linalg.norm(t_pred, axis=1) * np.linalg.norm(t_true, axis=1) + 1e-12
+        )
         ratio = np.linalg.norm(t_pred, axis=1) / np.linalg.norm(t_true, axis=1)
         keep = automask.reshape(PROBE, -1).mean(1)
         drives = sorted(set(probe_drive))
-        d = np.concatenate([np.asarray(depth_fn(params, stats, test_imgs[i:i + 8]))
-                            for i in range(0, len(test_imgs), 8)])
+        d = np.concatenate(
+            [
+                np.asarray(depth_fn(params, stats, test_imgs[i : i + 8]))
+                for i in range(0, len(test_imgs), 8)
+            ]
+        )
         val = train.validation_metrics(d, test_gt, cfg)
-        gb = device_batch({k: v[:cfg.batch_size] for k, v in pb.items()})
+        gb = device_batch({k: v[: cfg.batch_size] for k, v in pb.items()})
         gnorm = {s: (0.0, 0.0) for s in cfg.scales}
         for i, s in enumerate(() if args.no_grad_share else cfg.scales):
             g = grad_scale(params, stats, gb, key, i)
             gnorm[s] = (float(optax_norm(g["depth"]["decoder"])), float(optax_norm(g["pose"])))
         tot_d = sum(v[0] for v in gnorm.values()) + 1e-20
         tot_p = sum(v[1] for v in gnorm.values()) + 1e-20
-        rec = dict(step=step, abs_rel=val.get("de/abs_rel"),
-                   t_cos=float(np.median(cos)), t_ratio=float(np.median(ratio)),
-                   t_lateral=float(np.median(np.abs(t_pred[:, 0]) / (np.linalg.norm(t_pred, axis=1) + 1e-12))),
-                   t_spread=float(np.linalg.norm(t_pred.std(0)) / (np.linalg.norm(t_pred, axis=1).mean() + 1e-12)),
-                   t_mean=[float(x) for x in t_pred.mean(0)],
-                   automask_keep=float(keep.mean()),
-                   automask_keep_per_drive={dr: float(np.mean([k for k, pd in zip(keep, probe_drive) if pd == dr]))
-                                            for dr in drives},
-                   disp_mean=float(disp0.mean()), disp_hi=float((disp0 > 0.99).mean()),
-                   disp_lo=float((disp0 < 0.01).mean()),
-                   grad_share_depth={s: v[0] / tot_d for s, v in gnorm.items()},
-                   grad_share_pose={s: v[1] / tot_p for s, v in gnorm.items()})
+        rec = dict(
+            step=step,
+            abs_rel=val.get("de/abs_rel"),
+            t_cos=float(np.median(cos)),
+            t_ratio=float(np.median(ratio)),
+            t_lateral=float(
+                np.median(np.abs(t_pred[:, 0]) / (np.linalg.norm(t_pred, axis=1) + 1e-12))
+            ),
+            t_spread=float(
+                np.linalg.norm(t_pred.std(0)) / (np.linalg.norm(t_pred, axis=1).mean() + 1e-12)
+            ),
+            t_mean=[float(x) for x in t_pred.mean(0)],
+            automask_keep=float(keep.mean()),
+            automask_keep_per_drive={
+                dr: float(np.mean([k for k, pd in zip(keep, probe_drive) if pd == dr]))
+                for dr in drives
+            },
+            disp_mean=float(disp0.mean()),
+            disp_hi=float((disp0 > 0.99).mean()),
+            disp_lo=float((disp0 < 0.01).mean()),
+            grad_share_depth={s: v[0] / tot_d for s, v in gnorm.items()},
+            grad_share_pose={s: v[1] / tot_p for s, v in gnorm.items()},
+        )
         return rec
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -182,21 +238,33 @@ def main(argv=None) -> int:
     step = 0
     t0 = time.time()
     with open(args.out, "w") as f:
+
         def log(rec):
             recs.append(rec)
             f.write(json.dumps(rec) + "\n")
             f.flush()
-            print(f"step {rec['step']:5d} abs_rel {rec['abs_rel']:.3f} cos {rec['t_cos']:+.2f} "
-                  f"|t|/|t*| {rec['t_ratio']:.3f} lat {rec['t_lateral']:.2f} spread {rec['t_spread']:.2f} "
-                  f"keep {rec['automask_keep']:.2f} disp {rec['disp_mean']:.3f} hi {rec['disp_hi']:.2f} "
-                  f"lo {rec['disp_lo']:.2f} gd {[round(v, 2) for v in rec['grad_share_depth'].values()]} "
-                  f"gp {[round(v, 2) for v in rec['grad_share_pose'].values()]} "
-                  f"[{time.time() - t0:.0f}s]", flush=True)
+            print(
+                f"step {rec['step']:5d} abs_rel {rec['abs_rel']:.3f} cos {rec['t_cos']:+.2f} "
+                f"|t|/|t*| {rec['t_ratio']:.3f} lat {rec['t_lateral']:.2f} spread {rec['t_spread']:.2f} "
+                f"keep {rec['automask_keep']:.2f} disp {rec['disp_mean']:.3f} hi {rec['disp_hi']:.2f} "
+                f"lo {rec['disp_lo']:.2f} gd {[round(v, 2) for v in rec['grad_share_depth'].values()]} "
+                f"gp {[round(v, 2) for v in rec['grad_share_pose'].values()]} "
+                f"[{time.time() - t0:.0f}s]",
+                flush=True,
+            )
+
         log(measure(0))
         epoch = 0
         while step < cfg.steps:
-            for batch in Loader(train_set, batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed,
-                                epoch=epoch, num_workers=cfg.num_workers, drop_last=True):
+            for batch in Loader(
+                train_set,
+                batch_size=cfg.batch_size,
+                shuffle=True,
+                seed=cfg.seed,
+                epoch=epoch,
+                num_workers=cfg.num_workers,
+                drop_last=True,
+            ):
                 key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
                 state, _ = step_fn(state, shard_batch(batch, mesh), key)
                 step += 1
@@ -207,14 +275,22 @@ def main(argv=None) -> int:
             epoch += 1
     if args.weights_out is not None:
         from dnet_jax import evaluate as ev
+
         train.export_weights(cfg, state, args.weights_out)
         final = {}
         for scaling in ("gt", "dgc"):
-            res = ev.evaluate(ev.EvalConfig(load_weights_folder=str(args.weights_out),
-                                            data_path=str(root), eval_split="synthetic",
-                                            scaling=scaling, quiet=True, batch_size=8,
-                                            out_dir=str(args.weights_out.parent / f"eval_{scaling}")),
-                              log=lambda _: None)
+            res = ev.evaluate(
+                ev.EvalConfig(
+                    load_weights_folder=str(args.weights_out),
+                    data_path=str(root),
+                    eval_split="synthetic",
+                    scaling=scaling,
+                    quiet=True,
+                    batch_size=8,
+                    out_dir=str(args.weights_out.parent / f"eval_{scaling}"),
+                ),
+                log=lambda _: None,
+            )
             final[scaling] = {k: res["metrics"][k] for k in ("abs_rel", "sq_rel", "rmse", "a1")}
             final[scaling]["gt_scale_median"] = res.get("gt_scale_ratios", {}).get("median")
         print("evaluate:", json.dumps(final), flush=True)

@@ -10,6 +10,7 @@ ratio ``r`` and the scale error ``e = (f_DGC − f_GT) / f_GT``, with ``f_GT`` t
 last closed: frames, frames with a DGC scale, median |e|, mean e), the same above / below 1.03 %,
 and the CSV it was computed from. Frames without a DGC scale (no ground) count in ``n`` only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,10 +49,13 @@ def scale_errors(rows: Sequence[dict]) -> tuple[np.ndarray, np.ndarray]:
 
 def _stats(err: np.ndarray) -> dict:
     ok = err[np.isfinite(err)]
-    return {"n": int(err.size), "n_valid": int(ok.size),
-            "median_abs_scale_error": float(np.median(np.abs(ok))) if ok.size else None,
-            "mean_scale_error": float(np.mean(ok)) if ok.size else None,
-            "max_abs_scale_error": float(np.max(np.abs(ok))) if ok.size else None}
+    return {
+        "n": int(err.size),
+        "n_valid": int(ok.size),
+        "median_abs_scale_error": float(np.median(np.abs(ok))) if ok.size else None,
+        "mean_scale_error": float(np.mean(ok)) if ok.size else None,
+        "max_abs_scale_error": float(np.max(np.abs(ok))) if ok.size else None,
+    }
 
 
 def binned_summary(ratio: np.ndarray, err: np.ndarray, edges: Sequence[float]) -> list[dict]:
@@ -96,9 +100,19 @@ def plot(ratio: np.ndarray, err: np.ndarray, path: Path, title: str, threshold: 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     PE.add_split_args(p, PE.results_dir(NAME))
-    p.add_argument("--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})")
-    p.add_argument("--ext_disp_to_eval", default="", help="score these (N, h, w) disparities instead of a model")
-    p.add_argument("--bins", default=",".join(str(b) for b in DEFAULT_BINS), help="ground-ratio bin edges (fractions)")
+    p.add_argument(
+        "--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})"
+    )
+    p.add_argument(
+        "--ext_disp_to_eval",
+        default="",
+        help="score these (N, h, w) disparities instead of a model",
+    )
+    p.add_argument(
+        "--bins",
+        default=",".join(str(b) for b in DEFAULT_BINS),
+        help="ground-ratio bin edges (fractions)",
+    )
     return p
 
 
@@ -106,31 +120,50 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     edges = parse_bins(args.bins)
     split = PE.Split.from_args(args)
-    model = PE.resolve_model(args.load_weights_folder, PE.DEFAULT_WEIGHTS, dcp=True, label="dnet",
-                             ext_disp=args.ext_disp_to_eval)
+    model = PE.resolve_model(
+        args.load_weights_folder,
+        PE.DEFAULT_WEIGHTS,
+        dcp=True,
+        label="dnet",
+        ext_disp=args.ext_disp_to_eval,
+    )
     res = PE.run_model(split, model, ("dgc",), args.out_dir)["dgc"]
     rows = PE.read_per_frame(res["csv"])
     ratio, err = scale_errors(rows)
     thr = PT.GROUND_RATIO_THRESHOLD
     png = plot(ratio, err, args.out_dir / f"{NAME}.png", f"DGC robustness: {split.describe()}", thr)
     out = {
-        "script": NAME, "data": split.describe(), "synthetic": split.is_synthetic, "model": model.source,
-        "threshold": thr, "bin_rule": "[lo, hi), last bin [lo, hi]; error = (dgc_scale - gt_scale) / gt_scale",
+        "script": NAME,
+        "data": split.describe(),
+        "synthetic": split.is_synthetic,
+        "model": model.source,
+        "threshold": thr,
+        "bin_rule": "[lo, hi), last bin [lo, hi]; error = (dgc_scale - gt_scale) / gt_scale",
         "bins": binned_summary(ratio, err, edges),
-        "above_threshold": _stats(err[ratio > thr]), "at_or_below_threshold": _stats(err[ratio <= thr]),
-        "all": _stats(err), "per_frame_csv": res["csv"], "png": png, "evaluation": PE.summary(res),
+        "above_threshold": _stats(err[ratio > thr]),
+        "at_or_below_threshold": _stats(err[ratio <= thr]),
+        "all": _stats(err),
+        "per_frame_csv": res["csv"],
+        "png": png,
+        "evaluation": PE.summary(res),
         "paper": f"{PT.PAPER_DATA}: DGC comparable to GT scaling above {thr:.2%} ground points (figure only)",
     }
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
     print(f"Ground ratio vs DGC scale error on the {split.describe()} ({len(rows)} frames)")
-    print(f"{'ratio bin':>17} | {'frames':>6} | {'with DGC':>8} | {'median |e|':>10} | {'mean e':>8}")
+    print(
+        f"{'ratio bin':>17} | {'frames':>6} | {'with DGC':>8} | {'median |e|':>10} | {'mean e':>8}"
+    )
     for b in out["bins"]:
         med = "-" if b["median_abs_scale_error"] is None else f"{b['median_abs_scale_error']:10.4f}"
         mean = "-" if b["mean_scale_error"] is None else f"{b['mean_scale_error']:8.4f}"
-        print(f"[{b['lo']:6.4f}, {b['hi']:6.4f}) | {b['n']:6d} | {b['n_valid']:8d} | {med:>10} | {mean:>8}")
+        print(
+            f"[{b['lo']:6.4f}, {b['hi']:6.4f}) | {b['n']:6d} | {b['n_valid']:8d} | {med:>10} | {mean:>8}"
+        )
     a = out["above_threshold"]
     if a["median_abs_scale_error"] is not None:
-        print(f"above {thr:.2%}: median |e| = {a['median_abs_scale_error']:.4f} over {a['n_valid']} frames")
+        print(
+            f"above {thr:.2%}: median |e| = {a['median_abs_scale_error']:.4f} over {a['n_valid']} frames"
+        )
     print(f"-> Wrote {png} and {path}")
     return 0
 

@@ -16,6 +16,7 @@ median of the per-frame gt or DGC scales). ``--eval_only --load_weights_folder W
 weights are left in ``<out_dir>/weights`` (and ``weights_baseline`` with ``--also_baseline``),
 where the other experiments look for them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,33 +41,88 @@ def _train(args, name: str, baseline: bool, out: Path) -> dict:
     """One training run; with ``--stereo_steps N`` two stages: N steps M+S from scratch, then
     ``--steps`` monocular from those weights (with ``--pose_warmup_steps``)."""
     if args.stereo_steps > 0:
-        stage1 = _train_stage(args, name + "_stereo", baseline, out, steps=args.stereo_steps,
-                              use_stereo=True, load_weights_folder=args.load_weights_folder,
-                              pose_warmup_steps=0, dgc_loss_weight=0.0, dest_name="weights_stereo")
-        stage2 = _train_stage(args, name, baseline, out, steps=args.steps, use_stereo=False,
-                              load_weights_folder=Path(stage1["weights"]),
-                              pose_warmup_steps=args.pose_warmup_steps, dgc_loss_weight=args.dgc_loss_weight,
-                              dest_name="weights_baseline" if baseline else "weights")
-        return dict(stage2, stereo_stage=stage1, steps=stage1["steps"] + stage2["steps"],
-                    wall_s=stage1["wall_s"] + stage2["wall_s"])
-    return _train_stage(args, name, baseline, out, steps=args.steps, use_stereo=args.use_stereo,
-                        load_weights_folder=args.load_weights_folder, pose_warmup_steps=args.pose_warmup_steps,
-                        dgc_loss_weight=args.dgc_loss_weight, dest_name="weights_baseline" if baseline else "weights")
+        stage1 = _train_stage(
+            args,
+            name + "_stereo",
+            baseline,
+            out,
+            steps=args.stereo_steps,
+            use_stereo=True,
+            load_weights_folder=args.load_weights_folder,
+            pose_warmup_steps=0,
+            dgc_loss_weight=0.0,
+            dest_name="weights_stereo",
+        )
+        stage2 = _train_stage(
+            args,
+            name,
+            baseline,
+            out,
+            steps=args.steps,
+            use_stereo=False,
+            load_weights_folder=Path(stage1["weights"]),
+            pose_warmup_steps=args.pose_warmup_steps,
+            dgc_loss_weight=args.dgc_loss_weight,
+            dest_name="weights_baseline" if baseline else "weights",
+        )
+        return dict(
+            stage2,
+            stereo_stage=stage1,
+            steps=stage1["steps"] + stage2["steps"],
+            wall_s=stage1["wall_s"] + stage2["wall_s"],
+        )
+    return _train_stage(
+        args,
+        name,
+        baseline,
+        out,
+        steps=args.steps,
+        use_stereo=args.use_stereo,
+        load_weights_folder=args.load_weights_folder,
+        pose_warmup_steps=args.pose_warmup_steps,
+        dgc_loss_weight=args.dgc_loss_weight,
+        dest_name="weights_baseline" if baseline else "weights",
+    )
 
 
-def _train_stage(args, name: str, baseline: bool, out: Path, *, steps: int, use_stereo: bool,
-                 load_weights_folder, pose_warmup_steps: int, dgc_loss_weight: float, dest_name: str) -> dict:
-    cfg = Config(data_path=str(args.data_path), height=args.height, width=args.width,
-                 batch_size=args.batch_size, steps=steps, weights_init="scratch",
-                 learning_rate=args.learning_rate, log_dir=str(out / "runs"), model_name=name,
-                 log_frequency=max(steps // 4, 1), save_step_frequency=max(steps // 4, 1),
-                 num_workers=args.num_workers, seed=args.seed, baseline_multiscale=baseline,
-                 dgc_loss_weight=dgc_loss_weight, no_progress=args.no_progress,
-                 use_stereo=use_stereo, load_weights_folder=str(load_weights_folder or ""),
-                 pose_warmup_steps=pose_warmup_steps, dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
-                 dgc_loss_scale_only=args.dgc_loss_scale_only,
-                 dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
-                 scheduler_step_size=_lr_drop_epoch(args, steps)).validate()
+def _train_stage(
+    args,
+    name: str,
+    baseline: bool,
+    out: Path,
+    *,
+    steps: int,
+    use_stereo: bool,
+    load_weights_folder,
+    pose_warmup_steps: int,
+    dgc_loss_weight: float,
+    dest_name: str,
+) -> dict:
+    cfg = Config(
+        data_path=str(args.data_path),
+        height=args.height,
+        width=args.width,
+        batch_size=args.batch_size,
+        steps=steps,
+        weights_init="scratch",
+        learning_rate=args.learning_rate,
+        log_dir=str(out / "runs"),
+        model_name=name,
+        log_frequency=max(steps // 4, 1),
+        save_step_frequency=max(steps // 4, 1),
+        num_workers=args.num_workers,
+        seed=args.seed,
+        baseline_multiscale=baseline,
+        dgc_loss_weight=dgc_loss_weight,
+        no_progress=args.no_progress,
+        use_stereo=use_stereo,
+        load_weights_folder=str(load_weights_folder or ""),
+        pose_warmup_steps=pose_warmup_steps,
+        dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
+        dgc_loss_scale_only=args.dgc_loss_scale_only,
+        dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
+        scheduler_step_size=_lr_drop_epoch(args, steps),
+    ).validate()
     t0 = time.time()
     summary = train.run(cfg)
     wall = time.time() - t0
@@ -74,27 +130,51 @@ def _train_stage(args, name: str, baseline: bool, out: Path, *, steps: int, use_
     if dest.exists():
         shutil.rmtree(dest)
     shutil.copytree(cfg.log_path / "weights", dest)
-    return {"steps": summary["step"], "wall_s": wall, "final_loss": summary["loss"], "weights": str(dest),
-            "use_stereo": use_stereo, "train_samples_per_s": summary["step"] * cfg.batch_size / wall}
+    return {
+        "steps": summary["step"],
+        "wall_s": wall,
+        "final_loss": summary["loss"],
+        "weights": str(dest),
+        "use_stereo": use_stereo,
+        "train_samples_per_s": summary["step"] * cfg.batch_size / wall,
+    }
 
 
 def _lr_drop_epoch(args, steps: int) -> int:
     """Monodepth2's schedule shape: lr ×0.1 after 15 of 20 epochs, i.e. at ``--lr_drop`` (0.75) of
     the step budget, in epochs of the train split (``--lr_drop 1`` keeps the rate constant)."""
     from dnet_jax.data import splits
+
     n = len(splits.read_split(Path(args.data_path) / "splits", "synthetic", "train"))
     steps_per_epoch = max(n // args.batch_size, 1)
-    return max(1, int(np.ceil(args.lr_drop * steps / steps_per_epoch))) if args.lr_drop < 1 else 10 ** 6
+    return (
+        max(1, int(np.ceil(args.lr_drop * steps / steps_per_epoch))) if args.lr_drop < 1 else 10**6
+    )
 
 
-def _eval(weights: Path | None, args, scaling: str, ext: Path | None = None, data_path: Path | None = None,
-          tag: str = "", splits_dir: Path | None = None, scope: str = "frame") -> dict:
+def _eval(
+    weights: Path | None,
+    args,
+    scaling: str,
+    ext: Path | None = None,
+    data_path: Path | None = None,
+    tag: str = "",
+    splits_dir: Path | None = None,
+    scope: str = "frame",
+) -> dict:
     label = scaling + ("_drive" if scope == "drive" else "")
-    cfg = ev.EvalConfig(load_weights_folder=str(weights or ""), data_path=str(data_path or args.data_path),
-                        splits_dir=str(splits_dir or ""), scale_scope=scope,
-                        eval_split="synthetic", scaling=scaling, ext_disp_to_eval=str(ext or ""),
-                        out_dir=str(args.out_dir / f"eval{tag}_{label}_{'const' if ext else 'model'}"),
-                        quiet=True, batch_size=8)
+    cfg = ev.EvalConfig(
+        load_weights_folder=str(weights or ""),
+        data_path=str(data_path or args.data_path),
+        splits_dir=str(splits_dir or ""),
+        scale_scope=scope,
+        eval_split="synthetic",
+        scaling=scaling,
+        ext_disp_to_eval=str(ext or ""),
+        out_dir=str(args.out_dir / f"eval{tag}_{label}_{'const' if ext else 'model'}"),
+        quiet=True,
+        batch_size=8,
+    )
     res = ev.evaluate(cfg, log=lambda s: None)
     out = {k: res["metrics"][k] for k in KEYS}
     out["gt_scale_median"] = res.get("gt_scale_ratios", {}).get("median")
@@ -114,17 +194,21 @@ def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> di
     at least ``min_ratio``, and over the rest: DGC assumes visible ground, and a traffic jam frame
     (a truck filling the view) has none. Read back from the evaluations' per_frame.csv."""
     from dnet_jax.data import synthetic
+
     out = {"min_true_ground_ratio": min_ratio}
     for scaling in ("gt", "dgc"):
         rows = _per_frame_rows(args.out_dir / f"eval{tag}_{scaling}_model")
-        ratio = np.array([float(synthetic.load_truth(root, *r["name"].split())["ground_ratio"])
-                          for r in rows])
+        ratio = np.array(
+            [float(synthetic.load_truth(root, *r["name"].split())["ground_ratio"]) for r in rows]
+        )
         absrel = np.array([float(r["abs_rel"]) for r in rows])
         sel = ratio >= min_ratio
-        out[scaling] = {"frames_with_ground": int(sel.sum()),
-                        "abs_rel_with_ground": float(absrel[sel].mean()) if sel.any() else None,
-                        "frames_without": int((~sel).sum()),
-                        "abs_rel_without": float(absrel[~sel].mean()) if (~sel).any() else None}
+        out[scaling] = {
+            "frames_with_ground": int(sel.sum()),
+            "abs_rel_with_ground": float(absrel[sel].mean()) if sel.any() else None,
+            "frames_without": int((~sel).sum()),
+            "abs_rel_without": float(absrel[~sel].mean()) if (~sel).any() else None,
+        }
     return out
 
 
@@ -132,6 +216,7 @@ def _all_drives_split(root: Path, out: Path) -> Path:
     """A splits folder whose ``synthetic/test_files.txt`` lists every frame of every drive of
     ``root`` (for a model trained on another seed's set, all of them are held out)."""
     from dnet_jax.data import synthetic
+
     marker = synthetic.read_marker(root)
     d = out / "synthetic"
     d.mkdir(parents=True, exist_ok=True)
@@ -147,23 +232,33 @@ def _drive_breakdown(args, root: Path, tag: str) -> dict:
     drive (the best any one-scale-per-drive method can do: it bounds how scale-consistent the
     depth is), ``dgc`` DGC per frame, ``dgc_drive`` the drive's median DGC scale."""
     from dnet_jax.data import synthetic
+
     jam = {i["folder"]: bool(i["jam"]) for i in synthetic.read_marker(root)["drives_info"]}
-    rows = {s: _per_frame_rows(args.out_dir / f"eval{tag}_{s}_model")
-            for s in ("gt", "gt_drive", "dgc", "dgc_drive")}
+    rows = {
+        s: _per_frame_rows(args.out_dir / f"eval{tag}_{s}_model")
+        for s in ("gt", "gt_drive", "dgc", "dgc_drive")
+    }
     drive = np.array([r["name"].split()[0] for r in rows["gt"]])
     absrel = {s: np.array([float(r["abs_rel"]) for r in rows[s]]) for s in rows}
     out = {"drives": {}}
     for d in sorted(set(drive)):
         sel = drive == d
-        out["drives"][d] = {"jam": jam[d], "frames": int(sel.sum()),
-                            **{f"abs_rel_{s}": float(absrel[s][sel].mean()) for s in absrel}}
+        out["drives"][d] = {
+            "jam": jam[d],
+            "frames": int(sel.sum()),
+            **{f"abs_rel_{s}": float(absrel[s][sel].mean()) for s in absrel},
+        }
     for name, want in (("jam_drives", True), ("drives_without_jam", False)):
         sel = np.array([jam[d] is want for d in drive])
-        out[name] = {"frames": int(sel.sum()),
-                     **{f"abs_rel_{s}": float(absrel[s][sel].mean()) if sel.any() else None for s in absrel}}
+        out[name] = {
+            "frames": int(sel.sum()),
+            **{f"abs_rel_{s}": float(absrel[s][sel].mean()) if sel.any() else None for s in absrel},
+        }
         if sel.any():
             out[name]["dgc_vs_median"] = out[name]["abs_rel_dgc"] / out[name]["abs_rel_gt"]
-            out[name]["dgc_drive_vs_gt_drive"] = out[name]["abs_rel_dgc_drive"] / out[name]["abs_rel_gt_drive"]
+            out[name]["dgc_drive_vs_gt_drive"] = (
+                out[name]["abs_rel_dgc_drive"] / out[name]["abs_rel_gt_drive"]
+            )
     return out
 
 
@@ -179,41 +274,84 @@ def _constant(args, root: Path, tag: str) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data_path", type=Path, default=DEFAULT_DATA_ROOT)
-    p.add_argument("--out_dir", type=Path, default=Path(__file__).resolve().parent / "results" / "learn_synthetic")
+    p.add_argument(
+        "--out_dir",
+        type=Path,
+        default=Path(__file__).resolve().parent / "results" / "learn_synthetic",
+    )
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--height", type=int, default=64)
     p.add_argument("--width", type=int, default=192)
     p.add_argument("--batch_size", type=int, default=4)
     p.add_argument("--learning_rate", type=float, default=1e-4)
-    p.add_argument("--lr_drop", type=float, default=0.75,
-                   help="fraction of --steps after which the learning rate drops ×0.1 (1 = never)")
+    p.add_argument(
+        "--lr_drop",
+        type=float,
+        default=0.75,
+        help="fraction of --steps after which the learning rate drops ×0.1 (1 = never)",
+    )
     p.add_argument("--num_workers", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dgc_loss_weight", type=float, default=0.0)
-    p.add_argument("--use_stereo", action="store_true",
-                   help="Monodepth2's M+S: the right image is one more source with the known stereo pose")
-    p.add_argument("--load_weights_folder", type=Path, default=None,
-                   help="start from these weights (e.g. an M+S run's weights/, then train monocular: a "
-                        "stereo warm-up). Default: from scratch")
-    p.add_argument("--dgc_loss_s_max_deg", type=float, default=5.0,
-                   help="ground-normal angle of the DGC loss's soft ground weight")
-    p.add_argument("--dgc_loss_min_ground_ratio", type=float, default=0.0103,
-                   help="see python -m dnet_jax.train --help")
-    p.add_argument("--dgc_loss_scale_only", action="store_true",
-                   help="the DGC loss rescales each frame's whole depth map")
-    p.add_argument("--pose_warmup_steps", type=int, default=0,
-                   help="first N steps train the pose network only (depth frozen)")
-    p.add_argument("--stereo_steps", type=int, default=0,
-                   help="two stages in one run: N steps M+S from scratch, then --steps monocular from "
-                        "those weights (use with --pose_warmup_steps)")
-    p.add_argument("--drives", type=int, default=0,
-                   help="train and test on a generated set of this many drives (seed --data_seed), under "
-                        "~/.cache/dnet_jax/synthetic_d<N>_s<S>, instead of --data_path; the default set's "
-                        "test drive is then evaluated too (a held-out drive of another seed)")
+    p.add_argument(
+        "--use_stereo",
+        action="store_true",
+        help="Monodepth2's M+S: the right image is one more source with the known stereo pose",
+    )
+    p.add_argument(
+        "--load_weights_folder",
+        type=Path,
+        default=None,
+        help="start from these weights (e.g. an M+S run's weights/, then train monocular: a "
+        "stereo warm-up). Default: from scratch",
+    )
+    p.add_argument(
+        "--dgc_loss_s_max_deg",
+        type=float,
+        default=5.0,
+        help="ground-normal angle of the DGC loss's soft ground weight",
+    )
+    p.add_argument(
+        "--dgc_loss_min_ground_ratio",
+        type=float,
+        default=0.0103,
+        help="see python -m dnet_jax.train --help",
+    )
+    p.add_argument(
+        "--dgc_loss_scale_only",
+        action="store_true",
+        help="the DGC loss rescales each frame's whole depth map",
+    )
+    p.add_argument(
+        "--pose_warmup_steps",
+        type=int,
+        default=0,
+        help="first N steps train the pose network only (depth frozen)",
+    )
+    p.add_argument(
+        "--stereo_steps",
+        type=int,
+        default=0,
+        help="two stages in one run: N steps M+S from scratch, then --steps monocular from "
+        "those weights (use with --pose_warmup_steps)",
+    )
+    p.add_argument(
+        "--drives",
+        type=int,
+        default=0,
+        help="train and test on a generated set of this many drives (seed --data_seed), under "
+        "~/.cache/dnet_jax/synthetic_d<N>_s<S>, instead of --data_path; the default set's "
+        "test drive is then evaluated too (a held-out drive of another seed)",
+    )
     p.add_argument("--data_seed", type=int, default=1)
-    p.add_argument("--eval_only", action="store_true",
-                   help="no training: evaluate --load_weights_folder as the trained model")
-    p.add_argument("--also_baseline", action="store_true", help="also train the baseline decoder (ablation)")
+    p.add_argument(
+        "--eval_only",
+        action="store_true",
+        help="no training: evaluate --load_weights_folder as the trained model",
+    )
+    p.add_argument(
+        "--also_baseline", action="store_true", help="also train the baseline decoder (ablation)"
+    )
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)
     if args.eval_only and not args.load_weights_folder:
@@ -222,20 +360,26 @@ def main(argv=None) -> int:
         p.error(f"--drives must be at least 3 (train, val and test drives), got {args.drives}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
     from dnet_jax.data import synthetic
+
     extra_sets = {}
     if args.drives:
         default_set = args.data_path
         args.data_path = DEFAULT_DATA_ROOT.parent / f"synthetic_d{args.drives}_s{args.data_seed}"
         synthetic.ensure_dataset(args.data_path, drives=args.drives, seed=args.data_seed)
-        if args.data_seed != 0 or args.drives < 8:  # seed 0's drives would overlap the default set's
+        if (
+            args.data_seed != 0 or args.drives < 8
+        ):  # seed 0's drives would overlap the default set's
             extra_sets["default_test"] = default_set
     for root in [args.data_path, *extra_sets.values()]:
         if synthetic.read_marker(root) is None:
             synthetic.generate(root)
 
     result = {"settings": {k: str(v) for k, v in vars(args).items()}}
-    result["train"] = ({"eval_only": True, "weights": str(args.load_weights_folder)} if args.eval_only
-                       else _train(args, "learn_synthetic", False, args.out_dir))
+    result["train"] = (
+        {"eval_only": True, "weights": str(args.load_weights_folder)}
+        if args.eval_only
+        else _train(args, "learn_synthetic", False, args.out_dir)
+    )
     weights = Path(result["train"]["weights"])
     result["median_scaled"] = _eval(weights, args, "gt")
     result["dgc_scaled"] = _eval(weights, args, "dgc")
@@ -244,31 +388,39 @@ def main(argv=None) -> int:
     result["constant_median_scaled"] = _constant(args, args.data_path, "")
     result["by_true_ground"] = _ground_breakdown(args, args.data_path, "")
     for tag, root in extra_sets.items():  # the same model on another set's held-out test drive
-        result[tag] = {"data_path": str(root),
-                       "median_scaled": _eval(weights, args, "gt", data_path=root, tag="_" + tag),
-                       "dgc_scaled": _eval(weights, args, "dgc", data_path=root, tag="_" + tag),
-                       "unscaled": _eval(weights, args, "disable", data_path=root, tag="_" + tag),
-                       "constant_median_scaled": _constant(args, root, "_" + tag),
-                       "by_true_ground": _ground_breakdown(args, root, "_" + tag)}
+        result[tag] = {
+            "data_path": str(root),
+            "median_scaled": _eval(weights, args, "gt", data_path=root, tag="_" + tag),
+            "dgc_scaled": _eval(weights, args, "dgc", data_path=root, tag="_" + tag),
+            "unscaled": _eval(weights, args, "disable", data_path=root, tag="_" + tag),
+            "constant_median_scaled": _constant(args, root, "_" + tag),
+            "by_true_ground": _ground_breakdown(args, root, "_" + tag),
+        }
         if args.data_seed == 0:
             continue
         # ... and on all of that set's drives: another seed's, so none of them was trained on
         sp = _all_drives_split(root, args.out_dir / f"splits_{tag}_all")
         tag_all = f"_{tag}_all"
         result[tag + "_all_drives"] = {
-            "data_path": str(root), "split": str(sp / "synthetic" / "test_files.txt"),
+            "data_path": str(root),
+            "split": str(sp / "synthetic" / "test_files.txt"),
             "median_scaled": _eval(weights, args, "gt", data_path=root, tag=tag_all, splits_dir=sp),
             "dgc_scaled": _eval(weights, args, "dgc", data_path=root, tag=tag_all, splits_dir=sp),
             "unscaled": _eval(weights, args, "disable", data_path=root, tag=tag_all, splits_dir=sp),
-            "median_scaled_per_drive": _eval(weights, args, "gt", data_path=root, tag=tag_all, splits_dir=sp,
-                                             scope="drive"),
-            "dgc_scaled_per_drive": _eval(weights, args, "dgc", data_path=root, tag=tag_all, splits_dir=sp,
-                                          scope="drive"),
-            "by_drive": _drive_breakdown(args, root, tag_all)}
+            "median_scaled_per_drive": _eval(
+                weights, args, "gt", data_path=root, tag=tag_all, splits_dir=sp, scope="drive"
+            ),
+            "dgc_scaled_per_drive": _eval(
+                weights, args, "dgc", data_path=root, tag=tag_all, splits_dir=sp, scope="drive"
+            ),
+            "by_drive": _drive_breakdown(args, root, tag_all),
+        }
 
     if args.also_baseline:
         result["train_baseline"] = _train(args, "learn_synthetic_baseline", True, args.out_dir)
-        result["baseline_median_scaled"] = _eval(Path(result["train_baseline"]["weights"]), args, "gt")
+        result["baseline_median_scaled"] = _eval(
+            Path(result["train_baseline"]["weights"]), args, "gt"
+        )
 
     ms, dg, cst = result["median_scaled"], result["dgc_scaled"], result["constant_median_scaled"]
     result["targets"] = {

@@ -14,6 +14,7 @@ once (``python -m dnet_jax.evaluate --no_eval``); its disparities are saved to
 (``$DNET_JAX_DATA``, generated on first use); ``--data_path KITTI --eval_split eigen
 --splits_dir splits`` runs the paper's protocol.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,6 +53,7 @@ def results_dir(script: str) -> Path:
 @dataclasses.dataclass(frozen=True)
 class Split:
     """Which frames to score and how (the ``dnet_jax.evaluate`` flags the experiments share)."""
+
     eval_split: str = "synthetic"
     data_path: str = ""
     splits_dir: str = ""
@@ -68,9 +70,17 @@ class Split:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Split":
-        split = cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)})
+        split = cls(
+            **{
+                f.name: getattr(args, f.name)
+                for f in dataclasses.fields(cls)
+                if hasattr(args, f.name)
+            }
+        )
         if not split.is_synthetic and not split.data_path:
-            raise ExperimentError(f"--eval_split {split.eval_split} needs --data_path (the KITTI raw root)")
+            raise ExperimentError(
+                f"--eval_split {split.eval_split} needs --data_path (the KITTI raw root)"
+            )
         if split.batch_size < 1:
             raise ExperimentError(f"--batch_size {split.batch_size} must be >= 1")
         return split
@@ -84,6 +94,7 @@ class Split:
             data = self.data_path
         else:
             from dnet_jax.config import DEFAULT_DATA_ROOT
+
             data = f"{DEFAULT_DATA_ROOT} (the default synthetic set)"
         return f"{self.eval_split} split of {data}" + (" (SYNTHETIC)" if self.is_synthetic else "")
 
@@ -91,6 +102,7 @@ class Split:
 @dataclasses.dataclass(frozen=True)
 class Model:
     """A source of disparities: a weights folder, an external .npy, or random weights (both None)."""
+
     label: str
     weights: Path | None = None
     ext_disp: Path | None = None
@@ -100,32 +112,68 @@ class Model:
     def source(self) -> str:
         if self.ext_disp is not None:
             return f"external disparities {self.ext_disp}"
-        return str(self.weights) if self.weights is not None else f"random weights ({'DCP' if self.dcp else 'baseline'})"
+        return (
+            str(self.weights)
+            if self.weights is not None
+            else f"random weights ({'DCP' if self.dcp else 'baseline'})"
+        )
 
 
 def add_split_args(p: argparse.ArgumentParser, out_default: Path) -> None:
     """The split / protocol flags every experiment script takes (names as ``dnet_jax.evaluate``)."""
-    p.add_argument("--data_path", default="", help="dataset root: KITTI raw, or the synthetic set "
-                   "(default: $DNET_JAX_DATA or ~/.cache/dnet_jax/synthetic, generated when absent)")
-    p.add_argument("--eval_split", default="synthetic", choices=SPLITS, help="split to evaluate (paper: eigen)")
-    p.add_argument("--splits_dir", default="", help="folder of split files and gt_depths.npz "
-                   "(default: <data_path>/splits for synthetic, else ./splits)")
+    p.add_argument(
+        "--data_path",
+        default="",
+        help="dataset root: KITTI raw, or the synthetic set "
+        "(default: $DNET_JAX_DATA or ~/.cache/dnet_jax/synthetic, generated when absent)",
+    )
+    p.add_argument(
+        "--eval_split", default="synthetic", choices=SPLITS, help="split to evaluate (paper: eigen)"
+    )
+    p.add_argument(
+        "--splits_dir",
+        default="",
+        help="folder of split files and gt_depths.npz "
+        "(default: <data_path>/splits for synthetic, else ./splits)",
+    )
     p.add_argument("--png", action="store_true", help="read png images instead of jpg")
-    p.add_argument("--height", type=int, default=0, help="network input height (default: the weights')")
-    p.add_argument("--width", type=int, default=0, help="network input width (default: the weights')")
+    p.add_argument(
+        "--height", type=int, default=0, help="network input height (default: the weights')"
+    )
+    p.add_argument(
+        "--width", type=int, default=0, help="network input width (default: the weights')"
+    )
     p.add_argument("--batch_size", type=int, default=8)
-    p.add_argument("--cam_height", type=float, default=1.65, help="camera height h_R (metres) for DGC")
-    p.add_argument("--dgc_intrinsics", default="average", choices=("average", "calib"),
-                   help="K given to DGC (see python -m dnet_jax.evaluate --help)")
+    p.add_argument(
+        "--cam_height", type=float, default=1.65, help="camera height h_R (metres) for DGC"
+    )
+    p.add_argument(
+        "--dgc_intrinsics",
+        default="average",
+        choices=("average", "calib"),
+        help="K given to DGC (see python -m dnet_jax.evaluate --help)",
+    )
     p.add_argument("--post_process", action="store_true", help="flip post-processing")
-    p.add_argument("--save_pred_disps", action="store_true",
-                   help="keep the network's disparities as <out_dir>/disps_<model>.npy (to re-score them)")
-    p.add_argument("--out_dir", type=Path, default=out_default, help=f"output folder (default: {out_default})")
+    p.add_argument(
+        "--save_pred_disps",
+        action="store_true",
+        help="keep the network's disparities as <out_dir>/disps_<model>.npy (to re-score them)",
+    )
+    p.add_argument(
+        "--out_dir", type=Path, default=out_default, help=f"output folder (default: {out_default})"
+    )
     p.add_argument("--quiet", action="store_true", help="print only the final table")
 
 
-def resolve_model(path: str | Path | None, default: Path, *, dcp: bool, label: str,
-                  ext_disp: str | Path | None = None, flag: str = "--load_weights_folder") -> Model:
+def resolve_model(
+    path: str | Path | None,
+    default: Path,
+    *,
+    dcp: bool,
+    label: str,
+    ext_disp: str | Path | None = None,
+    flag: str = "--load_weights_folder",
+) -> Model:
     """``Model`` for a weights flag: an explicit path must exist; the default may be absent, in
     which case random weights are used and a warning is printed."""
     if ext_disp:
@@ -140,9 +188,11 @@ def resolve_model(path: str | Path | None, default: Path, *, dcp: bool, label: s
         return Model(label, weights=p, dcp=dcp)
     if default.exists():
         return Model(label, weights=default, dcp=dcp)
-    print(f"WARNING: {flag}: {default} is absent (run experiments/learn_synthetic.py to train it); "
-          f"using RANDOM {'DCP' if dcp else 'baseline'} weights: the numbers below mean nothing",
-          file=sys.stderr)
+    print(
+        f"WARNING: {flag}: {default} is absent (run experiments/learn_synthetic.py to train it); "
+        f"using RANDOM {'DCP' if dcp else 'baseline'} weights: the numbers below mean nothing",
+        file=sys.stderr,
+    )
     return Model(label, dcp=dcp)
 
 
@@ -156,7 +206,9 @@ def random_weights(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dic
 
     from dnet_jax.models import DepthNet
 
-    abstract = jax.eval_shape(DepthNet(num_layers, dcp).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3)))
+    abstract = jax.eval_shape(
+        DepthNet(num_layers, dcp).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))
+    )
     rng = np.random.default_rng(seed)
 
     def fill(path, leaf):
@@ -164,13 +216,25 @@ def random_weights(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dic
         if "var" in name or "scale" in name:
             return np.ones(leaf.shape, np.float32)
         if "kernel" in name:
-            return (rng.standard_normal(leaf.shape) * math.sqrt(2.0 / np.prod(leaf.shape[:-1]))).astype(np.float32)
+            return (
+                rng.standard_normal(leaf.shape) * math.sqrt(2.0 / np.prod(leaf.shape[:-1]))
+            ).astype(np.float32)
         return np.zeros(leaf.shape, np.float32)
 
     depth = jax.tree_util.tree_map_with_path(fill, abstract)
-    return {"depth": depth, "pose": None,
-            "meta": {"num_layers": num_layers, "dcp": dcp, "height": None, "width": None, "use_stereo": False,
-                     "pose": None, "source": "random"}}
+    return {
+        "depth": depth,
+        "pose": None,
+        "meta": {
+            "num_layers": num_layers,
+            "dcp": dcp,
+            "height": None,
+            "width": None,
+            "use_stereo": False,
+            "pose": None,
+            "source": "random",
+        },
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -179,14 +243,26 @@ def random_weights(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dic
 
 def _eval_config(split: Split, **kw):
     from dnet_jax.evaluate import EvalConfig
-    return EvalConfig(eval_split=split.eval_split, data_path=split.data_path, splits_dir=split.splits_dir,
-                      png=split.png, height=split.height, width=split.width, batch_size=split.batch_size,
-                      cam_height=split.cam_height, dgc_intrinsics=split.dgc_intrinsics,
-                      post_process=split.post_process, object_mask_dir=split.object_mask_dir, **kw)
+
+    return EvalConfig(
+        eval_split=split.eval_split,
+        data_path=split.data_path,
+        splits_dir=split.splits_dir,
+        png=split.png,
+        height=split.height,
+        width=split.width,
+        batch_size=split.batch_size,
+        cam_height=split.cam_height,
+        dgc_intrinsics=split.dgc_intrinsics,
+        post_process=split.post_process,
+        object_mask_dir=split.object_mask_dir,
+        **kw,
+    )
 
 
 def _evaluate(cfg, quiet: bool) -> dict:
     from dnet_jax.evaluate import evaluate
+
     log = (lambda s: None) if quiet else print
     if not quiet:
         return evaluate(cfg, log=log)
@@ -204,40 +280,80 @@ def predict(split: Split, model: Model, work_dir: Path) -> Path:
         weights = model.weights
         if weights is None:
             from dnet_jax.weights import save_weights
+
             weights = Path(stack.enter_context(tempfile.TemporaryDirectory())) / "random_weights"
             save_weights(weights, random_weights(dcp=model.dcp))
         if not split.quiet:
             print(f"-> {model.label}: predicting with {model.source}")
-        res = _evaluate(_eval_config(split, load_weights_folder=str(weights), no_eval=True, quiet=split.quiet),
-                        split.quiet)
+        res = _evaluate(
+            _eval_config(split, load_weights_folder=str(weights), no_eval=True, quiet=split.quiet),
+            split.quiet,
+        )
     np.save(out, res["pred_disps"])
     return out
 
 
-def score(split: Split, disps: Path, scaling: str, out_dir: Path, *, eval_object: bool = False,
-          report_dgc: bool = True) -> dict:
+def score(
+    split: Split,
+    disps: Path,
+    scaling: str,
+    out_dir: Path,
+    *,
+    eval_object: bool = False,
+    report_dgc: bool = True,
+) -> dict:
     """``dnet_jax.evaluate`` of saved disparities under one scaling; its result dict (with ``csv``)."""
-    cfg = _eval_config(split, ext_disp_to_eval=str(disps), scaling=scaling, eval_object=eval_object,
-                       no_dgc_report=not report_dgc, out_dir=str(out_dir), quiet=split.quiet)
+    cfg = _eval_config(
+        split,
+        ext_disp_to_eval=str(disps),
+        scaling=scaling,
+        eval_object=eval_object,
+        no_dgc_report=not report_dgc,
+        out_dir=str(out_dir),
+        quiet=split.quiet,
+    )
     return _evaluate(cfg, split.quiet)
 
 
-def run_model(split: Split, model: Model, scalings: Sequence[str], out_dir: Path, *,
-              eval_object: bool = False, report_dgc: bool = True) -> dict[str, dict]:
+def run_model(
+    split: Split,
+    model: Model,
+    scalings: Sequence[str],
+    out_dir: Path,
+    *,
+    eval_object: bool = False,
+    report_dgc: bool = True,
+) -> dict[str, dict]:
     """Predict once, score under every scaling: ``{scaling: evaluate result}``.
 
     The disparities live in a temporary folder unless ``split.save_pred_disps``."""
     tag = "_object" if eval_object else ""
     with tempfile.TemporaryDirectory() as tmp:
         disps = predict(split, model, out_dir if split.save_pred_disps else Path(tmp))
-        return {s: score(split, disps, s, out_dir / f"eval_{model.label}_{s}{tag}", eval_object=eval_object,
-                         report_dgc=report_dgc or s == "dgc")
-                for s in scalings}
+        return {
+            s: score(
+                split,
+                disps,
+                s,
+                out_dir / f"eval_{model.label}_{s}{tag}",
+                eval_object=eval_object,
+                report_dgc=report_dgc or s == "dgc",
+            )
+            for s in scalings
+        }
 
 
 def summary(result: dict) -> dict[str, Any]:
     """The JSON-worthy part of an evaluate result: metrics, scale statistics, DGC summary, paths."""
-    keep = ("metrics", "num_frames", "num_evaluated", "scaling", "scale_ratios", "gt_scale_ratios", "dgc")
+    keep = (
+        "metrics",
+        "num_frames",
+        "num_evaluated",
+        "scaling",
+        "scale_ratios",
+        "gt_scale_ratios",
+        "dgc",
+    )
     out = {k: result.get(k) for k in keep}
     out["per_frame_csv"] = str(result.get("csv", ""))
     out["metrics_json"] = str(result.get("json", ""))

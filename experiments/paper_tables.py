@@ -6,6 +6,7 @@ All paper values are on the KITTI Eigen split (697 images), copied from the pape
 (fraction of frames where DGC beats GT scaling), ``SPEED_MS`` (RTX 2080 Ti) and the 1.03 %
 ground-ratio threshold of the robustness figure.
 """
+
 from __future__ import annotations
 
 from typing import Mapping, Sequence
@@ -38,8 +39,11 @@ def as_dict(values: Sequence[float]) -> dict[str, float]:
     return dict(zip(METRICS, values))
 
 
-def format_table(rows: Sequence[tuple[str, Mapping[str, float] | Sequence[float]]],
-                 columns: Sequence[str] = METRICS, headers: Sequence[str] | None = None) -> str:
+def format_table(
+    rows: Sequence[tuple[str, Mapping[str, float] | Sequence[float]]],
+    columns: Sequence[str] = METRICS,
+    headers: Sequence[str] | None = None,
+) -> str:
     """Rows ``(label, metrics)`` as aligned text; a metric missing or None prints ``-``."""
     headers = list(headers or [HEADERS[METRICS.index(c)] if c in METRICS else c for c in columns])
     width = max([len(r[0]) for r in rows] + [6])

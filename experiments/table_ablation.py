@@ -10,6 +10,7 @@ saved disparities instead. Prints both rows beside the paper's, with the relativ
 of DCP on the four error metrics ((baseline − DCP) / baseline, as the paper quotes it), and
 writes ``table_ablation.json``. :func:`run_ablation` is shared with ``table_object.py``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,38 +37,78 @@ def improvement(baseline: dict, dcp: dict) -> dict[str, float | None]:
 def build_parser(name: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     PE.add_split_args(p, PE.results_dir(name))
-    p.add_argument("--baseline_weights", default="", help=f"baseline model (default: {PE.DEFAULT_BASELINE_WEIGHTS})")
+    p.add_argument(
+        "--baseline_weights",
+        default="",
+        help=f"baseline model (default: {PE.DEFAULT_BASELINE_WEIGHTS})",
+    )
     p.add_argument("--dcp_weights", default="", help=f"DCP model (default: {PE.DEFAULT_WEIGHTS})")
-    p.add_argument("--baseline_ext_disp", default="", help="score these baseline disparities (.npy) instead")
+    p.add_argument(
+        "--baseline_ext_disp", default="", help="score these baseline disparities (.npy) instead"
+    )
     p.add_argument("--dcp_ext_disp", default="", help="score these DCP disparities (.npy) instead")
     return p
 
 
 def run_ablation(args, name: str, paper: dict, eval_object: bool, title: str) -> int:
     split = PE.Split.from_args(args)
-    models = [PE.resolve_model(args.baseline_weights, PE.DEFAULT_BASELINE_WEIGHTS, dcp=False, label="baseline",
-                               ext_disp=args.baseline_ext_disp, flag="--baseline_weights"),
-              PE.resolve_model(args.dcp_weights, PE.DEFAULT_WEIGHTS, dcp=True, label="dcp",
-                               ext_disp=args.dcp_ext_disp, flag="--dcp_weights")]
-    res = {m.label: PE.run_model(split, m, ("gt",), args.out_dir, eval_object=eval_object, report_dgc=False)["gt"]
-           for m in models}
+    models = [
+        PE.resolve_model(
+            args.baseline_weights,
+            PE.DEFAULT_BASELINE_WEIGHTS,
+            dcp=False,
+            label="baseline",
+            ext_disp=args.baseline_ext_disp,
+            flag="--baseline_weights",
+        ),
+        PE.resolve_model(
+            args.dcp_weights,
+            PE.DEFAULT_WEIGHTS,
+            dcp=True,
+            label="dcp",
+            ext_disp=args.dcp_ext_disp,
+            flag="--dcp_weights",
+        ),
+    ]
+    res = {
+        m.label: PE.run_model(
+            split, m, ("gt",), args.out_dir, eval_object=eval_object, report_dgc=False
+        )["gt"]
+        for m in models
+    }
     tag = "synthetic" if split.is_synthetic else split.eval_split
     ours = {k: r["metrics"] for k, r in res.items()}
-    rows = [("paper baseline, KITTI", paper["baseline"]), ("paper DCP, KITTI", paper["dcp"]),
-            (f"ours baseline, {tag}", ours["baseline"]), (f"ours DCP, {tag}", ours["dcp"])]
+    rows = [
+        ("paper baseline, KITTI", paper["baseline"]),
+        ("paper DCP, KITTI", paper["dcp"]),
+        (f"ours baseline, {tag}", ours["baseline"]),
+        (f"ours DCP, {tag}", ours["dcp"]),
+    ]
     gain_paper = improvement(PT.as_dict(paper["baseline"]), PT.as_dict(paper["dcp"]))
     gain_ours = improvement(ours["baseline"], ours["dcp"])
-    out = {"script": name, "data": split.describe(), "synthetic": split.is_synthetic, "object_only": eval_object,
-           "models": {m.label: m.source for m in models},
-           "paper": {"data": PT.PAPER_DATA, "baseline": PT.as_dict(paper["baseline"]), "dcp": PT.as_dict(paper["dcp"]),
-                     "dcp_improvement": gain_paper},
-           "ours": {k: PE.summary(r) for k, r in res.items()} | {"dcp_improvement": gain_ours}}
+    out = {
+        "script": name,
+        "data": split.describe(),
+        "synthetic": split.is_synthetic,
+        "object_only": eval_object,
+        "models": {m.label: m.source for m in models},
+        "paper": {
+            "data": PT.PAPER_DATA,
+            "baseline": PT.as_dict(paper["baseline"]),
+            "dcp": PT.as_dict(paper["dcp"]),
+            "dcp_improvement": gain_paper,
+        },
+        "ours": {k: PE.summary(r) for k, r in res.items()} | {"dcp_improvement": gain_ours},
+    }
     path = PE.write_json(args.out_dir / f"{name}.json", out)
     print(f"{title} ({split.describe()}; GT scaling)")
     for m in models:
         print(f"  {m.label}: {m.source}")
     print(PT.format_table(rows))
-    fmt = lambda g: ", ".join(f"{k} {'-' if v is None else f'{100 * v:+.2f}%'}" for k, v in g.items())  # noqa: E731
+
+    def fmt(g):
+        return ", ".join(f"{k} {'-' if v is None else f'{100 * v:+.2f}%'}" for k, v in g.items())  # noqa: E731
+
     print(f"DCP improvement, paper: {fmt(gain_paper)}")
     print(f"DCP improvement, ours:  {fmt(gain_ours)}")
     print(f"-> Wrote {path}")

@@ -8,6 +8,7 @@ Runs the model once over the split and scores it with ``--scaling gt`` and ``--s
 ``table_absolute.json``. The extra row "DGC, ground > 1.03 %" averages the per-frame metrics of the
 frames where DGC saw enough ground, the regime the paper calls reliable.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,33 +35,60 @@ def mean_over(records, keep) -> dict[str, float]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     PE.add_split_args(p, PE.results_dir(NAME))
-    p.add_argument("--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})")
-    p.add_argument("--ext_disp_to_eval", default="", help="score these (N, h, w) disparities instead of a model")
+    p.add_argument(
+        "--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})"
+    )
+    p.add_argument(
+        "--ext_disp_to_eval",
+        default="",
+        help="score these (N, h, w) disparities instead of a model",
+    )
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     split = PE.Split.from_args(args)
-    model = PE.resolve_model(args.load_weights_folder, PE.DEFAULT_WEIGHTS, dcp=True, label="dnet",
-                             ext_disp=args.ext_disp_to_eval)
+    model = PE.resolve_model(
+        args.load_weights_folder,
+        PE.DEFAULT_WEIGHTS,
+        dcp=True,
+        label="dnet",
+        ext_disp=args.ext_disp_to_eval,
+    )
     res = PE.run_model(split, model, ("gt", "dgc"), args.out_dir, report_dgc=False)
     thr = PT.GROUND_RATIO_THRESHOLD
     reliable = mean_over(res["dgc"]["per_frame"], lambda r: r["ground_ratio"] > thr)
     tag = "synthetic" if split.is_synthetic else split.eval_split
     rows = [(f"paper {name} ({s}), KITTI", PT.ABSOLUTE[(name, s)]) for name, s in PT.ABSOLUTE]
-    rows += [(f"ours (GT), {tag}", res["gt"]["metrics"]), (f"ours (DGC), {tag}", res["dgc"]["metrics"]),
-             (f"ours (DGC, ground > {thr:.2%}: {reliable['n']} fr), {tag}", reliable)]
-    out = {"script": NAME, "data": split.describe(), "synthetic": split.is_synthetic, "model": model.source,
-           "paper": {"data": PT.PAPER_DATA, **{f"{n} ({s})": PT.as_dict(v) for (n, s), v in PT.ABSOLUTE.items()}},
-           "ours": {"GT": PE.summary(res["gt"]), "DGC": PE.summary(res["dgc"]),
-                    "DGC_ground_over_threshold": reliable}}
+    rows += [
+        (f"ours (GT), {tag}", res["gt"]["metrics"]),
+        (f"ours (DGC), {tag}", res["dgc"]["metrics"]),
+        (f"ours (DGC, ground > {thr:.2%}: {reliable['n']} fr), {tag}", reliable),
+    ]
+    out = {
+        "script": NAME,
+        "data": split.describe(),
+        "synthetic": split.is_synthetic,
+        "model": model.source,
+        "paper": {
+            "data": PT.PAPER_DATA,
+            **{f"{n} ({s})": PT.as_dict(v) for (n, s), v in PT.ABSOLUTE.items()},
+        },
+        "ours": {
+            "GT": PE.summary(res["gt"]),
+            "DGC": PE.summary(res["dgc"]),
+            "DGC_ground_over_threshold": reliable,
+        },
+    }
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
     print(f"Quantitative results ({split.describe()}; model: {model.source})")
     print(PT.format_table(rows))
     d = res["dgc"]["dgc"] or {}
-    print(f"DGC: {d.get('num_valid', 0)}/{res['dgc']['num_frames']} frames with a scale; "
-          f"median |f_dgc - f_gt|/f_gt = {d.get('median_abs_rel_scale_error_vs_gt', float('nan')):.4f}")
+    print(
+        f"DGC: {d.get('num_valid', 0)}/{res['dgc']['num_frames']} frames with a scale; "
+        f"median |f_dgc - f_gt|/f_gt = {d.get('median_abs_rel_scale_error_vs_gt', float('nan')):.4f}"
+    )
     print(f"-> Wrote {path}")
     return 0
 

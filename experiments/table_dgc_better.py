@@ -10,6 +10,7 @@ frames scored under both; ties are counted apart. Also listed: the same over fra
 ratio > 1.03 %, and the ``--examples`` frames where DGC gains most in abs_rel (the paper's
 "scenes where DGC performs better", with their ground ratios). Writes ``table_dgc_better.json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,10 +28,14 @@ NAME = "table_dgc_better"
 LOWER_IS_BETTER = ("abs_rel", "sq_rel", "rmse", "rmse_log")
 
 
-def dgc_better_fractions(gt_records: Sequence[dict], dgc_records: Sequence[dict]) -> dict[str, dict]:
+def dgc_better_fractions(
+    gt_records: Sequence[dict], dgc_records: Sequence[dict]
+) -> dict[str, dict]:
     """Per metric: ``{fraction, better, ties, worse, n}`` of DGC against GT on the same frames."""
     if len(gt_records) != len(dgc_records):
-        raise ValueError(f"{len(gt_records)} GT-scaled and {len(dgc_records)} DGC-scaled frame records")
+        raise ValueError(
+            f"{len(gt_records)} GT-scaled and {len(dgc_records)} DGC-scaled frame records"
+        )
     out = {}
     for m in PT.METRICS:
         g = np.array([r[m] for r in gt_records], np.float64)
@@ -39,28 +44,49 @@ def dgc_better_fractions(gt_records: Sequence[dict], dgc_records: Sequence[dict]
         diff = (g - d) if m in LOWER_IS_BETTER else (d - g)  # > 0: DGC better
         better, ties = int(np.sum(diff[ok] > 0)), int(np.sum(diff[ok] == 0))
         n = int(ok.sum())
-        out[m] = {"fraction": better / n if n else None, "better": better, "ties": ties,
-                  "worse": n - better - ties, "n": n}
+        out[m] = {
+            "fraction": better / n if n else None,
+            "better": better,
+            "ties": ties,
+            "worse": n - better - ties,
+            "n": n,
+        }
     return out
 
 
 def best_examples(gt_records, dgc_records, k: int) -> list[dict]:
     """The ``k`` frames where DGC gains most in abs_rel over GT scaling (only frames it improves)."""
-    gain = [(g["abs_rel"] - d["abs_rel"], i) for i, (g, d) in enumerate(zip(gt_records, dgc_records))
-            if np.isfinite(g["abs_rel"]) and np.isfinite(d["abs_rel"]) and d["abs_rel"] < g["abs_rel"]]
+    gain = [
+        (g["abs_rel"] - d["abs_rel"], i)
+        for i, (g, d) in enumerate(zip(gt_records, dgc_records))
+        if np.isfinite(g["abs_rel"]) and np.isfinite(d["abs_rel"]) and d["abs_rel"] < g["abs_rel"]
+    ]
     out = []
     for _, i in sorted(gain, reverse=True)[:k]:
         g, d = gt_records[i], dgc_records[i]
-        out.append({"frame": i, "name": g["name"], "ground_ratio": d["ground_ratio"],
-                    "GT": {m: g[m] for m in LOWER_IS_BETTER}, "DGC": {m: d[m] for m in LOWER_IS_BETTER}})
+        out.append(
+            {
+                "frame": i,
+                "name": g["name"],
+                "ground_ratio": d["ground_ratio"],
+                "GT": {m: g[m] for m in LOWER_IS_BETTER},
+                "DGC": {m: d[m] for m in LOWER_IS_BETTER},
+            }
+        )
     return out
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     PE.add_split_args(p, PE.results_dir(NAME))
-    p.add_argument("--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})")
-    p.add_argument("--ext_disp_to_eval", default="", help="score these (N, h, w) disparities instead of a model")
+    p.add_argument(
+        "--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})"
+    )
+    p.add_argument(
+        "--ext_disp_to_eval",
+        default="",
+        help="score these (N, h, w) disparities instead of a model",
+    )
     p.add_argument("--examples", type=int, default=4, help="frames to list where DGC gains most")
     return p
 
@@ -68,8 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     split = PE.Split.from_args(args)
-    model = PE.resolve_model(args.load_weights_folder, PE.DEFAULT_WEIGHTS, dcp=True, label="dnet",
-                             ext_disp=args.ext_disp_to_eval)
+    model = PE.resolve_model(
+        args.load_weights_folder,
+        PE.DEFAULT_WEIGHTS,
+        dcp=True,
+        label="dnet",
+        ext_disp=args.ext_disp_to_eval,
+    )
     res = PE.run_model(split, model, ("gt", "dgc"), args.out_dir, report_dgc=False)
     gt, dgc = res["gt"]["per_frame"], res["dgc"]["per_frame"]
     thr = PT.GROUND_RATIO_THRESHOLD
@@ -77,22 +108,46 @@ def main(argv=None) -> int:
     fr_all = dgc_better_fractions(gt, dgc)
     fr_sel = dgc_better_fractions([gt[i] for i in sel], [dgc[i] for i in sel])
     examples = best_examples(gt, dgc, args.examples)
-    out = {"script": NAME, "data": split.describe(), "synthetic": split.is_synthetic, "model": model.source,
-           "rule": "DGC better: strictly lower error / strictly higher accuracy on the same frame",
-           "paper": {"data": PT.PAPER_DATA, "fraction": PT.DGC_BETTER},
-           "ours": {"all_frames": fr_all, "ground_over_threshold": fr_sel, "examples": examples,
-                    "GT": PE.summary(res["gt"]), "DGC": PE.summary(res["dgc"])}}
+    out = {
+        "script": NAME,
+        "data": split.describe(),
+        "synthetic": split.is_synthetic,
+        "model": model.source,
+        "rule": "DGC better: strictly lower error / strictly higher accuracy on the same frame",
+        "paper": {"data": PT.PAPER_DATA, "fraction": PT.DGC_BETTER},
+        "ours": {
+            "all_frames": fr_all,
+            "ground_over_threshold": fr_sel,
+            "examples": examples,
+            "GT": PE.summary(res["gt"]),
+            "DGC": PE.summary(res["dgc"]),
+        },
+    }
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
     tag = "synthetic" if split.is_synthetic else split.eval_split
     cols = LOWER_IS_BETTER + ("a1",)
     print(f"Frames where DGC beats GT scaling ({split.describe()}; model: {model.source})")
-    print(PT.format_table([("paper, KITTI", PT.DGC_BETTER),
-                           (f"ours, {tag} ({fr_all['abs_rel']['n']} fr)", {m: fr_all[m]["fraction"] for m in cols}),
-                           (f"ours, ground > {thr:.2%} ({fr_sel['abs_rel']['n']} fr)",
-                            {m: fr_sel[m]["fraction"] for m in cols})], columns=cols))
+    print(
+        PT.format_table(
+            [
+                ("paper, KITTI", PT.DGC_BETTER),
+                (
+                    f"ours, {tag} ({fr_all['abs_rel']['n']} fr)",
+                    {m: fr_all[m]["fraction"] for m in cols},
+                ),
+                (
+                    f"ours, ground > {thr:.2%} ({fr_sel['abs_rel']['n']} fr)",
+                    {m: fr_sel[m]["fraction"] for m in cols},
+                ),
+            ],
+            columns=cols,
+        )
+    )
     for e in examples:
-        print(f"  frame {e['frame']} ({e['name']}, ground {e['ground_ratio']:.2%}): abs_rel GT "
-              f"{e['GT']['abs_rel']:.3f} -> DGC {e['DGC']['abs_rel']:.3f}")
+        print(
+            f"  frame {e['frame']} ({e['name']}, ground {e['ground_ratio']:.2%}): abs_rel GT "
+            f"{e['GT']['abs_rel']:.3f} -> DGC {e['DGC']['abs_rel']:.3f}"
+        )
     print(f"-> Wrote {path}")
     return 0
 

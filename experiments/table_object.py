@@ -9,6 +9,7 @@ mask. On the synthetic set the masks are the rendered vehicle instances; on KITT
 ``--object_mask_dir`` (``<dir>/<folder>/<frame:010d>.npy`` or ``.png``, e.g. Mask R-CNN cars as
 in the paper). Writes ``table_object.json``.
 """
+
 from __future__ import annotations
 
 import sys
@@ -24,10 +25,16 @@ NAME = "table_object"
 
 def main(argv=None) -> int:
     p = build_parser(NAME, __doc__.splitlines()[0])
-    p.add_argument("--object_mask_dir", default="", help="KITTI object masks (default for synthetic: the dataset's)")
+    p.add_argument(
+        "--object_mask_dir",
+        default="",
+        help="KITTI object masks (default for synthetic: the dataset's)",
+    )
     args = p.parse_args(argv)
     if args.eval_split != "synthetic" and not args.object_mask_dir:
-        raise PE.ExperimentError(f"--eval_split {args.eval_split} needs --object_mask_dir (one mask per frame)")
+        raise PE.ExperimentError(
+            f"--eval_split {args.eval_split} needs --object_mask_dir (one mask per frame)"
+        )
     return run_ablation(args, NAME, PT.OBJECT, eval_object=True, title="Object-level ablation")
 
 

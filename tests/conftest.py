@@ -4,12 +4,15 @@
 developer machines and in CI. A user's fresh clone may not have it: tests that need it skip there
 with a clear reason, but under ``CI=true`` its absence is a failure.
 """
+
 import os
 from pathlib import Path
 
 import pytest
 
-SHARED = Path(os.environ.get("DNET_JAX_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+SHARED = Path(
+    os.environ.get("DNET_JAX_SHARED", Path(__file__).resolve().parents[1].parent / "shared")
+)
 
 
 def _need(path: Path) -> Path:
@@ -39,10 +42,20 @@ def splits_dir() -> Path:
 # The modules that take minutes (compilations in subprocesses), longest first. They are collected
 # first, so that under pytest-xdist (``-n 2 --dist loadfile`` in pyproject.toml) the two workers
 # start on them and finish together, instead of one worker taking the last long module alone.
-LONG_MODULES = ("test_train_step.py", "test_multihost.py", "test_reliability_kill.py", "test_precision.py",
-                "test_train_cli.py", "test_reliability_disk.py", "test_inference.py", "test_bench.py")
+LONG_MODULES = (
+    "test_train_step.py",
+    "test_multihost.py",
+    "test_reliability_kill.py",
+    "test_precision.py",
+    "test_train_cli.py",
+    "test_reliability_disk.py",
+    "test_inference.py",
+    "test_bench.py",
+)
 
 
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONG_MODULES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_MODULES)))  # stable: order kept within
+    items.sort(
+        key=lambda item: rank.get(item.path.name, len(LONG_MODULES))
+    )  # stable: order kept within

@@ -8,6 +8,7 @@ from scratch locks on it. Without the identity candidates the forward motion of 
 camera lowers the loss most, and a motion the scene contradicts raises it. ``--automask_warmup_steps``
 trains the first steps that way (``tests/test_train_step.py`` checks the step's wiring).
 """
+
 from __future__ import annotations
 
 import sys
@@ -25,24 +26,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from automask_landscape import directional_loss  # noqa: E402
 
 H, W = 64, 192
-DIRECTIONS = {"forward": (0, 0, -1), "backward": (0, 0, 1), "sideways": (1, 0, 0),
-              "other side": (-1, 0, 0), "up": (0, 1, 0)}
+DIRECTIONS = {
+    "forward": (0, 0, -1),
+    "backward": (0, 0, 1),
+    "sideways": (1, 0, 0),
+    "other side": (-1, 0, 0),
+    "up": (0, 1, 0),
+}
 
 
 @pytest.fixture(scope="module")
 def landscape(tmp_path_factory):
     """DNet's loss at uniform disparity 0.5 (depth 0.2) for |t| = 0.002 along each direction, with
     and without the identity candidates, over 8 triplets of a rendered drive (no traffic jam)."""
-    root = S.generate(tmp_path_factory.mktemp("syn"), drives=3, frames=10, height=H, width=W,
-                      seed=1, workers=1)
+    root = S.generate(
+        tmp_path_factory.mktemp("syn"), drives=3, frames=10, height=H, width=W, seed=1, workers=1
+    )
     jam = {d["folder"] for d in S.read_marker(root)["drives_info"] if d["jam"]}
     folder = next(S.drive_folder(d) for d in range(3) if S.drive_folder(d) not in jam)
     lines = [f"{folder} {f} l" for f in range(1, 9)]
-    ds = kitti.KITTIRAWDataset(str(root), lines, H, W, frame_ids=(0, -1, 1), num_scales=4,
-                               load_depth=False)
+    ds = kitti.KITTIRAWDataset(
+        str(root), lines, H, W, frame_ids=(0, -1, 1), num_scales=4, load_depth=False
+    )
     samples = [ds.get(i) for i in range(len(ds))]
-    batch = {k: jnp.asarray(np.stack([s[k] for s in samples]))
-             for k in samples[0] if k.startswith(("color_", "K_"))}
+    batch = {
+        k: jnp.asarray(np.stack([s[k] for s in samples]))
+        for k in samples[0]
+        if k.startswith(("color_", "K_"))
+    }
     loss = directional_loss(batch, 0.5, losses.LossConfig(frame_ids=(0, -1, 1)))
 
     still = float(loss(jnp.zeros(3), True))

@@ -1,4 +1,5 @@
 """``dnet_jax.bench``: its pieces at tiny sizes, and the CLI's one-JSON-object contract."""
+
 from __future__ import annotations
 
 import json
@@ -42,8 +43,10 @@ def test_naive_decoder_equals_shipped_decoder():
     shipped polyphase / border-corrected decoder agree on the same weights."""
     nets, variables = bench.depth_model()
     x = jnp.asarray(np.random.default_rng(0).uniform(size=(1, 64, 96, 3)), jnp.float32)
-    enc = {"params": variables["params"]["depth"]["encoder"],
-           "batch_stats": variables["batch_stats"]["depth"]["encoder"]}
+    enc = {
+        "params": variables["params"]["depth"]["encoder"],
+        "batch_stats": variables["batch_stats"]["depth"]["encoder"],
+    }
     feats = nets.encoder.apply(enc, x, train=False)
     dec = variables["params"]["depth"]["decoder"]
     shipped = jax.jit(lambda p, f: nets.decoder.apply({"params": p}, f))(dec, feats)
@@ -57,10 +60,10 @@ def test_memory_and_flops_of_a_matmul():
     n = 256
     a = jnp.ones((n, n), jnp.float32)
     compiled = jax.jit(jnp.matmul).lower(a, a).compile()
-    assert bench.flops_of(compiled) == pytest.approx(2 * n ** 3, rel=0.01)
+    assert bench.flops_of(compiled) == pytest.approx(2 * n**3, rel=0.01)
     mem = bench.memory_of(compiled)
-    assert mem["argument_mib"] == pytest.approx(2 * n * n * 4 / 2 ** 20, rel=0.01)
-    assert mem["output_mib"] == pytest.approx(n * n * 4 / 2 ** 20, rel=0.01)
+    assert mem["argument_mib"] == pytest.approx(2 * n * n * 4 / 2**20, rel=0.01)
+    assert mem["output_mib"] == pytest.approx(n * n * 4 / 2**20, rel=0.01)
     assert mem["buffers_mib"] >= mem["argument_mib"] + mem["output_mib"] - 0.01
     assert mem["peak_mib"] >= mem["buffers_mib"]
 
@@ -74,8 +77,14 @@ def test_road_depth_puts_the_ground_165m_below():
 
 
 def test_cli_quick_dgc_prints_one_json_object(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "dgc"], cwd=REPO,
-                       env=env_with_cache(tmp_path / "xla"), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "dgc"],
+        cwd=REPO,
+        env=env_with_cache(tmp_path / "xla"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
     assert res["machine"]["jax"] == jax.__version__ and res["machine"]["device_kind"]
@@ -88,7 +97,13 @@ def test_cli_quick_dgc_prints_one_json_object(tmp_path):
 
 
 def test_cli_bad_flag_is_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "dnet_jax.bench", "--workers", "-1"], cwd=REPO,
-                       env=env_with_cache(tmp_path / "xla"), capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "dnet_jax.bench", "--workers", "-1"],
+        cwd=REPO,
+        env=env_with_cache(tmp_path / "xla"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--workers -1" in r.stderr

@@ -1,4 +1,5 @@
 """Monodepth2's K in pixels, against the values written out by hand."""
+
 import numpy as np
 
 from dnet_jax import camera
@@ -17,10 +18,12 @@ def test_intrinsics_at_192x640_by_hand():
 
 
 def test_every_user_reads_the_same_K():
-    np.testing.assert_allclose(pipeline.MONODEPTH2_K[:3, :3],
-                               [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]], rtol=1e-7)
+    np.testing.assert_allclose(
+        pipeline.MONODEPTH2_K[:3, :3], [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]], rtol=1e-7
+    )
     # the synthetic set's own camera at its 188x620: 0.58 · 620, 1.92 · 188, (310, 94)
-    np.testing.assert_allclose(synthetic.intrinsics(188, 620),
-                               [[359.6, 0, 310], [0, 360.96, 94], [0, 0, 1]], rtol=1e-7)
+    np.testing.assert_allclose(
+        synthetic.intrinsics(188, 620), [[359.6, 0, 310], [0, 360.96, 94], [0, 0, 1]], rtol=1e-7
+    )
     K = camera.intrinsics(375, 1242, np.array([[0.5, 0, 0.25], [0, 1.5, 0.75], [0, 0, 1]]))
     np.testing.assert_allclose(K, [[621, 0, 310.5], [0, 562.5, 281.25], [0, 0, 1]], rtol=1e-7)

@@ -7,6 +7,7 @@ stride, requires_grad, hooks)``, storages as persistent ids ``('storage', torch.
 'cpu', numel)``; zip = ``archive/data.pkl`` + ``archive/data/<key>`` + ``archive/version``;
 legacy = magic, protocol 1001, sys-info, object, key list pickles, then per key int64 numel + bytes.
 """
+
 from __future__ import annotations
 
 import collections
@@ -26,10 +27,15 @@ from dnet_jax.weights import load_weights, save_weights
 
 # ------------------------------------------------------------------------------ torch-layout writer
 
-_STORAGE_NAME = {np.dtype("float32"): "FloatStorage", np.dtype("float64"): "DoubleStorage",
-                 np.dtype("float16"): "HalfStorage", np.dtype("int64"): "LongStorage",
-                 np.dtype("int32"): "IntStorage", np.dtype("uint8"): "ByteStorage",
-                 np.dtype("bool"): "BoolStorage"}
+_STORAGE_NAME = {
+    np.dtype("float32"): "FloatStorage",
+    np.dtype("float64"): "DoubleStorage",
+    np.dtype("float16"): "HalfStorage",
+    np.dtype("int64"): "LongStorage",
+    np.dtype("int32"): "IntStorage",
+    np.dtype("uint8"): "ByteStorage",
+    np.dtype("bool"): "BoolStorage",
+}
 
 
 class _TorchGlobal:
@@ -52,10 +58,18 @@ class _FakeStorage:
 
 class _FakeTensor:
     def __init__(self, storage: _FakeStorage, offset: int, size, stride):
-        self.storage, self.offset, self.size, self.stride = storage, offset, tuple(size), tuple(stride)
+        self.storage, self.offset, self.size, self.stride = (
+            storage,
+            offset,
+            tuple(size),
+            tuple(stride),
+        )
 
     def __reduce__(self):
-        return (_REBUILD, (self.storage, self.offset, self.size, self.stride, False, collections.OrderedDict()))
+        return (
+            _REBUILD,
+            (self.storage, self.offset, self.size, self.stride, False, collections.OrderedDict()),
+        )
 
 
 class _TorchPickler(pickle._Pickler):
@@ -67,8 +81,13 @@ class _TorchPickler(pickle._Pickler):
 
     def persistent_id(self, obj):
         if isinstance(obj, _FakeStorage):
-            return ("storage", _TorchGlobal("torch", _STORAGE_NAME[obj.flat.dtype]), obj.key, "cpu",
-                    obj.flat.size)
+            return (
+                "storage",
+                _TorchGlobal("torch", _STORAGE_NAME[obj.flat.dtype]),
+                obj.key,
+                "cpu",
+                obj.flat.size,
+            )
         return None
 
 
@@ -80,7 +99,7 @@ def _to_torch_objects(state: dict):
         if isinstance(v, np.ndarray):
             st = _FakeStorage(str(len(storages)), v)
             storages.append(st)
-            stride = tuple(int(np.prod(v.shape[i + 1:])) for i in range(v.ndim))
+            stride = tuple(int(np.prod(v.shape[i + 1 :])) for i in range(v.ndim))
             out[name] = _FakeTensor(st, 0, v.shape, stride)
         elif isinstance(v, _FakeTensor):
             if v.storage not in storages:
@@ -93,6 +112,7 @@ def _to_torch_objects(state: dict):
 
 def _dumps(obj) -> bytes:
     import io
+
     buf = io.BytesIO()
     _TorchPickler(buf, protocol=2).dump(obj)
     return buf.getvalue()
@@ -104,7 +124,10 @@ def write_torch_zip(path: Path, state: dict, archive: str = "archive") -> None:
         zf.writestr(f"{archive}/data.pkl", _dumps(obj))
         zf.writestr(f"{archive}/byteorder", "little")
         for st in storages:
-            zf.writestr(f"{archive}/data/{st.key}", st.flat.astype(st.flat.dtype.newbyteorder("<")).tobytes())
+            zf.writestr(
+                f"{archive}/data/{st.key}",
+                st.flat.astype(st.flat.dtype.newbyteorder("<")).tobytes(),
+            )
         zf.writestr(f"{archive}/version", "3\n")
 
 
@@ -113,8 +136,16 @@ def write_torch_legacy(path: Path, state: dict) -> None:
     with open(path, "wb") as f:
         f.write(pickle.dumps(0x1950A86A20F9469CFC6C, protocol=2))
         f.write(pickle.dumps(1001, protocol=2))
-        f.write(pickle.dumps({"protocol_version": 1001, "little_endian": True,
-                              "type_sizes": {"short": 2, "int": 4, "long": 4}}, protocol=2))
+        f.write(
+            pickle.dumps(
+                {
+                    "protocol_version": 1001,
+                    "little_endian": True,
+                    "type_sizes": {"short": 2, "int": 4, "long": 4},
+                },
+                protocol=2,
+            )
+        )
         f.write(_dumps(obj))
         f.write(pickle.dumps([st.key for st in storages], protocol=2))
         for st in storages:
@@ -125,8 +156,9 @@ def write_torch_legacy(path: Path, state: dict) -> None:
 WRITERS = {"zip": write_torch_zip, "legacy": write_torch_legacy}
 
 
-def torchvision_resnet_state(num_layers: int, rng: np.random.Generator, in_ch: int = 3,
-                             prefix: str = "") -> dict:
+def torchvision_resnet_state(
+    num_layers: int, rng: np.random.Generator, in_ch: int = 3, prefix: str = ""
+) -> dict:
     """A random state dict with torchvision's ResNet names and shapes (incl. fc.*)."""
     blocks = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3), 50: (3, 4, 6, 3)}[num_layers]
     bottleneck = num_layers >= 50
@@ -150,14 +182,20 @@ def torchvision_resnet_state(num_layers: int, rng: np.random.Generator, in_ch: i
             p = f"layer{L}.{b}"
             out = planes * (4 if bottleneck else 1)
             if bottleneck:
-                conv(f"{p}.conv1", planes, inplanes, 1); bn(f"{p}.bn1", planes)
-                conv(f"{p}.conv2", planes, planes, 3); bn(f"{p}.bn2", planes)
-                conv(f"{p}.conv3", out, planes, 1); bn(f"{p}.bn3", out)
+                conv(f"{p}.conv1", planes, inplanes, 1)
+                bn(f"{p}.bn1", planes)
+                conv(f"{p}.conv2", planes, planes, 3)
+                bn(f"{p}.bn2", planes)
+                conv(f"{p}.conv3", out, planes, 1)
+                bn(f"{p}.bn3", out)
             else:
-                conv(f"{p}.conv1", planes, inplanes, 3); bn(f"{p}.bn1", planes)
-                conv(f"{p}.conv2", planes, planes, 3); bn(f"{p}.bn2", planes)
+                conv(f"{p}.conv1", planes, inplanes, 3)
+                bn(f"{p}.bn1", planes)
+                conv(f"{p}.conv2", planes, planes, 3)
+                bn(f"{p}.bn2", planes)
             if b == 0 and (L > 1 or inplanes != out):
-                conv(f"{p}.downsample.0", out, inplanes, 1); bn(f"{p}.downsample.1", out)
+                conv(f"{p}.downsample.0", out, inplanes, 1)
+                bn(f"{p}.downsample.1", out)
             inplanes = out
     sd[f"{prefix}fc.weight"] = rng.normal(0, 0.01, (1000, inplanes)).astype(np.float32)
     sd[f"{prefix}fc.bias"] = np.zeros(1000, np.float32)
@@ -165,8 +203,12 @@ def torchvision_resnet_state(num_layers: int, rng: np.random.Generator, in_ch: i
 
 
 def pose_decoder_state(rng: np.random.Generator, n_features: int = 1, frames: int = 2) -> dict:
-    shapes = {"net.0": (256, 512, 1, 1), "net.1": (256, 256 * n_features, 3, 3),
-              "net.2": (256, 256, 3, 3), "net.3": (6 * frames, 256, 1, 1)}
+    shapes = {
+        "net.0": (256, 512, 1, 1),
+        "net.1": (256, 256 * n_features, 3, 3),
+        "net.2": (256, 256, 3, 3),
+        "net.3": (6 * frames, 256, 1, 1),
+    }
     sd = {}
     for k, s in shapes.items():
         sd[f"{k}.weight"] = rng.normal(0, 0.02, s).astype(np.float32)
@@ -175,27 +217,34 @@ def pose_decoder_state(rng: np.random.Generator, n_features: int = 1, frames: in
 
 
 def _leaves(tree) -> dict:
-    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(tree)}
+    return {
+        jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(tree)
+    }
 
 
 # ------------------------------------------------------------------------------ reader
+
 
 @pytest.mark.parametrize("fmt", ["zip", "legacy"])
 def test_synthetic_checkpoint_round_trips(tmp_path, fmt):
     rng = np.random.default_rng(0)
     shared = _FakeStorage("shared", np.arange(24, dtype=np.float32))
-    state = collections.OrderedDict([
-        ("conv.weight", rng.normal(size=(4, 3, 3, 3)).astype(np.float32)),
-        ("bn.num_batches_tracked", np.array(12, np.int64)),
-        ("half", rng.normal(size=(5,)).astype(np.float16)),
-        ("double", rng.normal(size=(2, 3)).astype(np.float64)),
-        ("mask", np.array([True, False, True])),
-        ("bytes", np.arange(6, dtype=np.uint8).reshape(2, 3)),
-        # two views of one storage: a transposed (non-contiguous) one and one at an offset
-        ("view_t", _FakeTensor(shared, 0, (3, 4), (1, 3))),
-        ("view_off", _FakeTensor(shared, 10, (2, 5), (5, 1))),
-        ("height", 192), ("use_stereo", False), ("name", "dnet"),
-    ])
+    state = collections.OrderedDict(
+        [
+            ("conv.weight", rng.normal(size=(4, 3, 3, 3)).astype(np.float32)),
+            ("bn.num_batches_tracked", np.array(12, np.int64)),
+            ("half", rng.normal(size=(5,)).astype(np.float16)),
+            ("double", rng.normal(size=(2, 3)).astype(np.float64)),
+            ("mask", np.array([True, False, True])),
+            ("bytes", np.arange(6, dtype=np.uint8).reshape(2, 3)),
+            # two views of one storage: a transposed (non-contiguous) one and one at an offset
+            ("view_t", _FakeTensor(shared, 0, (3, 4), (1, 3))),
+            ("view_off", _FakeTensor(shared, 10, (2, 5), (5, 1))),
+            ("height", 192),
+            ("use_stereo", False),
+            ("name", "dnet"),
+        ]
+    )
     path = tmp_path / f"ckpt_{fmt}.pth"
     WRITERS[fmt](path, state)
     got = torch_pickle.load_state_dict(path)
@@ -246,8 +295,9 @@ def test_foreign_global_in_header_is_refused(tmp_path):
     assert not (tmp_path / "pwned").exists()
 
 
-@pytest.mark.parametrize("src,cut", [("dnet_reference", 0.5), ("dnet_reference", 0.0001),
-                                     ("torch_zip", 0.5)])
+@pytest.mark.parametrize(
+    "src,cut", [("dnet_reference", 0.5), ("dnet_reference", 0.0001), ("torch_zip", 0.5)]
+)
 def test_truncated_checkpoint_gives_clear_error(fixtures_dir, tmp_path, src, cut):
     data = (fixtures_dir / src / "depth.pth").read_bytes()
     path = tmp_path / "truncated.pth"
@@ -269,14 +319,23 @@ def test_missing_and_non_checkpoint_files(tmp_path):
 
 # ------------------------------------------------------------------------------ parity
 
+
 @pytest.fixture(scope="module")
 def reference(fixtures_dir):
     folder = fixtures_dir / "dnet_reference"
     weights = convert.load_pth_folder(folder)
     expected = dict(np.load(folder / "expected.npz"))
     net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"])
-    disps, feats = jax.jit(lambda v, x: net.apply(v, x, False))(weights["depth"], expected["image"][None])
-    return {"weights": weights, "expected": expected, "disps": disps, "feats": feats, "folder": folder}
+    disps, feats = jax.jit(lambda v, x: net.apply(v, x, False))(
+        weights["depth"], expected["image"][None]
+    )
+    return {
+        "weights": weights,
+        "expected": expected,
+        "disps": disps,
+        "feats": feats,
+        "folder": folder,
+    }
 
 
 @pytest.mark.parametrize("i", range(5))
@@ -297,19 +356,32 @@ def test_parity_disparities(reference, s):
 
 def test_converted_structure_equals_init(reference):
     meta = reference["weights"]["meta"]
-    assert (meta["num_layers"], meta["dcp"], meta["height"], meta["width"], meta["use_stereo"]) == \
-        (18, True, 192, 640, False)
+    assert (meta["num_layers"], meta["dcp"], meta["height"], meta["width"], meta["use_stereo"]) == (
+        18,
+        True,
+        192,
+        640,
+        False,
+    )
     assert meta["pose"] is None and reference["weights"]["pose"] is None
-    abstract = jax.eval_shape(DepthNet(18, True).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3)))
+    abstract = jax.eval_shape(
+        DepthNet(18, True).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))
+    )
     got = reference["weights"]["depth"]
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(abstract)
-    assert jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: a.shape == b.shape, got, abstract))
+    assert jax.tree_util.tree_all(
+        jax.tree_util.tree_map(lambda a, b: a.shape == b.shape, got, abstract)
+    )
     # one conv and one BN checked against the torch arrays directly
     enc = torch_pickle.load_state_dict(reference["folder"] / "encoder.pth")
-    np.testing.assert_array_equal(got["params"]["encoder"]["layer3_0"]["downsample_conv"]["kernel"],
-                                  enc["encoder.layer3.0.downsample.0.weight"].transpose(2, 3, 1, 0))
-    np.testing.assert_array_equal(got["batch_stats"]["encoder"]["layer4_1"]["bn2"]["var"],
-                                  enc["encoder.layer4.1.bn2.running_var"])
+    np.testing.assert_array_equal(
+        got["params"]["encoder"]["layer3_0"]["downsample_conv"]["kernel"],
+        enc["encoder.layer3.0.downsample.0.weight"].transpose(2, 3, 1, 0),
+    )
+    np.testing.assert_array_equal(
+        got["batch_stats"]["encoder"]["layer4_1"]["bn2"]["var"],
+        enc["encoder.layer4.1.bn2.running_var"],
+    )
 
 
 def test_wrong_decoder_flag_is_named(reference):
@@ -320,13 +392,20 @@ def test_wrong_decoder_flag_is_named(reference):
 
 # ------------------------------------------------------------------------------ ImageNet mapping
 
+
 def test_imagenet_state_dict_loads_into_encoder():
     rng = np.random.default_rng(1)
     sd = torchvision_resnet_state(18, rng)
     v1 = convert.imagenet_encoder_variables(sd, 18, 1)
-    np.testing.assert_array_equal(v1["params"]["conv1"]["kernel"], sd["conv1.weight"].transpose(2, 3, 1, 0))
-    np.testing.assert_array_equal(v1["params"]["layer2_0"]["downsample_bn"]["scale"], sd["layer2.0.downsample.1.weight"])
-    np.testing.assert_array_equal(v1["batch_stats"]["layer1_1"]["bn1"]["mean"], sd["layer1.1.bn1.running_mean"])
+    np.testing.assert_array_equal(
+        v1["params"]["conv1"]["kernel"], sd["conv1.weight"].transpose(2, 3, 1, 0)
+    )
+    np.testing.assert_array_equal(
+        v1["params"]["layer2_0"]["downsample_bn"]["scale"], sd["layer2.0.downsample.1.weight"]
+    )
+    np.testing.assert_array_equal(
+        v1["batch_stats"]["layer1_1"]["bn1"]["mean"], sd["layer1.1.bn1.running_mean"]
+    )
 
     v2 = convert.imagenet_encoder_variables(sd, 18, 2)
     k = np.asarray(v2["params"]["conv1"]["kernel"])
@@ -353,6 +432,7 @@ def test_mismatched_architecture_names_key_and_shapes():
 
 # ------------------------------------------------------------------------------ CLI and weights
 
+
 def test_convert_cli_round_trip(reference, tmp_path, capsys):
     out = tmp_path / "ckpt"
     assert convert.main(["--load_weights_folder", str(reference["folder"]), "--out", str(out)]) == 0
@@ -372,7 +452,9 @@ def test_convert_cli_round_trip(reference, tmp_path, capsys):
 
 
 def test_convert_cli_bad_folder(tmp_path, capsys):
-    rc = convert.main(["--load_weights_folder", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    rc = convert.main(
+        ["--load_weights_folder", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "nope" in err
 
@@ -388,13 +470,20 @@ def test_pose_files_convert_and_round_trip(reference, tmp_path):
     write_torch_zip(folder / "pose_encoder.pth", penc)
     write_torch_legacy(folder / "pose.pth", pdec)
     w = load_weights(folder)
-    assert w["meta"]["pose"] == {"pose_model_type": "separate_resnet", "num_layers": 18,
-                                 "num_input_frames": 2, "num_frames_to_predict_for": 2}
+    assert w["meta"]["pose"] == {
+        "pose_model_type": "separate_resnet",
+        "num_layers": 18,
+        "num_input_frames": 2,
+        "num_frames_to_predict_for": 2,
+    }
     pv = w["pose"]
-    np.testing.assert_array_equal(pv["params"]["decoder"]["pose_2"]["kernel"],
-                                  pdec["net.3.weight"].transpose(2, 3, 1, 0))
-    np.testing.assert_array_equal(pv["params"]["encoder"]["conv1"]["kernel"],
-                                  penc["encoder.conv1.weight"].transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(
+        pv["params"]["decoder"]["pose_2"]["kernel"], pdec["net.3.weight"].transpose(2, 3, 1, 0)
+    )
+    np.testing.assert_array_equal(
+        pv["params"]["encoder"]["conv1"]["kernel"],
+        penc["encoder.conv1.weight"].transpose(2, 3, 1, 0),
+    )
     aa, t = PoseNet("separate_resnet", 18, 2, 2).apply(pv, jnp.zeros((1, 64, 64, 6)), False)
     assert aa.shape == t.shape == (1, 2, 3) and np.isfinite(np.asarray(aa)).all()
 
@@ -422,8 +511,13 @@ def test_training_checkpoint_loads(reference, tmp_path):
     depth = reference["weights"]["depth"]
     params = {"depth": depth["params"], "pose": {}}
     stats = {"depth": depth["batch_stats"], "pose": {}}
-    state = ts_mod.TrainState(step=jnp.array(5, jnp.int32), params=params, batch_stats=stats,
-                              opt_state=optax.sgd(1e-3).init(params), key=jax.random.PRNGKey(0))
+    state = ts_mod.TrainState(
+        step=jnp.array(5, jnp.int32),
+        params=params,
+        batch_stats=stats,
+        opt_state=optax.sgd(1e-3).init(params),
+        key=jax.random.PRNGKey(0),
+    )
     ck = ckpt_mod.Checkpointer(tmp_path / "run" / "models")
     ck.save(5, state, {"config": {"height": 192, "width": 640}})
     ck.close()

@@ -1,4 +1,5 @@
 """KITTI raw/odometry loading, calibration, velodyne projection and ground-truth export."""
+
 import shutil
 import subprocess
 import sys
@@ -27,7 +28,15 @@ P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.2
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    return S.generate(tmp_path_factory.mktemp("syn"), drives=2, frames=FRAMES, height=H, width=W, seed=11, workers=1)
+    return S.generate(
+        tmp_path_factory.mktemp("syn"),
+        drives=2,
+        frames=FRAMES,
+        height=H,
+        width=W,
+        seed=11,
+        workers=1,
+    )
 
 
 @pytest.fixture
@@ -51,7 +60,9 @@ def test_calib_parsing_real_kitti_lines(tmp_path):
     c = Kt.read_calib_file(p)
     assert c["calib_time"] == "09-Jan-2012 13:57:47"
     P = Kt.calib_matrix(c, "P_rect_02", (3, 4), p)
-    assert P[0, 0] == 721.5377 and P[0, 2] == 609.5593 and P[0, 3] == 44.85728 and P[1, 2] == 172.854
+    assert (
+        P[0, 0] == 721.5377 and P[0, 2] == 609.5593 and P[0, 3] == 44.85728 and P[1, 2] == 172.854
+    )
     assert P[1, 3] == 0.2163791 and P[2, 3] == 0.002745884 and P[2, 2] == 1.0
     assert c["S_rect_02"].tolist() == [1242.0, 375.0]
     assert Kt.calib_matrix(c, "R_rect_00", (3, 3), p)[2, 2] == 0.9999631
@@ -74,7 +85,11 @@ def test_calib_intrinsics_normalise_real_P(tmp_path):
     ds = Kt.KITTIRAWDataset.__new__(Kt.KITTIRAWDataset)
     ds.data_path = tmp_path
     K = ds._native_K("2011_09_26/2011_09_26_drive_0001_sync", "r", (375, 1242))
-    np.testing.assert_allclose(K[:2, :3], [[721.5377 / 1242, 0, 609.5593 / 1242], [0, 721.5377 / 375, 172.854 / 375]], rtol=1e-6)
+    np.testing.assert_allclose(
+        K[:2, :3],
+        [[721.5377 / 1242, 0, 609.5593 / 1242], [0, 721.5377 / 375, 172.854 / 375]],
+        rtol=1e-6,
+    )
 
 
 # ---- velodyne -> depth map ------------------------------------------------------------------
@@ -105,7 +120,9 @@ def _reference_projection(points, P, shape, vel_depth):
 @pytest.mark.parametrize("vel_depth", [False, True])
 def test_project_velodyne_semantics(vel_depth):
     rng = np.random.default_rng(0)
-    P = np.array([[50.0, -20.0, 0.0, 1.0], [0.0, 0.0, -40.0, 2.0], [1.0, 0.01, 0.02, 0.3]])  # velo x forward
+    P = np.array(
+        [[50.0, -20.0, 0.0, 1.0], [0.0, 0.0, -40.0, 2.0], [1.0, 0.01, 0.02, 0.3]]
+    )  # velo x forward
     pts = rng.uniform([-5, -8, -4, 0], [40, 8, 3, 1], (3000, 4)).astype(np.float32)
     shape = (30, 40)
     got = Kt.project_velodyne(pts, P, shape, vel_depth)
@@ -115,9 +132,13 @@ def test_project_velodyne_semantics(vel_depth):
     # collisions: with no translation column, p and 2p land on the same pixel; the nearer wins
     P0 = P.copy()
     P0[:, 3] = 0
-    near = np.array([[6.0, 0.5, -1.0, 0.0], [12.0, 1.0, -2.0, 0.0], [9.0, 0.75, -1.5, 0.0]], np.float32)
+    near = np.array(
+        [[6.0, 0.5, -1.0, 0.0], [12.0, 1.0, -2.0, 0.0], [9.0, 0.75, -1.5, 0.0]], np.float32
+    )
     one = Kt.project_velodyne(near, P0, (40, 60), vel_depth)
-    assert (one > 0).sum() == 1 and one.max() == pytest.approx(6.0 if vel_depth else P0[2] @ [6, 0.5, -1, 0])
+    assert (one > 0).sum() == 1 and one.max() == pytest.approx(
+        6.0 if vel_depth else P0[2] @ [6, 0.5, -1, 0]
+    )
     # a hand-checked point
     one = Kt.project_velodyne(np.array([[4.0, 0.0, -1.0, 0.0]], np.float32), P, (40, 60), vel_depth)
     # (u, v, z) = (201, 42, 4.28) -> (46.96, 9.81) -> pixel (round − 1) = (46, 9)
@@ -136,7 +157,9 @@ def test_velodyne_projection_agrees_with_rendered_truth(root):
     for d in range(2):
         folder = S.drive_folder(d)
         for f in range(FRAMES):
-            D = Kt.generate_depth_map(root / folder.split("/")[0], root / folder / f"velodyne_points/data/{f:010d}.bin", 2)
+            D = Kt.generate_depth_map(
+                root / folder.split("/")[0], root / folder / f"velodyne_points/data/{f:010d}.bin", 2
+            )
             T = S.load_truth(root, folder, f, "l")["depth"]
             assert D.shape == T.shape
             r, c = np.nonzero(D)
@@ -168,14 +191,25 @@ def test_sample_frames_scales_and_intrinsics(root):
     frame = int(frame)
     cams = {"l": "image_02", "r": "image_03"}
     other = {"l": "r", "r": "l"}[side]
-    expect = [(cams[side], frame), (cams[side], frame - 1), (cams[side], frame + 1), (cams[other], frame)]
+    expect = [
+        (cams[side], frame),
+        (cams[side], frame - 1),
+        (cams[side], frame + 1),
+        (cams[other], frame),
+    ]
     assert s["color_aug"].shape == (4, 32, 96, 3) and s["color_aug"].dtype == np.float32
     for sc, (h, w) in enumerate([(32, 96), (16, 48), (8, 24)]):
         assert s[f"color_{sc}"].shape == (4, h, w, 3)
         for i, (cam, fr) in enumerate(expect):
-            raw = cv2.cvtColor(cv2.imread(str(root / folder / cam / "data" / f"{fr:010d}.jpg")), cv2.COLOR_BGR2RGB)
+            raw = cv2.cvtColor(
+                cv2.imread(str(root / folder / cam / "data" / f"{fr:010d}.jpg")), cv2.COLOR_BGR2RGB
+            )
             np.testing.assert_allclose(s[f"color_{sc}"][i], _resize(raw, h, w), atol=1e-6)
-        np.testing.assert_allclose(s[f"K_{sc}"], [[0.58 * w, 0, 0.5 * w, 0], [0, 1.92 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1]], rtol=1e-6)
+        np.testing.assert_allclose(
+            s[f"K_{sc}"],
+            [[0.58 * w, 0, 0.5 * w, 0], [0, 1.92 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+            rtol=1e-6,
+        )
     np.testing.assert_array_equal(s["color_aug"], s["color_0"])  # not training: no jitter
     assert s["stereo_T"][0, 3] == pytest.approx(-0.1 if side == "l" else 0.1)
     np.testing.assert_array_equal(s["depth_gt"], S.load_truth(root, folder, frame, side)["depth"])
@@ -185,8 +219,12 @@ def test_sample_frames_scales_and_intrinsics(root):
 
 def test_depth_from_velodyne_and_calib_intrinsics(copy):
     lines = [f"{S.drive_folder(0)} 2 l"]
-    ds = Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0,), depth_source="velodyne", gt_shape=None)
-    want = Kt.generate_depth_map(copy / "2030_01_01", copy / S.drive_folder(0) / "velodyne_points/data/0000000002.bin", 2)
+    ds = Kt.KITTIRAWDataset(
+        copy, lines, 32, 96, frame_ids=(0,), depth_source="velodyne", gt_shape=None
+    )
+    want = Kt.generate_depth_map(
+        copy / "2030_01_01", copy / S.drive_folder(0) / "velodyne_points/data/0000000002.bin", 2
+    )
     np.testing.assert_array_equal(ds[0]["depth_gt"], want)
     ds = Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0,), depth_source="velodyne")
     assert ds[0]["depth_gt"].shape == Kt.FULL_RES_SHAPE
@@ -197,9 +235,13 @@ def test_depth_from_velodyne_and_calib_intrinsics(copy):
     P[0, 0], P[0, 2], P[1, 1], P[1, 2] = 150.0, 90.0, 140.0, 30.0
     calib["P_rect_02"] = P
     Kt.write_calib_file(calib_path, calib)
-    ds = Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0,), use_calib_intrinsics=True, load_depth=False)
+    ds = Kt.KITTIRAWDataset(
+        copy, lines, 32, 96, frame_ids=(0,), use_calib_intrinsics=True, load_depth=False
+    )
     K = ds[0]["K_1"]
-    np.testing.assert_allclose(K[:2, :3], [[150 / W * 48, 0, 90 / W * 48], [0, 140 / H * 16, 30 / H * 16]], rtol=1e-5)
+    np.testing.assert_allclose(
+        K[:2, :3], [[150 / W * 48, 0, 90 / W * 48], [0, 140 / H * 16, 30 / H * 16]], rtol=1e-5
+    )
     assert "depth_gt" not in ds[0]
 
 
@@ -210,19 +252,29 @@ def test_missing_frame_reported_or_skipped(copy):
     with pytest.raises(FileNotFoundError) as e:
         Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0, -1, 1))
     msg = str(e.value)
-    assert f"1 of {len(lines)} split lines reference missing files" in msg and str(victim) in msg and "skip_bad" in msg
+    assert (
+        f"1 of {len(lines)} split lines reference missing files" in msg
+        and str(victim) in msg
+        and "skip_bad" in msg
+    )
     with pytest.warns(UserWarning, match="missing files"):
         ds = Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0, -1, 1), skip_bad=True)
     assert ds.report.count == 1 and ds.report.first() == [str(victim)]
     # frames 1 and 3 (side l) lose a neighbour: dropped as sequence-end-like lines, counted apart
-    assert sorted(l for l, _ in ds.report.missing_neighbours) == [f"{S.drive_folder(0)} {f} l" for f in (1, 3)]
+    assert sorted(ln for ln, _ in ds.report.missing_neighbours) == [
+        f"{S.drive_folder(0)} {f} l" for f in (1, 3)
+    ]
     assert len(ds) == len(lines) - 3
     assert f"{S.drive_folder(0)} 2 l" not in ds.filenames
     ds[len(ds) - 1]  # loads
 
 
 def test_sequence_end_neighbours_dropped_with_warning(root):
-    lines = [f"{S.drive_folder(0)} 0 l", f"{S.drive_folder(0)} {FRAMES - 1} r", f"{S.drive_folder(0)} 2 l"]
+    lines = [
+        f"{S.drive_folder(0)} 0 l",
+        f"{S.drive_folder(0)} {FRAMES - 1} r",
+        f"{S.drive_folder(0)} 2 l",
+    ]
     with pytest.warns(UserWarning, match="2 lines lack a neighbour frame"):
         ds = Kt.KITTIRAWDataset(root, lines, 32, 96, frame_ids=(0, -1, 1))
     assert ds.filenames == [f"{S.drive_folder(0)} 2 l"] and ds.report.count == 0
@@ -258,7 +310,9 @@ def test_extension_case_insensitive(copy):
     d = copy / S.drive_folder(0) / "image_02/data"
     for p in d.glob("*.jpg"):
         p.rename(p.with_suffix(".JPEG"))
-    ds = Kt.KITTIRAWDataset(copy, [f"{S.drive_folder(0)} 2 l"], 32, 96, frame_ids=(0, -1, 1), img_ext=".jpg")
+    ds = Kt.KITTIRAWDataset(
+        copy, [f"{S.drive_folder(0)} 2 l"], 32, 96, frame_ids=(0, -1, 1), img_ext=".jpg"
+    )
     assert ds[0]["color_0"].shape == (3, 32, 96, 3)
 
 
@@ -282,7 +336,9 @@ def test_odometry_layout(root, tmp_path):
             cv2.imwrite(str(seq / f"image_{cam}" / f"{f:06d}.png"), img)
     P2 = S.intrinsics(H, W) @ np.hstack([np.eye(3), [[0.06], [0], [0]]])
     Kt.write_calib_file(seq / "calib.txt", {"P2": P2, "P3": P2, "Tr": np.eye(4)[:3]})
-    ds = Kt.KITTIOdomDataset(tmp_path, ["9 2 l"], 32, 96, frame_ids=(0, -1, 1, "s"), use_calib_intrinsics=True)
+    ds = Kt.KITTIOdomDataset(
+        tmp_path, ["9 2 l"], 32, 96, frame_ids=(0, -1, 1, "s"), use_calib_intrinsics=True
+    )
     s = ds[0]
     raw = cv2.cvtColor(cv2.imread(str(seq / "image_3/000002.png")), cv2.COLOR_BGR2RGB)
     np.testing.assert_allclose(s["color_0"][3], _resize(raw, 32, 96), atol=1e-6)
@@ -312,19 +368,32 @@ def test_export_eigen_velodyne_object_array_and_benchmark_png(root, tmp_path):
     """eigen uses velodyne (cam 2, vel_depth); mixed image sizes give an object array."""
     data = tmp_path / "kitti"
     shutil.copytree(root / "2030_01_01", data / "2030_01_01")
-    small = S.generate(tmp_path / "small", drives=1, frames=3, height=40, width=120, seed=4, workers=1)
+    small = S.generate(
+        tmp_path / "small", drives=1, frames=3, height=40, width=120, seed=4, workers=1
+    )
     shutil.copytree(small / "2030_01_01", data / "2030_01_05")
     moved = data / "2030_01_05" / "2030_01_01_drive_0001_sync"
     moved.rename(data / "2030_01_05" / "2030_01_05_drive_0001_sync")
-    lines = [f"{S.drive_folder(0)} 0000000001 l", "2030_01_05/2030_01_05_drive_0001_sync 0000000002 l"]
+    lines = [
+        f"{S.drive_folder(0)} 0000000001 l",
+        "2030_01_05/2030_01_05_drive_0001_sync 0000000002 l",
+    ]
     (tmp_path / "splits/eigen").mkdir(parents=True)
     (tmp_path / "splits/eigen/test_files.txt").write_text("\n".join(lines) + "\n")
     out = export(data, "eigen", splits_dir=tmp_path / "splits")
     assert out == tmp_path / "splits/eigen/gt_depths.npz"
     z = np.load(out, allow_pickle=True)["data"]
     assert z.dtype == object and z[0].shape == (H, W) and z[1].shape == (40, 120)
-    for arr, (date, drive, frame) in zip(z, [("2030_01_01", S.drive_folder(0), 1), ("2030_01_05", "2030_01_05/2030_01_05_drive_0001_sync", 2)]):
-        want = Kt.generate_depth_map(data / date, data / drive / f"velodyne_points/data/{frame:010d}.bin", 2, vel_depth=True)
+    for arr, (date, drive, frame) in zip(
+        z,
+        [
+            ("2030_01_01", S.drive_folder(0), 1),
+            ("2030_01_05", "2030_01_05/2030_01_05_drive_0001_sync", 2),
+        ],
+    ):
+        want = Kt.generate_depth_map(
+            data / date, data / drive / f"velodyne_points/data/{frame:010d}.bin", 2, vel_depth=True
+        )
         np.testing.assert_array_equal(arr, want)
     # eigen_benchmark: annotated uint16 PNGs / 256
     rng = np.random.default_rng(0)
@@ -339,11 +408,41 @@ def test_export_eigen_velodyne_object_array_and_benchmark_png(root, tmp_path):
 
 
 def test_export_cli_errors(root, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "dnet_jax.data.export_gt", "--data_path", str(tmp_path / "none"), "--split", "eigen"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.data.export_gt",
+            "--data_path",
+            str(tmp_path / "none"),
+            "--split",
+            "eigen",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "is not a directory" in r.stderr and "Traceback" not in r.stderr
     (tmp_path / "splits/eigen").mkdir(parents=True)
-    (tmp_path / "splits/eigen/test_files.txt").write_text("2011_09_26/2011_09_26_drive_0002_sync 0000000069 l\n")
-    r = subprocess.run([sys.executable, "-m", "dnet_jax.data.export_gt", "--data_path", str(root), "--split", "eigen",
-                        "--splits_dir", str(tmp_path / "splits")], capture_output=True, text=True)
-    assert r.returncode == 2 and "1 of 1 ground-truth files" in r.stderr and "0000000069.bin" in r.stderr
+    (tmp_path / "splits/eigen/test_files.txt").write_text(
+        "2011_09_26/2011_09_26_drive_0002_sync 0000000069 l\n"
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.data.export_gt",
+            "--data_path",
+            str(root),
+            "--split",
+            "eigen",
+            "--splits_dir",
+            str(tmp_path / "splits"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        r.returncode == 2
+        and "1 of 1 ground-truth files" in r.stderr
+        and "0000000069.bin" in r.stderr
+    )

@@ -1,4 +1,5 @@
 """The synthetic KITTI-format dataset: layout, determinism, exact truth, and its use for learning."""
+
 import json
 import subprocess
 import sys
@@ -14,7 +15,15 @@ H, W, FRAMES = 64, 192, 5
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    return S.generate(tmp_path_factory.mktemp("syn"), drives=2, frames=FRAMES, height=H, width=W, seed=3, workers=1)
+    return S.generate(
+        tmp_path_factory.mktemp("syn"),
+        drives=2,
+        frames=FRAMES,
+        height=H,
+        width=W,
+        seed=3,
+        workers=1,
+    )
 
 
 def _drive(d):
@@ -25,19 +34,29 @@ def test_layout_and_splits(root):
     for d in range(2):
         base = root / _drive(d)
         for f in range(FRAMES):
-            for rel in (f"image_02/data/{f:010d}.jpg", f"image_03/data/{f:010d}.jpg",
-                        f"velodyne_points/data/{f:010d}.bin", f"truth/image_02/{f:010d}.npz",
-                        f"truth/image_03/{f:010d}.npz", f"object_masks/image_02/{f:010d}.png"):
+            for rel in (
+                f"image_02/data/{f:010d}.jpg",
+                f"image_03/data/{f:010d}.jpg",
+                f"velodyne_points/data/{f:010d}.bin",
+                f"truth/image_02/{f:010d}.npz",
+                f"truth/image_03/{f:010d}.npz",
+                f"object_masks/image_02/{f:010d}.png",
+            ):
                 assert (base / rel).is_file(), rel
         img = cv2.imread(str(base / "image_02/data/0000000000.jpg"))
         assert img.shape == (H, W, 3)
     for date in ("2030_01_01", "2030_01_02"):
         assert (root / date / "calib_cam_to_cam.txt").is_file()
         assert (root / date / "calib_velo_to_cam.txt").is_file()
-    splits = {n: (root / "splits/synthetic" / f"{n}_files.txt").read_text().split("\n")[:-1] for n in ("train", "val", "test")}
-    assert len(splits["test"]) == FRAMES and all(l.startswith(_drive(1)) and l.endswith(" l") for l in splits["test"])
+    splits = {
+        n: (root / "splits/synthetic" / f"{n}_files.txt").read_text().split("\n")[:-1]
+        for n in ("train", "val", "test")
+    }
+    assert len(splits["test"]) == FRAMES and all(
+        ln.startswith(_drive(1)) and ln.endswith(" l") for ln in splits["test"]
+    )
     assert len(splits["train"]) == (FRAMES - 2) * 2
-    assert {l.split()[0] for l in splits["train"]} == {_drive(0)}
+    assert {ln.split()[0] for ln in splits["train"]} == {_drive(0)}
     marker = json.loads((root / S.MARKER).read_text())
     assert marker["drives"] == 2 and marker["height"] == H and marker["seed"] == 3
 
@@ -52,7 +71,9 @@ def test_truth_depth_matches_the_ground_plane(root):
         for f in range(FRAMES):
             for side in "lr":
                 t = S.load_truth(root, _drive(d), f, side)
-                n_cam = t["pose"][:3, :3].T @ np.array([0.0, 1.0, 0.0])  # world "down" in camera axes
+                n_cam = t["pose"][:3, :3].T @ np.array(
+                    [0.0, 1.0, 0.0]
+                )  # world "down" in camera axes
                 h = t["camera_height"]
                 assert h == pytest.approx(1.65, abs=2e-3)
                 g = t["ground"]
@@ -84,14 +105,29 @@ def test_object_masks_match_truth_and_instances(root):
 def test_stereo_truth_is_photometrically_consistent(root):
     """Warping the right image into the left view with the true depth reproduces the left image
     far better than with a wrong depth: the data can teach depth by view synthesis."""
+
     def warp(src, depth, T, K):
         v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-        X = np.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth, np.ones_like(depth)], -1)
+        X = np.stack(
+            [
+                (u - K[0, 2]) / K[0, 0] * depth,
+                (v - K[1, 2]) / K[1, 1] * depth,
+                depth,
+                np.ones_like(depth),
+            ],
+            -1,
+        )
         Y = X @ T.T
         us = K[0, 0] * Y[..., 0] / Y[..., 2] + K[0, 2]
         vs = K[1, 1] * Y[..., 1] / Y[..., 2] + K[1, 2]
         inside = (us >= 0) & (us <= W - 1) & (vs >= 0) & (vs <= H - 1)
-        out = cv2.remap(src, us.astype(np.float32), vs.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out = cv2.remap(
+            src,
+            us.astype(np.float32),
+            vs.astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         return out, inside
 
     errs_true, errs_wrong = [], []
@@ -122,11 +158,22 @@ def test_determinism_and_seed(tmp_path):
     ta, tb = S.load_truth(a, rel, 1), S.load_truth(b, rel, 1)
     for k in ta:
         np.testing.assert_array_equal(ta[k], tb[k])
-    assert (a / "2030_01_01/calib_cam_to_cam.txt").read_text() == (b / "2030_01_01/calib_cam_to_cam.txt").read_text()
+    assert (a / "2030_01_01/calib_cam_to_cam.txt").read_text() == (
+        b / "2030_01_01/calib_cam_to_cam.txt"
+    ).read_text()
 
 
 def test_camera_height_per_drive(tmp_path):
-    r = S.generate(tmp_path, drives=2, frames=3, height=24, width=72, seed=1, camera_height=[1.3, 2.1], workers=2)
+    r = S.generate(
+        tmp_path,
+        drives=2,
+        frames=3,
+        height=24,
+        width=72,
+        seed=1,
+        camera_height=[1.3, 2.1],
+        workers=2,
+    )
     for d, h in ((0, 1.3), (1, 2.1)):
         assert S.load_truth(r, _drive(d), 1)["camera_height"] == pytest.approx(h, abs=2e-3)
     with pytest.raises(ValueError, match="camera_height has 3 values for 2 drives"):
@@ -136,7 +183,11 @@ def test_camera_height_per_drive(tmp_path):
 def test_ground_ratio_spans_the_robustness_range(tmp_path):
     """Jam frames (truck close ahead) leave < 1 % ground; open road shows > 30 %."""
     r = S.generate(tmp_path, drives=3, frames=9, height=36, width=120, seed=0, workers=2)
-    ratios = [x for i in json.loads((r / S.MARKER).read_text())["drives_info"] for x in (i["ground_ratio_min"], i["ground_ratio_max"])]
+    ratios = [
+        x
+        for i in json.loads((r / S.MARKER).read_text())["drives_info"]
+        for x in (i["ground_ratio_min"], i["ground_ratio_max"])
+    ]
     assert min(ratios) < 0.01
     assert max(ratios) > 0.30
 
@@ -158,11 +209,45 @@ def test_ensure_dataset_regenerates_only_when_needed(tmp_path):
 
 
 def test_cli(tmp_path):
-    ok = subprocess.run([sys.executable, "-m", "dnet_jax.data.synthetic", "--out", str(tmp_path / "d"), "--drives", "1",
-                         "--frames", "3", "--height", "16", "--width", "48", "--seed", "1"], capture_output=True, text=True)
+    ok = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.data.synthetic",
+            "--out",
+            str(tmp_path / "d"),
+            "--drives",
+            "1",
+            "--frames",
+            "3",
+            "--height",
+            "16",
+            "--width",
+            "48",
+            "--seed",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "d" / S.MARKER).is_file()
-    bad = subprocess.run([sys.executable, "-m", "dnet_jax.data.synthetic", "--out", str(tmp_path / "e"), "--frames", "1"],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.data.synthetic",
+            "--out",
+            str(tmp_path / "e"),
+            "--frames",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2
-    assert bad.stderr.strip().startswith("error:") and "frames >= 3" in bad.stderr and "Traceback" not in bad.stderr
+    assert (
+        bad.stderr.strip().startswith("error:")
+        and "frames >= 3" in bad.stderr
+        and "Traceback" not in bad.stderr
+    )

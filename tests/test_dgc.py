@@ -4,6 +4,7 @@ Ground truth here is independent of dnet_jax.dgc: the reference fixture (TJ-IPLa
 ScaleRecovery run by PyTorch), depth maps of planes rendered in closed form (ray-plane
 intersection in float64 numpy), and numpy sorts for the selection routines.
 """
+
 import math
 import re
 
@@ -86,7 +87,11 @@ def ceiling_depth(K):
     """Horizontal plane 2 m *above* the camera: normals are vertical but every Y < 0."""
     n = np.array([0.0, -1.0, 0.0])
     denom = rays(K) @ n
-    return np.where(denom > 0, 2.0 / np.where(denom > 0, denom, 1.0), 30.0).clip(max=30.0).astype(np.float32)[None]
+    return (
+        np.where(denom > 0, 2.0 / np.where(denom > 0, denom, 1.0), 30.0)
+        .clip(max=30.0)
+        .astype(np.float32)[None]
+    )
 
 
 K0 = intrinsics(120.0, 120.0, W / 2, H / 2)
@@ -108,7 +113,9 @@ def normals_and_heights(depth, K):
 def ref(fixtures_dir):
     path = fixtures_dir / "dnet_reference" / "expected.npz"
     with np.load(path) as z:
-        return {k: z[k] for k in ("dgc_depth", "dgc_K", "dgc_normal", "dgc_ground_mask", "dgc_scale")}
+        return {
+            k: z[k] for k in ("dgc_depth", "dgc_K", "dgc_normal", "dgc_ground_mask", "dgc_scale")
+        }
 
 
 def test_reference_parity_pipeline(ref):
@@ -241,7 +248,9 @@ def test_masked_lower_median_matches_numpy(values, mask):
 
 
 def test_masked_lower_median_even_count_is_lower():
-    med, n = jax.jit(dgc.masked_lower_median)(jnp.array([4.0, 1.0, 3.0, 2.0]), jnp.array([True] * 4))
+    med, n = jax.jit(dgc.masked_lower_median)(
+        jnp.array([4.0, 1.0, 3.0, 2.0]), jnp.array([True] * 4)
+    )
     assert int(n) == 4 and float(med) == 2.0  # torch.median convention, not 2.5
 
 
@@ -373,7 +382,9 @@ def test_bad_depth_is_flagged(value):
     assert np.all(np.isfinite(np.asarray(g)))
 
 
-@pytest.mark.parametrize("K", [np.zeros((3, 3)), np.diag([100.0, 0.0, 1.0]), np.full((3, 3), np.inf)])
+@pytest.mark.parametrize(
+    "K", [np.zeros((3, 3)), np.diag([100.0, 0.0, 1.0]), np.full((3, 3), np.inf)]
+)
 def test_singular_k_is_flagged(K):
     depth = render_ground(K0, 1.5, 0.0, 0.0)[None]
     r = dgc.dgc_scale(depth, K, 1.65)
@@ -428,7 +439,9 @@ def test_bad_options_raise():
 # Differentiable form.
 
 
-@pytest.mark.parametrize("kind, normal_grad", [("log_l1", False), ("log_l1", True), ("rel_l2", False)])
+@pytest.mark.parametrize(
+    "kind, normal_grad", [("log_l1", False), ("log_l1", True), ("rel_l2", False)]
+)
 def test_loss_value_and_scale_gradient(kind, normal_grad):
     cam_h = 1.2
     rel = jnp.asarray(render_ground(K0, cam_h, 1.0, 0.5)[None])
@@ -452,8 +465,13 @@ def test_loss_value_and_scale_gradient(kind, normal_grad):
 def test_loss_gradients_finite_on_random_input(weight_grad, normal_grad):
     rng = np.random.default_rng(0)
     ground = render_ground(K0, 1.5, 0.0, 0.0)
-    depth = np.stack([rng.uniform(0.5, 20.0, (H, W)), ground * rng.normal(1.0, 0.01, (H, W))]).astype(np.float32)
-    f = lambda d: dgc.dgc_scale_loss(d, K0, 1.65, weight_grad=weight_grad, normal_grad=normal_grad)[0]
+    depth = np.stack(
+        [rng.uniform(0.5, 20.0, (H, W)), ground * rng.normal(1.0, 0.01, (H, W))]
+    ).astype(np.float32)
+
+    def f(d):
+        return dgc.dgc_scale_loss(d, K0, 1.65, weight_grad=weight_grad, normal_grad=normal_grad)[0]
+
     loss, g = jax.jit(jax.value_and_grad(f))(jnp.asarray(depth))
     assert np.isfinite(float(loss))
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.abs(g).sum()) > 0
@@ -465,10 +483,15 @@ def test_scale_only_loss_gradient_is_a_uniform_relative_rescaling():
     rng = np.random.default_rng(4)
     rel = render_ground(K0, 1.2, 1.0, 0.5)
     rel = jnp.asarray((rel * np.exp(rng.normal(0, 0.01, rel.shape)))[None].astype(np.float32))
-    loss = lambda d, so: dgc.dgc_scale_loss(d, K0, 1.65, scale_only=so)[0]
+
+    def loss(d, so):
+        return dgc.dgc_scale_loss(d, K0, 1.65, scale_only=so)[0]
+
     assert float(loss(rel, True)) == pytest.approx(float(loss(rel, False)), rel=1e-6)
     eps = 1e-3
-    dl_dlogc = (float(loss(rel * math.exp(eps), False)) - float(loss(rel * math.exp(-eps), False))) / (2 * eps)
+    dl_dlogc = (
+        float(loss(rel * math.exp(eps), False)) - float(loss(rel * math.exp(-eps), False))
+    ) / (2 * eps)
     g = np.asarray(jax.grad(loss)(rel, True))
     want = dl_dlogc / (rel.size * np.asarray(rel))
     np.testing.assert_allclose(g, want, rtol=2e-2, atol=1e-12)

@@ -1,5 +1,6 @@
 """``dnet_jax.evaluate``: the protocol on closed-form scenes, the CLI's outputs and errors, and the
 synthetic test split (perfect prediction under gt and DGC scaling, object masks)."""
+
 import csv
 import json
 import subprocess
@@ -39,18 +40,31 @@ def test_gt_scaling_recovers_any_scale_and_matches_manual_protocol():
     # manual protocol, written out here: mask, median ratio, clip, metrics, mean over frames
     expected, ratios = [], []
     for g, p in zip(gt, rel):
-        t, b, l, r = (int(0.40810811 * 40), int(0.99189189 * 40), int(0.03594771 * 120), int(0.96405229 * 120))
+        t, b, lft, r = (
+            int(0.40810811 * 40),
+            int(0.99189189 * 40),
+            int(0.03594771 * 120),
+            int(0.96405229 * 120),
+        )
         m = np.zeros_like(g, bool)
-        m[t:b, l:r] = True
+        m[t:b, lft:r] = True
         m &= (g > 1e-3) & (g < 80)
         s = np.median(g[m]) / np.median(p[m])
         ratios.append(s)
         q = np.clip(p[m] * s, 1e-3, 80)
         d = g[m] - q
         ratio = np.maximum(g[m] / q, q / g[m])
-        expected.append([np.mean(np.abs(d) / g[m]), np.mean(d ** 2 / g[m]), np.sqrt(np.mean(d ** 2)),
-                         np.sqrt(np.mean((np.log(g[m]) - np.log(q)) ** 2)),
-                         np.mean(ratio < 1.25), np.mean(ratio < 1.25 ** 2), np.mean(ratio < 1.25 ** 3)])
+        expected.append(
+            [
+                np.mean(np.abs(d) / g[m]),
+                np.mean(d**2 / g[m]),
+                np.sqrt(np.mean(d**2)),
+                np.sqrt(np.mean((np.log(g[m]) - np.log(q)) ** 2)),
+                np.mean(ratio < 1.25),
+                np.mean(ratio < 1.25**2),
+                np.mean(ratio < 1.25**3),
+            ]
+        )
     np.testing.assert_allclose(res["mean_errors"], np.mean(expected, 0), rtol=1e-5)
     np.testing.assert_allclose([r["gt_scale"] for r in res["per_frame"]], ratios, rtol=1e-5)
     med = np.median(ratios)
@@ -61,8 +75,13 @@ def test_gt_scaling_recovers_any_scale_and_matches_manual_protocol():
 def test_disable_scaling_with_factor_and_no_crop():
     gt = np.full((1, 30, 40), 10.0)
     gt[0, 0, 0] = 0.0
-    res = E.evaluate_predictions(np.full((1, 15, 20), 1.0), gt, use_crop=False, scaling="disable",
-                                 pred_depth_scale_factor=5.0)
+    res = E.evaluate_predictions(
+        np.full((1, 15, 20), 1.0),
+        gt,
+        use_crop=False,
+        scaling="disable",
+        pred_depth_scale_factor=5.0,
+    )
     assert res["per_frame"][0]["num_pixels"] == 30 * 40 - 1  # D* > 0 only, no crop
     assert res["metrics"]["abs_rel"] == pytest.approx(0.5)  # |10 − 5| / 10
     assert res["metrics"]["a1"] == 0.0
@@ -96,7 +115,9 @@ def test_dgc_scaling_on_a_road_plane_recovers_metric_scale():
 
 def test_dgc_with_wrong_camera_height_is_off_by_its_ratio():
     depth = _road_scene()
-    res = E.evaluate_predictions(1.0 / depth[None], depth[None], scaling="dgc", cam_height=2 * CAM_HEIGHT)
+    res = E.evaluate_predictions(
+        1.0 / depth[None], depth[None], scaling="dgc", cam_height=2 * CAM_HEIGHT
+    )
     assert res["per_frame"][0]["dgc_scale"] == pytest.approx(2.0, rel=1e-4)
 
 
@@ -111,14 +132,18 @@ def test_drive_scope_gives_each_drive_the_median_of_its_frames_scales():
     disp = rel[:, None, None] / gt
     names = ["a 0 l", "a 1 l", "a 2 l", "b 0 l", "b 1 l"]
     dgc = E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="drive")
-    np.testing.assert_allclose([r["scale"] for r in dgc["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4)
+    np.testing.assert_allclose(
+        [r["scale"] for r in dgc["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4
+    )
     np.testing.assert_allclose([r["dgc_scale"] for r in dgc["per_frame"][:4]], rel[:4], rtol=1e-4)
     assert dgc["scale_scope"] == "drive"
     # the frames scaled by their drive's median are off by rel_i / 3: abs_rel |1 - 3/rel_i|
     assert dgc["per_frame"][0]["abs_rel"] == pytest.approx(0.5, rel=1e-3)
     assert dgc["per_frame"][1]["abs_rel"] < 1e-4 and dgc["per_frame"][3]["abs_rel"] < 1e-4
     gts = E.evaluate_predictions(disp, gt, scaling="gt", frame_names=names, scale_scope="drive")
-    np.testing.assert_allclose([r["scale"] for r in gts["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4)
+    np.testing.assert_allclose(
+        [r["scale"] for r in gts["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4
+    )
     frame = E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names)
     np.testing.assert_allclose([r["scale"] for r in frame["per_frame"][:4]], rel[:4], rtol=1e-4)
     with pytest.raises(E.EvalError, match="names"):
@@ -135,7 +160,9 @@ def test_object_masks_restrict_pixels():
     pred = gt * rng.lognormal(0, 0.1, gt.shape)
     corrupt = np.where(masks, pred, pred * rng.uniform(0.1, 10, gt.shape))
     a = E.evaluate_predictions(1 / pred, gt, use_crop=False, scaling="disable", object_masks=masks)
-    b = E.evaluate_predictions(1 / corrupt, gt, use_crop=False, scaling="disable", object_masks=masks)
+    b = E.evaluate_predictions(
+        1 / corrupt, gt, use_crop=False, scaling="disable", object_masks=masks
+    )
     np.testing.assert_allclose(a["mean_errors"], b["mean_errors"], rtol=1e-6)
     full = E.evaluate_predictions(1 / corrupt, gt, use_crop=False, scaling="disable")
     assert full["metrics"]["abs_rel"] > 2 * b["metrics"]["abs_rel"]  # the corruption is visible
@@ -155,14 +182,18 @@ def test_post_process_weights():
 
 def test_average_intrinsics_scaled_to_gt_resolution():
     K = E.average_intrinsics(375, 1242)
-    np.testing.assert_allclose(K, [[0.58 * 1242, 0, 0.5 * 1242], [0, 1.92 * 375, 0.5 * 375], [0, 0, 1]])
+    np.testing.assert_allclose(
+        K, [[0.58 * 1242, 0, 0.5 * 1242], [0, 1.92 * 375, 0.5 * 375], [0, 0, 1]]
+    )
 
 
 def test_evaluate_predictions_rejects_bad_shapes():
     with pytest.raises(E.EvalError, match="entries"):
         E.evaluate_predictions(np.ones((2, 8, 8)), [np.ones((8, 8))])
     with pytest.raises(E.EvalError, match="object mask"):
-        E.evaluate_predictions(np.ones((1, 8, 8)), [np.ones((8, 8))], object_masks=[np.ones((4, 4))])
+        E.evaluate_predictions(
+            np.ones((1, 8, 8)), [np.ones((8, 8))], object_masks=[np.ones((4, 4))]
+        )
     with pytest.raises(E.EvalError, match="scaling"):
         E.evaluate_predictions(np.ones((1, 8, 8)), [np.ones((8, 8))], scaling="median")
 
@@ -178,10 +209,13 @@ def eigen_split(tmp_path):
     splits = tmp_path / "splits"
     (splits / "eigen").mkdir(parents=True)
     (splits / "eigen" / "test_files.txt").write_text(
-        "".join(f"2011_09_26/2011_09_26_drive_0002_sync {i:010d} l\n" for i in range(3)))
+        "".join(f"2011_09_26/2011_09_26_drive_0002_sync {i:010d} l\n" for i in range(3))
+    )
     gt = [_road_scene(375, 1242) * (rng.uniform(size=(375, 1242)) < 0.3) for _ in range(3)]
     np.savez(splits / "eigen" / "gt_depths.npz", data=np.array(gt, dtype=object))
-    disps = np.stack([cv2.resize(1.0 / (_road_scene(375, 1242) / 4.0), (640, 192)) for _ in range(3)])
+    disps = np.stack(
+        [cv2.resize(1.0 / (_road_scene(375, 1242) / 4.0), (640, 192)) for _ in range(3)]
+    )
     np.save(tmp_path / "disps.npy", disps.astype(np.float32))
     return tmp_path
 
@@ -192,13 +226,27 @@ def _cli(argv):
 
 def test_cli_ext_disp_writes_json_csv_and_prints_reference_table(eigen_split, capsys):
     out = eigen_split / "out"
-    rc = _cli(["--eval_mono", "--eval_split", "eigen", "--data_path", str(eigen_split),
-               "--splits_dir", str(eigen_split / "splits"), "--ext_disp_to_eval",
-               str(eigen_split / "disps.npy"), "--out_dir", str(out), "--scaling", "gt"])
+    rc = _cli(
+        [
+            "--eval_mono",
+            "--eval_split",
+            "eigen",
+            "--data_path",
+            str(eigen_split),
+            "--splits_dir",
+            str(eigen_split / "splits"),
+            "--ext_disp_to_eval",
+            str(eigen_split / "disps.npy"),
+            "--out_dir",
+            str(out),
+            "--scaling",
+            "gt",
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     lines = text.splitlines()
-    header = next(i for i, l in enumerate(lines) if "abs_rel |" in l)
+    header = next(i for i, ln in enumerate(lines) if "abs_rel |" in ln)
     assert [h.strip() for h in lines[header].split("|")][:7] == list(M.METRIC_NAMES)
     printed = [float(v) for v in lines[header + 1].rstrip("\\").split("&")[1:]]
     assert "Scaling ratios | med:" in text
@@ -213,19 +261,34 @@ def test_cli_ext_disp_writes_json_csv_and_prints_reference_table(eigen_split, ca
     assert float(rows[0]["gt_scale"]) == pytest.approx(4.0, rel=0.02)
     assert rows[0]["dgc_valid"] in ("True", "False") and rows[0]["ground_ratio"] != ""
     # per-frame metrics average to the table
-    np.testing.assert_allclose(np.mean([float(r["abs_rel"]) for r in rows]), summary["metrics"]["abs_rel"])
+    np.testing.assert_allclose(
+        np.mean([float(r["abs_rel"]) for r in rows]), summary["metrics"]["abs_rel"]
+    )
 
 
 def test_cli_dgc_scaling_and_calib_intrinsics(eigen_split, capsys):
     from dnet_jax.data import kitti
+
     date = eigen_split / "2011_09_26"
     date.mkdir()
     # the drive's real K differs from the average one: f_y 2x the average at the gt size
     P = np.array([[0.58 * 1242, 0, 0.5 * 1242, 0], [0, 2 * 1.92 * 375, 0.5 * 375, 0], [0, 0, 1, 0]])
-    kitti.write_calib_file(date / "calib_cam_to_cam.txt", {"P_rect_02": P, "S_rect_02": [1242, 375]})
-    common = ["--eval_split", "eigen", "--data_path", str(eigen_split), "--splits_dir",
-              str(eigen_split / "splits"), "--ext_disp_to_eval", str(eigen_split / "disps.npy"),
-              "--scaling", "dgc", "--quiet"]
+    kitti.write_calib_file(
+        date / "calib_cam_to_cam.txt", {"P_rect_02": P, "S_rect_02": [1242, 375]}
+    )
+    common = [
+        "--eval_split",
+        "eigen",
+        "--data_path",
+        str(eigen_split),
+        "--splits_dir",
+        str(eigen_split / "splits"),
+        "--ext_disp_to_eval",
+        str(eigen_split / "disps.npy"),
+        "--scaling",
+        "dgc",
+        "--quiet",
+    ]
     assert _cli(common + ["--out_dir", str(eigen_split / "avg")]) == 0
     assert _cli(common + ["--out_dir", str(eigen_split / "cal"), "--dgc_intrinsics", "calib"]) == 0
     avg = json.loads((eigen_split / "avg" / "metrics.json").read_text())
@@ -237,17 +300,27 @@ def test_cli_dgc_scaling_and_calib_intrinsics(eigen_split, capsys):
     assert avg["metrics"]["abs_rel"] < 0.03
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--ext_disp_to_eval", "{d}/missing.npy"], "missing.npy"),
-    (["--ext_disp_to_eval", "{d}/bad.npy"], "(N, H, W)"),
-    (["--ext_disp_to_eval", "{d}/disps.npy", "--splits_dir", "{d}/nowhere"], "split file"),
-    (["--ext_disp_to_eval", "{d}/short.npy"], "predicted frames"),
-    (["--ext_disp_to_eval", "{d}/disps.npy", "--eval_mono", "--eval_stereo"], "exclusive"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--ext_disp_to_eval", "{d}/missing.npy"], "missing.npy"),
+        (["--ext_disp_to_eval", "{d}/bad.npy"], "(N, H, W)"),
+        (["--ext_disp_to_eval", "{d}/disps.npy", "--splits_dir", "{d}/nowhere"], "split file"),
+        (["--ext_disp_to_eval", "{d}/short.npy"], "predicted frames"),
+        (["--ext_disp_to_eval", "{d}/disps.npy", "--eval_mono", "--eval_stereo"], "exclusive"),
+    ],
+)
 def test_cli_bad_input_one_line_exit_2(eigen_split, capsys, argv, needle):
     np.save(eigen_split / "bad.npy", np.ones(5))
     np.save(eigen_split / "short.npy", np.ones((2, 8, 8), np.float32))
-    base = ["--eval_split", "eigen", "--data_path", str(eigen_split), "--splits_dir", str(eigen_split / "splits")]
+    base = [
+        "--eval_split",
+        "eigen",
+        "--data_path",
+        str(eigen_split),
+        "--splits_dir",
+        str(eigen_split / "splits"),
+    ]
     rc = _cli(base + [a.format(d=eigen_split) for a in argv])
     err = capsys.readouterr().err.strip()
     assert rc == 2
@@ -256,10 +329,25 @@ def test_cli_bad_input_one_line_exit_2(eigen_split, capsys, argv, needle):
 
 def test_cli_missing_gt_file_subprocess_no_traceback(eigen_split):
     (eigen_split / "splits" / "eigen" / "gt_depths.npz").unlink()
-    p = subprocess.run([sys.executable, "-m", "dnet_jax.evaluate", "--eval_split", "eigen",
-                        "--data_path", str(eigen_split), "--splits_dir", str(eigen_split / "splits"),
-                        "--ext_disp_to_eval", str(eigen_split / "disps.npy"), "--no_dgc_report"],
-                       capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.evaluate",
+            "--eval_split",
+            "eigen",
+            "--data_path",
+            str(eigen_split),
+            "--splits_dir",
+            str(eigen_split / "splits"),
+            "--ext_disp_to_eval",
+            str(eigen_split / "disps.npy"),
+            "--no_dgc_report",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and "gt_depths.npz" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
@@ -272,12 +360,30 @@ def test_cli_benchmark_pngs_and_save_disps(tmp_path):
     disps = np.full((2, 96, 320), 0.5, np.float32)
     disps[1] = 0.01  # 5.4 / 0.01 = 540 m, clipped to 80
     np.save(tmp_path / "d.npy", disps)
-    rc = _cli(["--eval_stereo", "--eval_split", "benchmark", "--data_path", str(tmp_path), "--splits_dir",
-               str(splits), "--ext_disp_to_eval", str(tmp_path / "d.npy"), "--out_dir", str(tmp_path / "o"),
-               "--save_pred_disps", "--quiet"])
+    rc = _cli(
+        [
+            "--eval_stereo",
+            "--eval_split",
+            "benchmark",
+            "--data_path",
+            str(tmp_path),
+            "--splits_dir",
+            str(splits),
+            "--ext_disp_to_eval",
+            str(tmp_path / "d.npy"),
+            "--out_dir",
+            str(tmp_path / "o"),
+            "--save_pred_disps",
+            "--quiet",
+        ]
+    )
     assert rc == 0
-    png0 = cv2.imread(str(tmp_path / "o" / "benchmark_predictions" / "0000000000.png"), cv2.IMREAD_UNCHANGED)
-    png1 = cv2.imread(str(tmp_path / "o" / "benchmark_predictions" / "0000000001.png"), cv2.IMREAD_UNCHANGED)
+    png0 = cv2.imread(
+        str(tmp_path / "o" / "benchmark_predictions" / "0000000000.png"), cv2.IMREAD_UNCHANGED
+    )
+    png1 = cv2.imread(
+        str(tmp_path / "o" / "benchmark_predictions" / "0000000001.png"), cv2.IMREAD_UNCHANGED
+    )
     assert png0.dtype == np.uint16 and png0.shape == (352, 1216)
     assert np.all(png0 == int(5.4 / 0.5 * 256)) and np.all(png1 == 80 * 256)
     np.testing.assert_array_equal(np.load(tmp_path / "o" / "disps_benchmark_split.npy"), disps)
@@ -291,14 +397,33 @@ def test_eval_eigen_to_benchmark_reindexes(eigen_split, capsys):
     np.save(splits / "benchmark" / "eigen_to_benchmark_ids.npy", np.array([2, 0]))
     gt = np.array([np.full((20, 30), 10.0), np.full((20, 30), 20.0)], dtype=object)
     np.savez(splits / "eigen_benchmark" / "gt_depths.npz", data=gt)
-    disps = np.stack([np.full((10, 15), 1 / 20.0), np.full((10, 15), 1 / 99.0), np.full((10, 15), 1 / 10.0)])
+    disps = np.stack(
+        [np.full((10, 15), 1 / 20.0), np.full((10, 15), 1 / 99.0), np.full((10, 15), 1 / 10.0)]
+    )
     np.save(eigen_split / "e.npy", disps.astype(np.float32))
-    rc = _cli(["--eval_split", "eigen", "--eval_eigen_to_benchmark", "--data_path", str(eigen_split),
-               "--splits_dir", str(splits), "--ext_disp_to_eval", str(eigen_split / "e.npy"),
-               "--scaling", "disable", "--out_dir", str(eigen_split / "o"), "--quiet"])
+    rc = _cli(
+        [
+            "--eval_split",
+            "eigen",
+            "--eval_eigen_to_benchmark",
+            "--data_path",
+            str(eigen_split),
+            "--splits_dir",
+            str(splits),
+            "--ext_disp_to_eval",
+            str(eigen_split / "e.npy"),
+            "--scaling",
+            "disable",
+            "--out_dir",
+            str(eigen_split / "o"),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     summary = json.loads((eigen_split / "o" / "metrics.json").read_text())
-    assert summary["metrics"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)  # frames 2, 0 match gt 10, 20
+    assert summary["metrics"]["abs_rel"] == pytest.approx(
+        0.0, abs=1e-6
+    )  # frames 2, 0 match gt 10, 20
 
 
 # ----------------------------------------------------------------------------------------------
@@ -308,11 +433,12 @@ def test_eval_eigen_to_benchmark_reindexes(eigen_split, capsys):
 @pytest.fixture(scope="module")
 def syn(tmp_path_factory):
     from dnet_jax.data import synthetic
+
     root = tmp_path_factory.mktemp("synthetic")
     synthetic.ensure_dataset(root, drives=2, frames=4, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().split()
-    lines = [" ".join(lines[i:i + 3]) for i in range(0, len(lines), 3)]
-    truth = [synthetic.load_truth(root, l.split()[0], int(l.split()[1])) for l in lines]
+    lines = [" ".join(lines[i : i + 3]) for i in range(0, len(lines), 3)]
+    truth = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
     return {"root": root, "lines": lines, "truth": truth}
 
 
@@ -328,10 +454,22 @@ def _perfect_disps(truth, rel):
 def _run_syn(syn, tmp_path, disps, *extra):
     np.save(tmp_path / "d.npy", disps)
     out = tmp_path / "out"
-    rc = _cli(["--data_path", str(syn["root"]), "--ext_disp_to_eval", str(tmp_path / "d.npy"),
-               "--out_dir", str(out), "--quiet", *extra])
+    rc = _cli(
+        [
+            "--data_path",
+            str(syn["root"]),
+            "--ext_disp_to_eval",
+            str(tmp_path / "d.npy"),
+            "--out_dir",
+            str(out),
+            "--quiet",
+            *extra,
+        ]
+    )
     assert rc == 0
-    return json.loads((out / "metrics.json").read_text()), list(csv.DictReader(open(out / "per_frame.csv")))
+    return json.loads((out / "metrics.json").read_text()), list(
+        csv.DictReader(open(out / "per_frame.csv"))
+    )
 
 
 def test_synthetic_perfect_prediction_gt_scaling(syn, tmp_path):
@@ -348,8 +486,9 @@ def test_synthetic_perfect_prediction_gt_scaling(syn, tmp_path):
 
 def test_synthetic_perfect_prediction_dgc_scaling(syn, tmp_path):
     rel = np.linspace(3.0, 0.3, len(syn["lines"]))
-    summary, rows = _run_syn(syn, tmp_path, _perfect_disps(syn["truth"], rel), "--scaling", "dgc",
-                             "--cam_height", "1.65")
+    summary, rows = _run_syn(
+        syn, tmp_path, _perfect_disps(syn["truth"], rel), "--scaling", "dgc", "--cam_height", "1.65"
+    )
     ratios = np.array([float(r["ground_ratio"]) for r in rows])
     # the ground ratio DGC reports is close to the renderer's road-pixel ratio
     np.testing.assert_allclose(ratios, [t["ground_ratio"] for t in syn["truth"]], atol=0.05)
@@ -364,12 +503,20 @@ def test_synthetic_perfect_prediction_dgc_scaling(syn, tmp_path):
 
 def test_synthetic_object_metrics_use_only_masked_pixels(syn, tmp_path):
     from dnet_jax.data import synthetic
-    masks = [synthetic.load_object_mask(syn["root"], l.split()[0], int(l.split()[1])) > 0 for l in syn["lines"]]
+
+    masks = [
+        synthetic.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
+        for ln in syn["lines"]
+    ]
     assert sum(m.sum() for m in masks) > 0
     rng = np.random.default_rng(5)
     good = _perfect_disps(syn["truth"], [1.0] * len(masks))
-    good = good * rng.lognormal(0, 0.1, good.shape).astype(np.float32)  # imperfect, so metrics are non-trivial
-    bad = np.where(np.stack(masks), good, good * rng.uniform(0.05, 20, good.shape)).astype(np.float32)
+    good = good * rng.lognormal(0, 0.1, good.shape).astype(
+        np.float32
+    )  # imperfect, so metrics are non-trivial
+    bad = np.where(np.stack(masks), good, good * rng.uniform(0.05, 20, good.shape)).astype(
+        np.float32
+    )
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     (tmp_path / "c").mkdir()
@@ -381,14 +528,28 @@ def test_synthetic_object_metrics_use_only_masked_pixels(syn, tmp_path):
         assert a["metrics"][k] == pytest.approx(b["metrics"][k], rel=1e-9), k
     assert full["metrics"]["abs_rel"] > 3 * b["metrics"]["abs_rel"]  # the corruption is there
     crop = M.crop_mask(64, 192)
-    expected = [int((m & crop & (t["depth"] > 1e-3) & (t["depth"] < 80)).sum()) for m, t in zip(masks, syn["truth"])]
+    expected = [
+        int((m & crop & (t["depth"] > 1e-3) & (t["depth"] < 80)).sum())
+        for m, t in zip(masks, syn["truth"])
+    ]
     assert [int(r["num_pixels"]) for r in rows] == expected
 
 
 def test_synthetic_missing_object_mask_dir_entry(syn, tmp_path, capsys):
     np.save(tmp_path / "d.npy", _perfect_disps(syn["truth"], [1.0] * len(syn["lines"])))
-    rc = _cli(["--data_path", str(syn["root"]), "--ext_disp_to_eval", str(tmp_path / "d.npy"), "--eval_object",
-               "--object_mask_dir", str(tmp_path / "nomasks"), "--out_dir", str(tmp_path / "o")])
+    rc = _cli(
+        [
+            "--data_path",
+            str(syn["root"]),
+            "--ext_disp_to_eval",
+            str(tmp_path / "d.npy"),
+            "--eval_object",
+            "--object_mask_dir",
+            str(tmp_path / "nomasks"),
+            "--out_dir",
+            str(tmp_path / "o"),
+        ]
+    )
     assert rc == 2
     assert "object mask" in capsys.readouterr().err
 
@@ -400,7 +561,10 @@ def random_weights(tmp_path_factory):
     import jax.numpy as jnp
     from dnet_jax.models import DepthNet
     from dnet_jax.weights import save_weights
-    abstract = jax.eval_shape(DepthNet(18, True).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3)))
+
+    abstract = jax.eval_shape(
+        DepthNet(18, True).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))
+    )
     rng = np.random.default_rng(0)
 
     def fill(path, leaf):
@@ -414,9 +578,21 @@ def random_weights(tmp_path_factory):
 
     variables = jax.tree_util.tree_map_with_path(fill, abstract)
     path = tmp_path_factory.mktemp("w") / "weights"
-    save_weights(path, {"depth": variables, "pose": None,
-                        "meta": {"num_layers": 18, "dcp": True, "height": 64, "width": 192,
-                                 "use_stereo": False, "pose": None}})
+    save_weights(
+        path,
+        {
+            "depth": variables,
+            "pose": None,
+            "meta": {
+                "num_layers": 18,
+                "dcp": True,
+                "height": 64,
+                "width": 192,
+                "use_stereo": False,
+                "pose": None,
+            },
+        },
+    )
     return path, variables
 
 
@@ -425,25 +601,40 @@ def test_network_predictions_and_post_process(syn, random_weights, tmp_path):
     from dnet_jax.data.kitti import KITTIRAWDataset
     from dnet_jax.geometry import disp_to_depth
     from dnet_jax.models import DepthNet
+
     path, variables = random_weights
-    base = ["--data_path", str(syn["root"]), "--load_weights_folder", str(path), "--batch_size", "3",
-            "--save_pred_disps", "--quiet"]
+    base = [
+        "--data_path",
+        str(syn["root"]),
+        "--load_weights_folder",
+        str(path),
+        "--batch_size",
+        "3",
+        "--save_pred_disps",
+        "--quiet",
+    ]
     assert _cli(base + ["--post_process", "--no_eval", "--out_dir", str(tmp_path / "pp")]) == 0
     assert _cli(base + ["--out_dir", str(tmp_path / "plain")]) == 0
     pp = np.load(tmp_path / "pp" / "disps_synthetic_split.npy")
     plain = np.load(tmp_path / "plain" / "disps_synthetic_split.npy")
     # independent forward pass on the split's images
-    ds = KITTIRAWDataset(syn["root"], syn["lines"], 64, 192, frame_ids=(0,), num_scales=1, load_depth=False)
+    ds = KITTIRAWDataset(
+        syn["root"], syn["lines"], 64, 192, frame_ids=(0,), num_scales=1, load_depth=False
+    )
     imgs = np.stack([ds[i]["color_0"][0] for i in range(len(ds))])
     net = DepthNet(18, True)
-    fwd = jax.jit(lambda x: disp_to_depth(net.apply(variables, x, train=False)[0][0], 0.1, 100.0)[0][..., 0])
+    fwd = jax.jit(
+        lambda x: disp_to_depth(net.apply(variables, x, train=False)[0][0], 0.1, 100.0)[0][..., 0]
+    )
     d = np.asarray(fwd(imgs))
     d_flip = np.asarray(fwd(imgs[:, :, ::-1]))[:, :, ::-1]
     np.testing.assert_allclose(plain, d, rtol=1e-4)
     x = np.linspace(0, 1, 192)
     m_l = 1 - np.clip(20 * (x - 0.05), 0, 1)
     m_r = m_l[::-1]
-    np.testing.assert_allclose(pp, m_r * d + m_l * d_flip + (1 - m_l - m_r) * 0.5 * (d + d_flip), rtol=1e-4)
+    np.testing.assert_allclose(
+        pp, m_r * d + m_l * d_flip + (1 - m_l - m_r) * 0.5 * (d + d_flip), rtol=1e-4
+    )
     summary = json.loads((tmp_path / "plain" / "metrics.json").read_text())
     assert summary["num_evaluated"] == len(syn["lines"])
     assert summary["settings"]["load_weights_folder"] == str(path)

@@ -1,4 +1,5 @@
 """Pose evaluation: Monodepth2's snippet ATE (aligned) and the DGC metric ATE (no alignment)."""
+
 import functools
 import json
 import subprocess
@@ -38,7 +39,9 @@ def _inv_rigid(T):
 
 def _positions(local):
     """Independent: C_k = L_0 ⋯ L_{k−1} by reduce, positions = translations."""
-    return np.stack([functools.reduce(np.matmul, local[:k], np.eye(4))[:3, 3] for k in range(len(local) + 1)])
+    return np.stack(
+        [functools.reduce(np.matmul, local[:k], np.eye(4))[:3, 3] for k in range(len(local) + 1)]
+    )
 
 
 def _ate_numpy(gt, pred, align=True):
@@ -56,7 +59,9 @@ def test_local_poses_are_relative_motions():
         np.testing.assert_allclose(L[i], _inv_rigid(G[i + 1]) @ G[i], atol=1e-12)
         # L_i maps a point of camera i into camera i+1
         p_world = np.array([1.0, -2.0, 7.0, 1.0])
-        np.testing.assert_allclose(L[i] @ (_inv_rigid(G[i]) @ p_world), _inv_rigid(G[i + 1]) @ p_world, atol=1e-9)
+        np.testing.assert_allclose(
+            L[i] @ (_inv_rigid(G[i]) @ p_world), _inv_rigid(G[i + 1]) @ p_world, atol=1e-9
+        )
 
 
 def test_snippet_xyz_and_compute_ate_match_independent_numpy():
@@ -68,7 +73,9 @@ def test_snippet_xyz_and_compute_ate_match_independent_numpy():
         gt = rng.normal(size=(5, 3)) * 3
         pred = rng.normal(size=(5, 3)) * rng.uniform(0.1, 10)
         assert EP.compute_ate(gt, pred) == pytest.approx(_ate_numpy(gt, pred), rel=1e-9, abs=1e-12)
-        assert EP.compute_ate(gt, pred, align_scale=False) == pytest.approx(_ate_numpy(gt, pred, False), rel=1e-9)
+        assert EP.compute_ate(gt, pred, align_scale=False) == pytest.approx(
+            _ate_numpy(gt, pred, False), rel=1e-9
+        )
     with pytest.raises(ValueError):
         EP.compute_ate(np.zeros((5, 3)), np.zeros((4, 3)))
 
@@ -77,10 +84,15 @@ def test_snippets_follow_monodepth2_slicing():
     G = _trajectory(12, seed=4)
     gt = EP.local_poses(G)
     rng = np.random.default_rng(2)
-    pred = EP.scale_translations(gt, 1.0) + rng.normal(0, 0.02, gt.shape) * np.r_[np.ones(3), 0][None, :, None]
+    pred = (
+        EP.scale_translations(gt, 1.0)
+        + rng.normal(0, 0.02, gt.shape) * np.r_[np.ones(3), 0][None, :, None]
+    )
     ates = EP.snippet_ates(pred, gt)
     assert len(ates) == len(gt)  # one snippet per frame pair; the last ones are shorter
-    expect = [_ate_numpy(_positions(gt[i:i + 4]), _positions(pred[i:i + 4])) for i in range(len(gt))]
+    expect = [
+        _ate_numpy(_positions(gt[i : i + 4]), _positions(pred[i : i + 4])) for i in range(len(gt))
+    ]
     np.testing.assert_allclose(ates, expect, rtol=1e-9, atol=1e-12)
     assert np.all(ates[:-1] > 0)
 
@@ -102,7 +114,10 @@ def test_pure_scale_error_aligned_zero_metric_nonzero():
     r = EP.evaluate_trajectory(pred, gt, metric_scales=np.ones(len(gt)))
     assert r["ate_aligned"]["mean"] == pytest.approx(0, abs=1e-9)
     assert r["alignment_scale_median"] == pytest.approx(1 / s, rel=1e-9)
-    expect = [abs(s - 1) * np.linalg.norm(_positions(gt[i:i + 4])) / (len(gt[i:i + 4]) + 1) for i in range(len(gt))]
+    expect = [
+        abs(s - 1) * np.linalg.norm(_positions(gt[i : i + 4])) / (len(gt[i : i + 4]) + 1)
+        for i in range(len(gt))
+    ]
     assert r["ate_metric"]["mean"] == pytest.approx(np.mean(expect), rel=1e-9)
     assert r["ate_metric"]["mean"] > 0.1
     # the right metric scale (what DGC should recover) makes the metric ATE vanish too
@@ -146,7 +161,9 @@ def _random_variables(module, x, rng):
         if "var" in name or "scale" in name:
             return np.ones(leaf.shape, np.float32)
         if "kernel" in name:
-            return (rng.standard_normal(leaf.shape) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))).astype(np.float32)
+            return (
+                rng.standard_normal(leaf.shape) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
+            ).astype(np.float32)
         return np.zeros(leaf.shape, np.float32)
 
     return jax.tree_util.tree_map_with_path(fill, abstract)
@@ -159,24 +176,56 @@ def syn_and_weights(tmp_path_factory):
     from dnet_jax.data import synthetic
     from dnet_jax.models import DepthNet, PoseNet
     from dnet_jax.weights import save_weights
+
     root = tmp_path_factory.mktemp("syn")
     synthetic.generate(root, drives=1, frames=6, height=64, width=192, workers=1)
     rng = np.random.default_rng(0)
     depth = _random_variables(DepthNet(18, True), jnp.zeros((1, 64, 64, 3)), rng)
     pose = _random_variables(PoseNet("separate_resnet", 18, 2, 2), jnp.zeros((1, 64, 64, 6)), rng)
     path = tmp_path_factory.mktemp("w") / "weights"
-    pose_meta = {"pose_model_type": "separate_resnet", "num_layers": 18, "num_input_frames": 2,
-                 "num_frames_to_predict_for": 2}
-    save_weights(path, {"depth": depth, "pose": pose, "meta": {"num_layers": 18, "dcp": True, "height": 64,
-                                                              "width": 192, "use_stereo": False, "pose": pose_meta}})
+    pose_meta = {
+        "pose_model_type": "separate_resnet",
+        "num_layers": 18,
+        "num_input_frames": 2,
+        "num_frames_to_predict_for": 2,
+    }
+    save_weights(
+        path,
+        {
+            "depth": depth,
+            "pose": pose,
+            "meta": {
+                "num_layers": 18,
+                "dcp": True,
+                "height": 64,
+                "width": 192,
+                "use_stereo": False,
+                "pose": pose_meta,
+            },
+        },
+    )
     return root, path
 
 
 def test_cli_synthetic_with_dgc(syn_and_weights, tmp_path, capsys):
     root, weights = syn_and_weights
     out = tmp_path / "o"
-    rc = EP.main(["--load_weights_folder", str(weights), "--data_path", str(root), "--eval_split", "synthetic",
-                  "--dgc", "--batch_size", "4", "--out_dir", str(out), "--quiet"])
+    rc = EP.main(
+        [
+            "--load_weights_folder",
+            str(weights),
+            "--data_path",
+            str(root),
+            "--eval_split",
+            "synthetic",
+            "--dgc",
+            "--batch_size",
+            "4",
+            "--out_dir",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "Trajectory error:" in printed and "Metric trajectory error" in printed
@@ -190,17 +239,34 @@ def test_cli_synthetic_with_dgc(syn_and_weights, tmp_path, capsys):
     np.testing.assert_allclose(poses[:, 3], np.tile([0, 0, 0, 1], (5, 1)), atol=1e-6)
     # recompute the aligned ATE from the saved poses and the dataset's truth
     from dnet_jax.data import synthetic
+
     folder = (root / "splits" / "synthetic" / "test_files.txt").read_text().split()[0]
     G = np.stack([synthetic.load_truth(root, folder, f)["pose"] for f in range(6)])
-    ates = [_ate_numpy(_positions(EP.local_poses(G)[i:i + 4]), _positions(poses[i:i + 4].astype(np.float64)))
-            for i in range(5)]
+    ates = [
+        _ate_numpy(
+            _positions(EP.local_poses(G)[i : i + 4]),
+            _positions(poses[i : i + 4].astype(np.float64)),
+        )
+        for i in range(5)
+    ]
     assert res["ate_aligned"]["mean"] == pytest.approx(np.mean(ates), rel=1e-4)
 
 
 def test_cli_bad_input_one_line_exit_2(syn_and_weights, tmp_path):
     root, _ = syn_and_weights
-    p = subprocess.run([sys.executable, "-m", "dnet_jax.evaluate_pose", "--load_weights_folder",
-                        str(tmp_path / "nothing"), "--data_path", str(root)], capture_output=True, text=True)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.evaluate_pose",
+            "--load_weights_folder",
+            str(tmp_path / "nothing"),
+            "--data_path",
+            str(root),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert "nothing" in p.stderr

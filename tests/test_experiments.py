@@ -1,4 +1,5 @@
 """The paper's experiment scripts on a tiny synthetic set, with near-exact depth as the prediction."""
+
 import csv
 import json
 import statistics
@@ -21,10 +22,11 @@ def syn(tmp_path_factory):
     """2 drives x 8 frames at 64x192; test = the last drive. Prediction = exact depth x c_i, with a
     vertical tilt on odd frames (so DGC's scale is off there) and sky far away."""
     from dnet_jax.data import synthetic
+
     root = tmp_path_factory.mktemp("syn")
     synthetic.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
-    truth = [synthetic.load_truth(root, l.split()[0], int(l.split()[1]))["depth"] for l in lines]
+    truth = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1]))["depth"] for ln in lines]
     rng = np.random.default_rng(0)
     c = rng.uniform(0.2, 5.0, len(truth))
     v = np.arange(64, dtype=np.float64)[:, None] / 63.0
@@ -45,8 +47,17 @@ def _rows(csv_path):
 
 def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path, capsys):
     out = tmp_path / "fig"
-    rc = fig_ground_ratio.main(["--data_path", str(syn["root"]), "--ext_disp_to_eval", str(syn["disps"]),
-                                "--out_dir", str(out), "--quiet"])
+    rc = fig_ground_ratio.main(
+        [
+            "--data_path",
+            str(syn["root"]),
+            "--ext_disp_to_eval",
+            str(syn["disps"]),
+            "--out_dir",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     assert "Wrote" in capsys.readouterr().out
     png = out / "fig_ground_ratio.png"
@@ -57,8 +68,12 @@ def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path,
 
     # recompute the bins from the CSV, independently: bin index by searchsorted, median by statistics
     ratio = np.array([float(r["ground_ratio"]) for r in rows])
-    err = [abs(float(r["dgc_scale"]) - float(r["gt_scale"])) / float(r["gt_scale"]) if r["dgc_scale"] else None
-           for r in rows]
+    err = [
+        abs(float(r["dgc_scale"]) - float(r["gt_scale"])) / float(r["gt_scale"])
+        if r["dgc_scale"]
+        else None
+        for r in rows
+    ]
     edges = [summary["bins"][0]["lo"]] + [b["hi"] for b in summary["bins"]]
     assert edges[1] == pytest.approx(0.0103)
     idx = np.minimum(np.searchsorted(edges, ratio, side="right") - 1, len(edges) - 2)
@@ -72,7 +87,9 @@ def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path,
         else:
             assert b["median_abs_scale_error"] is None
     above = [e for e, r in zip(err, ratio) if r > 0.0103 and e is not None]
-    assert summary["above_threshold"]["median_abs_scale_error"] == pytest.approx(statistics.median(above), rel=1e-9)
+    assert summary["above_threshold"]["median_abs_scale_error"] == pytest.approx(
+        statistics.median(above), rel=1e-9
+    )
 
     # and the numbers mean something: the GT scale is the prediction's 1/c, and DGC is right on
     # untilted frames with enough ground, wrong on the tilted ones
@@ -86,13 +103,28 @@ def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path,
 
 def test_dgc_better_fractions_match_per_frame_csvs(syn, tmp_path):
     out = tmp_path / "better"
-    assert table_dgc_better.main(["--data_path", str(syn["root"]), "--ext_disp_to_eval", str(syn["disps"]),
-                                  "--out_dir", str(out), "--quiet"]) == 0
+    assert (
+        table_dgc_better.main(
+            [
+                "--data_path",
+                str(syn["root"]),
+                "--ext_disp_to_eval",
+                str(syn["disps"]),
+                "--out_dir",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "table_dgc_better.json").read_text())
     gt = _rows(summary["ours"]["GT"]["per_frame_csv"])
     dgc = _rows(summary["ours"]["DGC"]["per_frame_csv"])
     for m, lower in (("abs_rel", True), ("rmse", True), ("a1", False)):
-        wins = sum((float(d[m]) < float(g[m])) if lower else (float(d[m]) > float(g[m])) for g, d in zip(gt, dgc))
+        wins = sum(
+            (float(d[m]) < float(g[m])) if lower else (float(d[m]) > float(g[m]))
+            for g, d in zip(gt, dgc)
+        )
         got = summary["ours"]["all_frames"][m]
         assert got["better"] == wins and got["n"] == len(gt)
         assert got["fraction"] == pytest.approx(wins / len(gt))
@@ -110,11 +142,15 @@ def test_fractions_count_ties_apart():
 
 
 def test_bad_inputs_one_line_exit_2(syn, tmp_path, capsys):
-    rc = paper_eval.run_script(fig_ground_ratio.main, ["--data_path", str(syn["root"]), "--bins", "0.5,0.1",
-                                                        "--out_dir", str(tmp_path)])
+    rc = paper_eval.run_script(
+        fig_ground_ratio.main,
+        ["--data_path", str(syn["root"]), "--bins", "0.5,0.1", "--out_dir", str(tmp_path)],
+    )
     assert rc == 2 and "--bins" in capsys.readouterr().err
-    rc = paper_eval.run_script(fig_ground_ratio.main, ["--load_weights_folder", str(tmp_path / "none"),
-                                                        "--out_dir", str(tmp_path)])
+    rc = paper_eval.run_script(
+        fig_ground_ratio.main,
+        ["--load_weights_folder", str(tmp_path / "none"), "--out_dir", str(tmp_path)],
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "none does not exist" in err and len(err.strip().splitlines()) == 1
 
@@ -123,13 +159,30 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
     import table_absolute
     import table_object
     from dnet_jax.data import synthetic
+
     out = tmp_path / "abs"
-    assert table_absolute.main(["--data_path", str(syn["root"]), "--ext_disp_to_eval", str(syn["disps"]),
-                                "--out_dir", str(out), "--quiet"]) == 0
+    assert (
+        table_absolute.main(
+            [
+                "--data_path",
+                str(syn["root"]),
+                "--ext_disp_to_eval",
+                str(syn["disps"]),
+                "--out_dir",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "table_absolute.json").read_text())
     gt_rows = _rows(res["ours"]["GT"]["per_frame_csv"])
-    assert res["ours"]["GT"]["metrics"]["abs_rel"] == pytest.approx(np.mean([float(r["abs_rel"]) for r in gt_rows]))
-    assert max(float(r["abs_rel"]) for r in gt_rows[::2]) < 1e-3  # untilted frames: exact up to scale
+    assert res["ours"]["GT"]["metrics"]["abs_rel"] == pytest.approx(
+        np.mean([float(r["abs_rel"]) for r in gt_rows])
+    )
+    assert (
+        max(float(r["abs_rel"]) for r in gt_rows[::2]) < 1e-3
+    )  # untilted frames: exact up to scale
     assert res["paper"]["DNet (DGC)"]["abs_rel"] == 0.118 and res["synthetic"] is True
     dgc_rows = _rows(res["ours"]["DGC"]["per_frame_csv"])
     sel = [float(r["abs_rel"]) for r in dgc_rows if float(r["ground_ratio"]) > 0.0103]
@@ -138,14 +191,35 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
 
     # object table: the "baseline" disparities differ from the "dcp" ones only outside the car masks
     lines = (syn["root"] / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
-    masks = np.stack([synthetic.load_object_mask(syn["root"], l.split()[0], int(l.split()[1])) > 0 for l in lines])
+    masks = np.stack(
+        [
+            synthetic.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
+            for ln in lines
+        ]
+    )
     assert masks.any()
     good = np.load(syn["disps"])
-    bad = np.where(masks, good, good * np.random.default_rng(1).uniform(0.5, 2.0, good.shape)).astype(np.float32)
+    bad = np.where(
+        masks, good, good * np.random.default_rng(1).uniform(0.5, 2.0, good.shape)
+    ).astype(np.float32)
     np.save(tmp_path / "bad.npy", bad)
     out = tmp_path / "obj"
-    assert table_object.main(["--data_path", str(syn["root"]), "--baseline_ext_disp", str(tmp_path / "bad.npy"),
-                              "--dcp_ext_disp", str(syn["disps"]), "--out_dir", str(out), "--quiet"]) == 0
+    assert (
+        table_object.main(
+            [
+                "--data_path",
+                str(syn["root"]),
+                "--baseline_ext_disp",
+                str(tmp_path / "bad.npy"),
+                "--dcp_ext_disp",
+                str(syn["disps"]),
+                "--out_dir",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     obj = json.loads((out / "table_object.json").read_text())
     assert obj["object_only"] is True
     b, d = obj["ours"]["baseline"]["metrics"], obj["ours"]["dcp"]["metrics"]
@@ -162,17 +236,26 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
 
 def test_table_object_on_kitti_needs_masks(tmp_path, capsys):
     import table_object
-    rc = paper_eval.run_script(table_object.main, ["--eval_split", "eigen", "--data_path", str(tmp_path)])
+
+    rc = paper_eval.run_script(
+        table_object.main, ["--eval_split", "eigen", "--data_path", str(tmp_path)]
+    )
     assert rc == 2 and "--object_mask_dir" in capsys.readouterr().err
 
 
 def test_speed_table_reports_absent_or_failing_benchmarks(tmp_path, monkeypatch):
     import table_speed
+
     assert "not available" in table_speed.call_benchmark("no_such_benchmark_module", [])["error"]
-    (tmp_path / "fake_bench_ok.py").write_text("import json\ndef main(argv):\n    print('warming up')\n"
-                                               "    print(json.dumps({'argv': argv, 'latency_ms': {'1': 3.5}}))\n"
-                                               "    return 0\n")
+    (tmp_path / "fake_bench_ok.py").write_text(
+        "import json\ndef main(argv):\n    print('warming up')\n"
+        "    print(json.dumps({'argv': argv, 'latency_ms': {'1': 3.5}}))\n"
+        "    return 0\n"
+    )
     (tmp_path / "fake_bench_bad.py").write_text("def main(argv):\n    raise RuntimeError('boom')\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    assert table_speed.call_benchmark("fake_bench_ok", ["--x", "1"]) == {"argv": ["--x", "1"], "latency_ms": {"1": 3.5}}
+    assert table_speed.call_benchmark("fake_bench_ok", ["--x", "1"]) == {
+        "argv": ["--x", "1"],
+        "latency_ms": {"1": 3.5},
+    }
     assert "RuntimeError: boom" in table_speed.call_benchmark("fake_bench_bad", [])["error"]

@@ -1,4 +1,5 @@
 """Property tests of dnet_jax.geometry against closed forms and independent numpy code."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,7 +83,7 @@ def test_translation_shifts_fronto_parallel_plane_by_f_t_over_z(seed, du, dv, z)
     # Interior: target pixels whose shifted position stays inside the source image.
     vs = slice(max(0, -dv), H - max(0, dv))
     us = slice(max(0, -du), W - max(0, du))
-    expect = src[:, max(0, dv):H + min(0, dv), max(0, du):W + min(0, du)]
+    expect = src[:, max(0, dv) : H + min(0, dv), max(0, du) : W + min(0, du)]
     np.testing.assert_allclose(warped[:, vs, us], expect, atol=5e-4)
 
 
@@ -155,14 +156,21 @@ def test_bilinear_sample_matches_grid_sample_border_align_corners(seed, integer_
     rng = np.random.default_rng(seed)
     image = rng.uniform(-1.0, 1.0, (B, H, W, 3)).astype(np.float32)
     # Coordinates well outside the image on every side, and (sometimes) exactly on pixel centres/edges.
-    pix = np.stack([rng.uniform(-6.0, W + 5.0, (B, 7, 9)), rng.uniform(-6.0, H + 5.0, (B, 7, 9))], -1)
+    pix = np.stack(
+        [rng.uniform(-6.0, W + 5.0, (B, 7, 9)), rng.uniform(-6.0, H + 5.0, (B, 7, 9))], -1
+    )
     if integer_coords:
         pix = np.round(pix)
         pix[:, 0, 0] = (W - 1, H - 1)
         pix[:, 0, 1] = (0, 0)
     pix = pix.astype(np.float32)
-    grid = np.stack([2 * pix[..., 0].astype(np.float64) / (W - 1) - 1,
-                     2 * pix[..., 1].astype(np.float64) / (H - 1) - 1], -1)
+    grid = np.stack(
+        [
+            2 * pix[..., 0].astype(np.float64) / (W - 1) - 1,
+            2 * pix[..., 1].astype(np.float64) / (H - 1) - 1,
+        ],
+        -1,
+    )
     expect = grid_sample_border_align_corners_np(image.astype(np.float64), grid)
     np.testing.assert_allclose(np.asarray(_sample(image, pix)), expect, atol=1e-5)
 
@@ -218,8 +226,9 @@ def test_transformation_from_parameters_and_its_inverse(v, t):
 
 
 def test_rot_from_axisangle_gradient_is_finite_at_zero():
-    grad = jax.grad(lambda a: jnp.sum(G.transformation_from_parameters(a, jnp.ones(3), invert=True)))(
-        jnp.zeros(3))
+    grad = jax.grad(
+        lambda a: jnp.sum(G.transformation_from_parameters(a, jnp.ones(3), invert=True))
+    )(jnp.zeros(3))
     assert np.all(np.isfinite(np.asarray(grad)))
 
 
@@ -289,8 +298,9 @@ def test_every_function_jits_and_matches_eager():
         eager = jax.tree.leaves(fn(*args))
         jitted = jax.tree.leaves(jax.jit(fn, static_argnums=static)(*args))
         for a, b in zip(eager, jitted):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5,
-                                       err_msg=fn.__name__)
+            np.testing.assert_allclose(
+                np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5, err_msg=fn.__name__
+            )
 
 
 def test_warp_gradients_are_finite():
@@ -304,6 +314,8 @@ def test_warp_gradients_are_finite():
 
     grads = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(
         rng.uniform(1, 10, (B, H, W, 1)).astype(np.float32),
-        rng.normal(0, 0.05, (B, 3)).astype(np.float32), rng.normal(0, 0.3, (B, 3)).astype(np.float32))
+        rng.normal(0, 0.05, (B, 3)).astype(np.float32),
+        rng.normal(0, 0.3, (B, 3)).astype(np.float32),
+    )
     for g in grads:
         assert np.all(np.isfinite(np.asarray(g)))

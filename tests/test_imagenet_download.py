@@ -4,6 +4,7 @@ into the cache, sha256-prefix-checked, and an offline machine fails with one lin
 A stdlib HTTP server on 127.0.0.1 (ephemeral port, in a thread) serves small fake files; the
 truth the tests compare against is hashlib of the served bytes and the server's request count.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -56,8 +57,9 @@ class Server:
 
         self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/models/"
-        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05},
-                                       daemon=True)
+        self.thread = threading.Thread(
+            target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True
+        )
         self.thread.start()
 
     def close(self):
@@ -109,9 +111,13 @@ def one_error_line(exc: BaseException) -> str:
 
 def test_torchvision_file_names_carry_their_hash_prefix():
     assert convert.IMAGENET_BASE_URL == "https://download.pytorch.org/models/"
-    assert convert.IMAGENET_FILES == {18: "resnet18-f37072fd.pth", 34: "resnet34-b627a593.pth",
-                                      50: "resnet50-0676ba61.pth", 101: "resnet101-63fe2227.pth",
-                                      152: "resnet152-394f9c45.pth"}
+    assert convert.IMAGENET_FILES == {
+        18: "resnet18-f37072fd.pth",
+        34: "resnet34-b627a593.pth",
+        50: "resnet50-0676ba61.pth",
+        101: "resnet101-63fe2227.pth",
+        152: "resnet152-394f9c45.pth",
+    }
     assert download.sha256_matches("f37072fd" + "0" * 56, "f37072fd")
     assert not download.sha256_matches("f37072fe" + "0" * 56, "f37072fd")
     with pytest.raises(ValueError, match="8 to 64 hex"):
@@ -181,8 +187,9 @@ def test_timeout_one_line_and_no_file(server, monkeypatch, tmp_path):
     cache = tmp_path / "cache"
     t0 = time.monotonic()
     with pytest.raises(FileNotFoundError) as e:
-        convert.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=False,
-                                       timeout=0.3)
+        convert.fetch_imagenet_weights(
+            18, cache_dir=cache, base_url=server.url, progress=False, timeout=0.3
+        )
     assert time.monotonic() - t0 < 1.9  # gave up before the server answered
     assert "timed out" in one_error_line(e.value)
     assert list(cache.iterdir()) == []
@@ -197,7 +204,9 @@ def test_truncated_body_leaves_no_partial_file(server, tmp_path):
     assert list(dest.parent.iterdir()) == []
     # the same bytes in full, against the full 64-hex pin
     server.short.clear()
-    assert download.fetch(server.url + "blob.bin", dest, hashlib.sha256(PAYLOAD).hexdigest()) == dest
+    assert (
+        download.fetch(server.url + "blob.bin", dest, hashlib.sha256(PAYLOAD).hexdigest()) == dest
+    )
     assert dest.read_bytes() == PAYLOAD and sorted(dest.parent.iterdir()) == [dest]
 
 
@@ -207,8 +216,10 @@ def test_default_weights_init_pretrained_for_kitti_scratch_for_synthetic(refused
     assert train.imagenet_weights_path(Config.from_args([])) is None  # no download tried
     assert Config.from_args(["--dataset", "kitti"]).resolved_weights_init == "pretrained"
     assert Config.from_args(["--dataset", "kitti_odom"]).resolved_weights_init == "pretrained"
-    assert Config.from_args(["--dataset", "kitti", "--weights_init", "scratch"]).resolved_weights_init \
+    assert (
+        Config.from_args(["--dataset", "kitti", "--weights_init", "scratch"]).resolved_weights_init
         == "scratch"
+    )
     assert Config.from_args(["--weights_init", "pretrained"]).resolved_weights_init == "pretrained"
 
 
@@ -216,17 +227,38 @@ def test_train_offline_exits_2_with_one_line(refused_url, monkeypatch, tmp_path,
     """``--dataset kitti`` (pretrained by default) with no file and no network: exit 2 at start-up,
     before any network is built, with one line naming --imagenet_weights."""
     from dnet_jax.data import synthetic
-    data = synthetic.generate(tmp_path / "kitti_like", drives=2, frames=4, height=64, width=192,
-                              seed=3, workers=1)
+
+    data = synthetic.generate(
+        tmp_path / "kitti_like", drives=2, frames=4, height=64, width=192, seed=3, workers=1
+    )
     monkeypatch.setenv(IMAGENET_URL_ENV, refused_url)
     monkeypatch.setenv(IMAGENET_CACHE_ENV, str(tmp_path / "cache"))
     built = []
     import dnet_jax.networks
+
     monkeypatch.setattr(dnet_jax.networks, "Networks", lambda *a, **k: built.append(1))
     t0 = time.monotonic()
-    rc = train.main(["--dataset", "kitti", "--data_path", str(data), "--split", "synthetic",
-                     "--splits_dir", str(Path(data) / "splits"), "--height", "64", "--width", "192",
-                     "--batch_size", "2", "--log_dir", str(tmp_path / "logs"), "--no_progress"])
+    rc = train.main(
+        [
+            "--dataset",
+            "kitti",
+            "--data_path",
+            str(data),
+            "--split",
+            "synthetic",
+            "--splits_dir",
+            str(Path(data) / "splits"),
+            "--height",
+            "64",
+            "--width",
+            "192",
+            "--batch_size",
+            "2",
+            "--log_dir",
+            str(tmp_path / "logs"),
+            "--no_progress",
+        ]
+    )
     elapsed = time.monotonic() - t0
     err = capsys.readouterr().err
     assert rc == 2, err
@@ -234,7 +266,9 @@ def test_train_offline_exits_2_with_one_line(refused_url, monkeypatch, tmp_path,
     lines = [line for line in err.strip().splitlines() if line.strip()]
     assert sum(line.startswith("error:") for line in lines) == 1, err
     last = lines[-1]
-    assert last.startswith("error: --weights_init pretrained: no ImageNet weights for resnet18"), last
+    assert last.startswith("error: --weights_init pretrained: no ImageNet weights for resnet18"), (
+        last
+    )
     assert "--imagenet_weights" in last and "--weights_init scratch" in last and "refused" in last
     assert built == [] and elapsed < 60, (built, elapsed)
     assert list((tmp_path / "cache").iterdir()) == []

@@ -1,4 +1,5 @@
 """The importable inference API and ``python -m dnet_jax.predict``."""
+
 from __future__ import annotations
 
 import re
@@ -17,7 +18,9 @@ H, W = 64, 192
 
 @pytest.fixture(scope="module")
 def variables():
-    return jax.jit(DepthNet(18, True).init)(jax.random.PRNGKey(0), np.zeros((1, H, W, 3), np.float32))
+    return jax.jit(DepthNet(18, True).init)(
+        jax.random.PRNGKey(0), np.zeros((1, H, W, 3), np.float32)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +32,13 @@ def test_matches_direct_forward_and_uint8_equals_float(predictor, variables):
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
     out = predictor(img)
-    disps, _ = DepthNet(18, True).apply(variables, img[None].astype(np.float32) / 255.0, train=False)
+    disps, _ = DepthNet(18, True).apply(
+        variables, img[None].astype(np.float32) / 255.0, train=False
+    )
     np.testing.assert_allclose(np.asarray(out["disp"]), np.asarray(disps[0]), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(out["depth"]),
-                               np.asarray(disp_to_depth(disps[0], 0.1, 100.0)[1]), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(out["depth"]), np.asarray(disp_to_depth(disps[0], 0.1, 100.0)[1]), rtol=1e-5
+    )
     out_f = predictor(img.astype(np.float32) / 255.0)
     np.testing.assert_allclose(np.asarray(out_f["disp"]), np.asarray(out["disp"]), atol=1e-6)
 
@@ -51,13 +57,22 @@ def test_metric_depth_is_scale_times_relative(predictor):
     K = np.array([[0.58 * W, 0, W / 2], [0, 1.92 * H, H / 2], [0, 0, 1]], np.float32)
     out = predictor(img, K=K, cam_height=1.65)
     res = out["dgc"]
-    assert np.isfinite(np.asarray(res.scale)).all() and np.isfinite(np.asarray(out["depth_metric"])).all()
-    np.testing.assert_allclose(np.asarray(out["depth_metric"]),
-                               np.asarray(out["depth"]) * float(res.scale[0]), rtol=1e-6)
+    assert (
+        np.isfinite(np.asarray(res.scale)).all()
+        and np.isfinite(np.asarray(out["depth_metric"])).all()
+    )
+    np.testing.assert_allclose(
+        np.asarray(out["depth_metric"]), np.asarray(out["depth"]) * float(res.scale[0]), rtol=1e-6
+    )
 
 
-@pytest.mark.parametrize("shape,needle", [((100, 300, 3), "height 100 is not a multiple of 32 (nearest: 96 or 128)"),
-                                          ((64, 300, 3), "width 300 is not a multiple of 32 (nearest: 288 or 320)")])
+@pytest.mark.parametrize(
+    "shape,needle",
+    [
+        ((100, 300, 3), "height 100 is not a multiple of 32 (nearest: 96 or 128)"),
+        ((64, 300, 3), "width 300 is not a multiple of 32 (nearest: 288 or 320)"),
+    ],
+)
 def test_size_not_multiple_of_32_is_a_clear_error(predictor, shape, needle):
     with pytest.raises(ValueError, match=re.escape(needle)):
         predictor(np.zeros(shape, np.uint8))
@@ -84,20 +99,35 @@ def test_export_round_trip(predictor):
 def test_predict_cli_on_synthetic_image(tmp_path, capsys):
     from dnet_jax import predict
     from dnet_jax.data import synthetic
+
     root = synthetic.generate(tmp_path / "syn", drives=1, frames=3, height=96, width=320, seed=5)
     img = sorted(root.glob("*/*/image_02/data/*.jpg"))[0]
     out_dir = tmp_path / "out"
-    rc = predict.main(["--image_path", str(img), "--height", str(H), "--width", str(W),
-                       "--out_dir", str(out_dir), "--no_progress"])
+    rc = predict.main(
+        [
+            "--image_path",
+            str(img),
+            "--height",
+            str(H),
+            "--width",
+            str(W),
+            "--out_dir",
+            str(out_dir),
+            "--no_progress",
+        ]
+    )
     assert rc == 0
     h0, w0 = cv2.imread(str(img)).shape[:2]
     png = cv2.imread(str(out_dir / f"{img.stem}_disp.png"))
     assert png.shape == (h0, w0, 3)
     depth = np.load(out_dir / f"{img.stem}_depth.npy")
     assert depth.shape == (h0, w0) and depth.dtype == np.float32 and np.isfinite(depth).all()
-    line = [l for l in capsys.readouterr().out.splitlines() if l.startswith("frame=")][0]
-    m = re.fullmatch(r"frame=(\S+) scale=([0-9.eE+-]+) ground_ratio=([0-9.eE+-]+) valid=(True|False) "
-                     r"units=(m|relative)", line)
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("frame=")][0]
+    m = re.fullmatch(
+        r"frame=(\S+) scale=([0-9.eE+-]+) ground_ratio=([0-9.eE+-]+) valid=(True|False) "
+        r"units=(m|relative)",
+        line,
+    )
     assert m and m.group(1) == img.stem
     assert 0.0 <= float(m.group(3)) <= 1.0
     assert (m.group(4) == "True") == (m.group(5) == "m")
@@ -105,12 +135,33 @@ def test_predict_cli_on_synthetic_image(tmp_path, capsys):
 
 def test_predict_cli_unreadable_image(tmp_path, capsys):
     from dnet_jax import predict
+
     bad = tmp_path / "bad.jpg"
     bad.write_bytes(b"\xff\xd8\xff\xe0 truncated")
-    assert predict.main(["--image_path", str(bad), "--height", str(H), "--width", str(W), "--no_progress"]) == 2
+    assert (
+        predict.main(
+            ["--image_path", str(bad), "--height", str(H), "--width", str(W), "--no_progress"]
+        )
+        == 2
+    )
     assert "cannot read image" in capsys.readouterr().err
     good = tmp_path / "good.png"
     cv2.imwrite(str(good), np.zeros((H, W, 3), np.uint8))
-    assert predict.main(["--image_path", str(tmp_path), "--height", str(H), "--width", str(W),
-                         "--no_progress", "--skip_bad", "--out_dir", str(tmp_path / "o")]) == 0
+    assert (
+        predict.main(
+            [
+                "--image_path",
+                str(tmp_path),
+                "--height",
+                str(H),
+                "--width",
+                str(W),
+                "--no_progress",
+                "--skip_bad",
+                "--out_dir",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
     assert "skipped 1 unreadable image" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """verify_readable: every damage to an OCDBT item that makes orbax's restore fail is found first,
 synchronously, with the item named; an intact item passes and restores to the saved arrays."""
+
 from __future__ import annotations
 
 import os
@@ -30,8 +31,10 @@ def _copy(saved, tmp_path):
 
 
 def _data_files(item):
-    return sorted((p for p in item.rglob("*") if p.is_file() and p.parent.name == "d"),
-                  key=lambda p: p.stat().st_size)
+    return sorted(
+        (p for p in item.rglob("*") if p.is_file() and p.parent.name == "d"),
+        key=lambda p: p.stat().st_size,
+    )
 
 
 def test_intact_item_passes_and_restores(saved, tmp_path):

@@ -1,5 +1,6 @@
 """Tests of dnet_jax.losses: per-pixel terms against independent numpy code, properties, and the
 multi-scale total against closed forms."""
+
 import functools
 
 import jax
@@ -10,7 +11,7 @@ from hypothesis import strategies as st
 from numpy.lib.stride_tricks import sliding_window_view
 
 from dnet_jax import losses as L
-from dnet_jax.geometry import disp_to_depth, transformation_from_parameters
+from dnet_jax.geometry import transformation_from_parameters
 
 PROP = settings(max_examples=20, deadline=None, derandomize=True)
 seeds = st.integers(0, 2**31 - 1)
@@ -49,13 +50,15 @@ def smoothness_np(disp, img):
         d = disp[b, ..., 0] / (disp[b, ..., 0].mean() + 1e-7)
         gray_dx = np.abs(np.diff(img[b], axis=1)).mean(-1)
         gray_dy = np.abs(np.diff(img[b], axis=0)).mean(-1)
-        total += (np.abs(np.diff(d, axis=1)) * np.exp(-gray_dx)).sum() / (disp.shape[0] * gray_dx.size) \
-            + (np.abs(np.diff(d, axis=0)) * np.exp(-gray_dy)).sum() / (disp.shape[0] * gray_dy.size)
+        total += (np.abs(np.diff(d, axis=1)) * np.exp(-gray_dx)).sum() / (
+            disp.shape[0] * gray_dx.size
+        ) + (np.abs(np.diff(d, axis=0)) * np.exp(-gray_dy)).sum() / (disp.shape[0] * gray_dy.size)
     return total
 
 
 def resize_bilinear_half_pixel_np(x, out_h, out_w):
     """torch F.interpolate(bilinear, align_corners=False), separably, on (B, h, w, C)."""
+
     def axis_weights(n_in, n_out):
         src = np.maximum((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0.0)
         i0 = np.minimum(np.floor(src).astype(int), n_in - 1)
@@ -65,6 +68,7 @@ def resize_bilinear_half_pixel_np(x, out_h, out_w):
         M[np.arange(n_out), i0] += 1 - lam
         M[np.arange(n_out), i1] += lam
         return M
+
     My, Mx = axis_weights(x.shape[1], out_h), axis_weights(x.shape[2], out_w)
     return np.einsum("ph,bhwc,qw->bpqc", My, x.astype(np.float64), Mx)
 
@@ -88,9 +92,11 @@ def test_ssim_matches_numpy_windowed_statistics(seed):
 @pytest.mark.parametrize("h,w", [(2, 3), (3, 4), (4, 5), (5, 2), (9, 13)])
 def test_box3_reflect_vjp_is_the_transpose_of_the_numpy_operator(h, w):
     """The hand-written VJP of the SSIM local mean equals Aᵀg, A built column by column in numpy."""
+
     def box_np(img):  # (h, w) -> (h, w): 3x3 mean of the reflection-padded image
         p = np.pad(img, 1, mode="reflect")
-        return sum(p[u:u + h, v:v + w] for u in range(3) for v in range(3)) / 9.0
+        return sum(p[u : u + h, v : v + w] for u in range(3) for v in range(3)) / 9.0
+
     A = np.stack([box_np(e.reshape(h, w)).ravel() for e in np.eye(h * w)], axis=1)  # y = A x
     rng = np.random.default_rng(h * 31 + w)
     x = rng.normal(size=(1, h, w, 1)).astype(np.float32)
@@ -121,8 +127,11 @@ def test_photometric_error_formula_and_no_ssim(seed):
     expect = 0.85 * ssim_np(a, b).mean(-1, keepdims=True) + 0.15 * l1
     np.testing.assert_allclose(np.asarray(_pe(a, b)), expect, atol=2e-5)
     np.testing.assert_allclose(np.asarray(_pe(a, b, no_ssim=True)), l1, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(_pe(a, b, alpha=0.5)),
-                               0.5 * ssim_np(a, b).mean(-1, keepdims=True) + 0.5 * l1, atol=2e-5)
+    np.testing.assert_allclose(
+        np.asarray(_pe(a, b, alpha=0.5)),
+        0.5 * ssim_np(a, b).mean(-1, keepdims=True) + 0.5 * l1,
+        atol=2e-5,
+    )
     np.testing.assert_allclose(np.asarray(_pe(a, a)), 0.0, atol=1e-6)
 
 
@@ -251,7 +260,9 @@ def test_avg_reprojection_takes_means_before_the_minimum(seed):
 def test_upsample_bilinear_is_torch_align_corners_false(factor):
     x = images(np.random.default_rng(factor), (2, 4, 6, 1))
     got = np.asarray(jax.jit(L.upsample_bilinear, static_argnums=(1, 2))(x, 4 * factor, 6 * factor))
-    np.testing.assert_allclose(got, resize_bilinear_half_pixel_np(x, 4 * factor, 6 * factor), atol=1e-6)
+    np.testing.assert_allclose(
+        got, resize_bilinear_half_pixel_np(x, 4 * factor, 6 * factor), atol=1e-6
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,7 +284,11 @@ def downsample_np(x, s):
         return x
     k = 2**s
     sh = x.shape
-    return x.reshape(sh[:-3] + (sh[-3] // k, k, sh[-2] // k, k, sh[-1])).mean(axis=(-4, -2)).astype(np.float32)
+    return (
+        x.reshape(sh[:-3] + (sh[-3] // k, k, sh[-2] // k, k, sh[-1]))
+        .mean(axis=(-4, -2))
+        .astype(np.float32)
+    )
 
 
 def pyramid(x, scales):
@@ -305,8 +320,13 @@ def test_total_weights_photometric_by_v_s_and_smoothness_by_lambda_w_s(full_res)
     disp = images(rng, (TB, TH, TW, 1), 0.05, 0.95)
     disps, colors = pyramid(disp, ALL), pyramid(frames, ALL)
     lam = 0.1  # large enough that the smoothness weighting shows in the total
-    cfg = L.LossConfig(scales=ALL, no_ssim=True, disable_automasking=True, full_res_multiscale=full_res,
-                       disparity_smoothness=lam)
+    cfg = L.LossConfig(
+        scales=ALL,
+        no_ssim=True,
+        disable_automasking=True,
+        full_res_multiscale=full_res,
+        disparity_smoothness=lam,
+    )
     loss, aux = _total(disps, colors, poses, intrinsics(), None, config=cfg)
     ls = np.array([smoothness_np(disps[i], colors[i][:, 0]) for i in range(4)])
     np.testing.assert_allclose(np.asarray(aux["photometric"]), c, rtol=1e-4)
@@ -314,21 +334,22 @@ def test_total_weights_photometric_by_v_s_and_smoothness_by_lambda_w_s(full_res)
     w = 0.5 ** np.arange(4)
     expect = ((c * w.sum() if not full_res else 4 * c) + lam * (w * ls).sum()) / 4
     assert float(loss) == pytest.approx(expect, rel=1e-4)
-    np.testing.assert_allclose(np.asarray(aux["per_scale"]),
-                               (w if not full_res else 1.0) * c + lam * w * ls, rtol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(aux["per_scale"]), (w if not full_res else 1.0) * c + lam * w * ls, rtol=1e-4
+    )
 
 
 def shifted_plane_batch(rng, du, disp_value):
     """Fronto-parallel textured plane at the depth of ``disp_value``; frame −1 is the target moved
     by +du pixels (content at u appears at u + du), frame +1 by −du, with the matching translations."""
     target = images(rng, (TB, TH, TW, 3))
-    src_m = np.roll(target, du, axis=2)   # src_m(u) = target(u − du)
+    src_m = np.roll(target, du, axis=2)  # src_m(u) = target(u − du)
     src_p = np.roll(target, -du, axis=2)  # src_p(u) = target(u + du)
     frames = np.stack([target, src_m, src_p], axis=1)
     z = 1.0 / (1 / 100.0 + (1 / 0.1 - 1 / 100.0) * disp_value)
     f = intrinsics()[0, 0, 0]
     poses = np.tile(np.eye(4, dtype=np.float32), (TB, 2, 1, 1))
-    poses[:, 0, 0, 3] = du * z / f    # warped(u) = src_m(u + du) = target(u)
+    poses[:, 0, 0, 3] = du * z / f  # warped(u) = src_m(u + du) = target(u)
     poses[:, 1, 0, 3] = -du * z / f
     return frames, poses
 
@@ -344,7 +365,9 @@ def test_known_translation_warps_each_source_with_its_own_pose():
     np.testing.assert_allclose(warped[:, 0, :, interior], frames[:, 0, :, interior], atol=1e-4)
     np.testing.assert_allclose(warped[:, 1, :, interior], frames[:, 0, :, interior], atol=1e-4)
     for wrong in (0.5 * d, 2.0 * d):
-        wrong_loss, _ = _total((np.full_like(disp, wrong),), (frames,), poses, intrinsics(), None, config=cfg)
+        wrong_loss, _ = _total(
+            (np.full_like(disp, wrong),), (frames,), poses, intrinsics(), None, config=cfg
+        )
         assert float(loss) < 0.5 * float(wrong_loss)
 
 
@@ -353,9 +376,16 @@ def test_both_forms_agree_at_a_single_scale():
     disp = images(np.random.default_rng(8), (TB, TH, TW, 1), 0.05, 0.2)
     cfg = L.LossConfig(scales=(0,), disable_automasking=True, return_warped=True)
     a, _ = _total((disp,), (frames,), poses, intrinsics(), None, config=cfg)
-    b, _ = _total((disp,), (frames,), poses, intrinsics(), None,
-                  config=L.LossConfig(scales=(0,), disable_automasking=True, return_warped=True,
-                                      full_res_multiscale=True))
+    b, _ = _total(
+        (disp,),
+        (frames,),
+        poses,
+        intrinsics(),
+        None,
+        config=L.LossConfig(
+            scales=(0,), disable_automasking=True, return_warped=True, full_res_multiscale=True
+        ),
+    )
     assert float(a) == pytest.approx(float(b), rel=1e-6)
 
 
@@ -414,7 +444,9 @@ def test_total_loss_jits_and_has_finite_gradients(loss_and_grad):
     disp = images(rng, (1, TH, TW, 1), 0.05, 0.95)
     aa = rng.normal(0, 0.02, (1, 2, 3)).astype(np.float32)
     tr = rng.normal(0, 0.1, (1, 2, 3)).astype(np.float32)
-    (value, aux), grads = loss_and_grad(pyramid(disp, ALL), pyramid(frames, ALL), aa, tr, jax.random.key(0))
+    (value, aux), grads = loss_and_grad(
+        pyramid(disp, ALL), pyramid(frames, ALL), aa, tr, jax.random.key(0)
+    )
     assert np.isfinite(float(value)) and float(value) > 0
     assert aux["photometric"].shape == aux["smoothness"].shape == (4,)
     assert aux["automask"].shape == (1, TH, TW, 1)
@@ -430,8 +462,9 @@ def test_static_scene_identity_pose_has_zero_photometric_term(loss_and_grad):
     frames = np.repeat(images(rng, (1, 1, TH, TW, 3)), 3, axis=1)
     disp = images(rng, (1, TH, TW, 1), 0.05, 0.95)
     zeros = np.zeros((1, 2, 3), np.float32)
-    (value, aux), (g_disp, _, g_tr) = loss_and_grad(pyramid(disp, ALL), pyramid(frames, ALL), zeros,
-                                                           zeros, jax.random.key(1))
+    (value, aux), (g_disp, _, g_tr) = loss_and_grad(
+        pyramid(disp, ALL), pyramid(frames, ALL), zeros, zeros, jax.random.key(1)
+    )
     assert np.all(np.abs(np.asarray(aux["photometric"])) < 1e-4)
     assert np.all(np.asarray(aux["smoothness"]) > 0)
     # The axis-angle gradient is left out here: see test_geometry's xfail on the zero axis-angle.
@@ -454,8 +487,14 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="disps has 1 entries"):
         L.total_loss(disps[:1], colors, poses, K, key, config=cfg)
     with pytest.raises(ValueError, match="H/2"):
-        L.total_loss((disps[0], disps[0][:, :8, :16]), (colors[0], colors[0][:, :, :8, :16]), poses, K, key,
-                     config=cfg)
+        L.total_loss(
+            (disps[0], disps[0][:, :8, :16]),
+            (colors[0], colors[0][:, :, :8, :16]),
+            poses,
+            K,
+            key,
+            config=cfg,
+        )
     with pytest.raises(ValueError, match="key"):
         L.total_loss(disps, colors, poses, K, None, config=cfg)
     with pytest.raises(ValueError, match="no entry for scale"):
@@ -466,7 +505,6 @@ def test_bad_inputs_raise_clear_errors():
         L.LossConfig(min_depth=0.0)
     with pytest.raises(ValueError, match="scale 0"):
         L.LossConfig(scales=(1, 2), full_res_multiscale=True)
-
 
 
 def test_mappings_by_scale_and_keyword_overrides_are_accepted():

@@ -1,4 +1,5 @@
 """The depth metrics against an independent loop-based numpy implementation, and the crop."""
+
 import math
 
 import numpy as np
@@ -46,8 +47,11 @@ def test_masked_jnp_errors_match_numpy():
     pred = (gt * rng.lognormal(0.0, 0.3, gt.shape)).astype(np.float32)
     mask = rng.uniform(size=gt.shape) < 0.6
     got = np.asarray(metrics.masked_errors(gt, pred, mask))
-    np.testing.assert_allclose(got, _reference_errors(gt[mask].astype(np.float64),
-                                                       pred[mask].astype(np.float64)), rtol=2e-5)
+    np.testing.assert_allclose(
+        got,
+        _reference_errors(gt[mask].astype(np.float64), pred[mask].astype(np.float64)),
+        rtol=2e-5,
+    )
 
 
 def test_garg_crop_indices_at_kitti_size():
@@ -63,11 +67,11 @@ def test_garg_crop_indices_at_kitti_size():
 
 def test_valid_mask_eigen_and_other_splits():
     gt = np.zeros((375, 1242))
-    gt[200, 100] = 5.0      # inside the crop, valid
-    gt[200, 10] = 5.0       # outside the crop (left)
-    gt[100, 100] = 5.0      # outside the crop (top)
-    gt[300, 300] = 85.0     # beyond MAX_DEPTH
-    gt[300, 301] = 5e-4     # below MIN_DEPTH
+    gt[200, 100] = 5.0  # inside the crop, valid
+    gt[200, 10] = 5.0  # outside the crop (left)
+    gt[100, 100] = 5.0  # outside the crop (top)
+    gt[300, 300] = 85.0  # beyond MAX_DEPTH
+    gt[300, 301] = 5e-4  # below MIN_DEPTH
     eigen = metrics.valid_mask(gt, use_crop=True)
     assert np.argwhere(eigen).tolist() == [[200, 100]]
     other = metrics.valid_mask(gt, use_crop=False)
@@ -93,4 +97,12 @@ def test_format_table_matches_reference_layout():
     text = metrics.format_table([0.1, 0.2, 3.0, 0.25, 0.9, 0.95, 0.99])
     header, values = text.splitlines()
     assert [h.strip() for h in header.split("|")][:7] == list(metrics.METRIC_NAMES)
-    assert [float(v) for v in values.rstrip("\\").split("&")[1:]] == [0.1, 0.2, 3.0, 0.25, 0.9, 0.95, 0.99]
+    assert [float(v) for v in values.rstrip("\\").split("&")[1:]] == [
+        0.1,
+        0.2,
+        3.0,
+        0.25,
+        0.9,
+        0.95,
+        0.99,
+    ]

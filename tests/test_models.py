@@ -1,5 +1,6 @@
 """Networks: shapes and channel counts, DCP wiring, BatchNorm modes, pose decoder against a
 numpy re-implementation, and rigid poses from the pose nets."""
+
 from __future__ import annotations
 
 import jax
@@ -7,8 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dnet_jax.models import (DepthNet, PoseDecoder, PoseNet, ResnetEncoder, num_ch_enc,
-                             num_pose_frames)
+from dnet_jax.models import (
+    DepthNet,
+    PoseDecoder,
+    PoseNet,
+    ResnetEncoder,
+    num_ch_enc,
+    num_pose_frames,
+)
 from dnet_jax.models.depth_decoder import reflect_pad1, upsample_nearest2x
 
 H, W = 64, 192
@@ -41,8 +48,15 @@ def depth_run(request):
     variables = random_variables(net, x, False)
     fwd = jax.jit(lambda v: net.apply(v, x, False))
     disps, feats = fwd(variables)
-    return {"dcp": request.param, "variables": variables, "disps": disps, "feats": feats, "x": x,
-            "net": net, "fwd": fwd}
+    return {
+        "dcp": request.param,
+        "variables": variables,
+        "disps": disps,
+        "feats": feats,
+        "x": x,
+        "net": net,
+        "fwd": fwd,
+    }
 
 
 def test_encoder_feature_shapes(depth_run):
@@ -54,7 +68,7 @@ def test_disparities_shapes_and_range(depth_run):
     assert len(depth_run["disps"]) == 4
     for s, d in enumerate(depth_run["disps"]):
         d = np.asarray(d)
-        assert d.shape == (2, H // 2 ** s, W // 2 ** s, 1)
+        assert d.shape == (2, H // 2**s, W // 2**s, 1)
         assert np.all((d > 0) & (d < 1))
 
 
@@ -69,7 +83,7 @@ def test_decoder_channels_follow_design(depth_run):
             assert f"dcpconv_{s}" not in p
             assert p[f"dispconv_{s}"]["kernel"].shape == (3, 3, c_dec, 1)
     assert p["upconv_1_1"]["kernel"].shape == (3, 3, 32 + 64, 32)  # skip from f0
-    assert p["upconv_0_1"]["kernel"].shape == (3, 3, 16, 16)       # no skip at full resolution
+    assert p["upconv_0_1"]["kernel"].shape == (3, 3, 16, 16)  # no skip at full resolution
 
 
 def test_dcp_coarse_reduction_reaches_every_scale(depth_run):
@@ -77,9 +91,14 @@ def test_dcp_coarse_reduction_reaches_every_scale(depth_run):
     dispconv_3 changes disp_3 only (each scale predicts from its own features)."""
     v = jax.tree_util.tree_map(lambda a: a, depth_run["variables"])
     name = "dcpconv_3" if depth_run["dcp"] else "dispconv_3"
-    v["params"]["decoder"][name] = jax.tree_util.tree_map(lambda a: a + 1.0, v["params"]["decoder"][name])
+    v["params"]["decoder"][name] = jax.tree_util.tree_map(
+        lambda a: a + 1.0, v["params"]["decoder"][name]
+    )
     disps, _ = depth_run["fwd"](v)
-    changed = [np.abs(np.asarray(disps[s]) - np.asarray(depth_run["disps"][s])).max() > 1e-6 for s in range(4)]
+    changed = [
+        np.abs(np.asarray(disps[s]) - np.asarray(depth_run["disps"][s])).max() > 1e-6
+        for s in range(4)
+    ]
     assert changed == ([True] * 4 if depth_run["dcp"] else [False, False, False, True])
 
 
@@ -90,11 +109,21 @@ def test_batchnorm_train_uses_and_updates_batch_statistics():
     feats, upd = jax.jit(lambda v: enc.apply(v, x, True, mutable=["batch_stats"]))(v)
     # bn1 running stats after one step: 0.9 · (0, 1) + 0.1 · (batch mean, batch var) of conv1's output
     k = v["params"]["conv1"]["kernel"]
-    y = np.asarray(jax.lax.conv_general_dilated((x - 0.45) / 0.225, k, (2, 2), ((3, 3), (3, 3)),
-                                                dimension_numbers=("NHWC", "HWIO", "NHWC")))
-    np.testing.assert_allclose(upd["batch_stats"]["bn1"]["mean"], 0.1 * y.mean(axis=(0, 1, 2)),
-                               rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(upd["batch_stats"]["bn1"]["var"], 0.9 + 0.1 * y.var(axis=(0, 1, 2)), rtol=1e-4)
+    y = np.asarray(
+        jax.lax.conv_general_dilated(
+            (x - 0.45) / 0.225,
+            k,
+            (2, 2),
+            ((3, 3), (3, 3)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+    )
+    np.testing.assert_allclose(
+        upd["batch_stats"]["bn1"]["mean"], 0.1 * y.mean(axis=(0, 1, 2)), rtol=1e-4, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        upd["batch_stats"]["bn1"]["var"], 0.9 + 0.1 * y.var(axis=(0, 1, 2)), rtol=1e-4
+    )
     # in training f0 = ReLU((y − batch mean) / sqrt(batch var + eps) + β)   (scale 1)
     beta = np.asarray(v["params"]["bn1"]["bias"])
     f0 = np.maximum((y - y.mean(axis=(0, 1, 2))) / np.sqrt(y.var(axis=(0, 1, 2)) + 1e-5) + beta, 0)
@@ -102,9 +131,17 @@ def test_batchnorm_train_uses_and_updates_batch_statistics():
 
 
 def test_resnet50_channels():
-    assert num_ch_enc(50) == (64, 256, 512, 1024, 2048) and num_ch_enc(18) == (64, 64, 128, 256, 512)
-    out = jax.eval_shape(lambda x: ResnetEncoder(50).init_with_output(jax.random.PRNGKey(0), x, False)[0],
-                         jnp.zeros((1, 64, 64, 3)))
+    assert num_ch_enc(50) == (64, 256, 512, 1024, 2048) and num_ch_enc(18) == (
+        64,
+        64,
+        128,
+        256,
+        512,
+    )
+    out = jax.eval_shape(
+        lambda x: ResnetEncoder(50).init_with_output(jax.random.PRNGKey(0), x, False)[0],
+        jnp.zeros((1, 64, 64, 3)),
+    )
     assert [o.shape[-1] for o in out] == list(num_ch_enc(50))
     assert [o.shape[1] for o in out] == [32, 16, 8, 4, 2]
 
@@ -123,12 +160,16 @@ def test_bad_configs_are_named():
 
 def test_upsample_and_reflect_pad_match_numpy():
     x = np.random.default_rng(1).normal(size=(2, 3, 4, 5)).astype(np.float32)
-    np.testing.assert_array_equal(upsample_nearest2x(jnp.asarray(x)), x.repeat(2, axis=1).repeat(2, axis=2))
-    np.testing.assert_array_equal(reflect_pad1(jnp.asarray(x)),
-                                  np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect"))
+    np.testing.assert_array_equal(
+        upsample_nearest2x(jnp.asarray(x)), x.repeat(2, axis=1).repeat(2, axis=2)
+    )
+    np.testing.assert_array_equal(
+        reflect_pad1(jnp.asarray(x)), np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
+    )
 
 
 # ------------------------------------------------------------------------------ pose
+
 
 def _np_conv(x, k, b, pad):
     """Naive stride-1 NHWC conv with zero padding ``pad``: y = Σ x[i+u, j+v, c] k[u, v, c, o] + b."""
@@ -145,8 +186,14 @@ def test_pose_decoder_matches_numpy():
     v = random_variables(dec, feats, seed=1)
     aa, t = dec.apply(v, feats)
     p = jax.tree_util.tree_map(np.asarray, v["params"])
-    relu = lambda a: np.maximum(a, 0)
-    sq = [relu(_np_conv(np.asarray(f), p["squeeze"]["kernel"], p["squeeze"]["bias"], 0)) for f in feats]
+
+    def relu(a):
+        return np.maximum(a, 0)
+
+    sq = [
+        relu(_np_conv(np.asarray(f), p["squeeze"]["kernel"], p["squeeze"]["bias"], 0))
+        for f in feats
+    ]
     y = relu(_np_conv(np.concatenate(sq, -1), p["pose_0"]["kernel"], p["pose_0"]["bias"], 1))
     y = relu(_np_conv(y, p["pose_1"]["kernel"], p["pose_1"]["bias"], 1))
     y = _np_conv(y, p["pose_2"]["kernel"], p["pose_2"]["bias"], 0)
@@ -158,12 +205,18 @@ def test_pose_decoder_matches_numpy():
 def _assert_rigid(T):
     T = np.asarray(T, np.float64)
     R = T[..., :3, :3]
-    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(
+        np.swapaxes(R, -1, -2) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-5
+    )
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
-    np.testing.assert_allclose(T[..., 3, :], np.broadcast_to([0, 0, 0, 1], T[..., 3, :].shape), atol=1e-7)
+    np.testing.assert_allclose(
+        T[..., 3, :], np.broadcast_to([0, 0, 0, 1], T[..., 3, :].shape), atol=1e-7
+    )
 
 
-@pytest.mark.parametrize("kind,n,frames_out", [("separate_resnet", 2, 2), ("posecnn", 3, 2), ("shared", 2, 1)])
+@pytest.mark.parametrize(
+    "kind,n,frames_out", [("separate_resnet", 2, 2), ("posecnn", 3, 2), ("shared", 2, 1)]
+)
 def test_pose_net_zero_input_gives_rigid_pose(kind, n, frames_out):
     geometry = pytest.importorskip("dnet_jax.geometry")
     net = PoseNet(kind, 18, n)
@@ -171,7 +224,9 @@ def test_pose_net_zero_input_gives_rigid_pose(kind, n, frames_out):
         inputs = [[jnp.zeros((1, 2, 6, 512))] for _ in range(n)]
     else:
         inputs = jnp.zeros((1, 64, 64, 3 * n))
-    v = random_variables(net, inputs, False, seed=3)  # random biases: zero input gives a non-zero pose
+    v = random_variables(
+        net, inputs, False, seed=3
+    )  # random biases: zero input gives a non-zero pose
     aa, t = jax.jit(lambda v: net.apply(v, inputs, False))(v)
     assert aa.shape == t.shape == (1, frames_out, 3)
     assert np.isfinite(np.asarray(aa)).all() and np.isfinite(np.asarray(t)).all()
@@ -184,6 +239,7 @@ def test_pose_net_zero_input_gives_rigid_pose(kind, n, frames_out):
 
 # ------------------------------------------------------------------------------ decoder conv forms
 
+
 def _np_reflect_conv(x, k):
     """Reference: VALID 3x3 conv of numpy's reflect-padded x (torch ReflectionPad2d(1) + Conv2d)."""
     xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
@@ -194,6 +250,7 @@ def _np_reflect_conv(x, k):
 def test_reflect_conv_forms_match_direct(shape, out):
     """Padded-output, direct and taps forms all equal reflect-pad + VALID conv."""
     from dnet_jax.models.depth_decoder import reflect_conv3x3
+
     rng = np.random.default_rng(sum(shape) + out)
     x = rng.normal(size=shape).astype(np.float32)
     k = rng.normal(size=(3, 3, shape[-1], out)).astype(np.float32)
@@ -204,6 +261,7 @@ def test_reflect_conv_forms_match_direct(shape, out):
 @pytest.mark.parametrize("shape,out", [((2, 6, 9, 3), 4), ((1, 5, 4, 2), 1), ((1, 32, 40, 3), 2)])
 def test_polyphase_upsampled_conv_matches_direct(shape, out):
     from dnet_jax.models.depth_decoder import upsampled_reflect_conv3x3
+
     rng = np.random.default_rng(7 + out)
     x = rng.normal(size=shape).astype(np.float32)
     k = rng.normal(size=(3, 3, shape[-1], out)).astype(np.float32)
@@ -214,10 +272,15 @@ def test_polyphase_upsampled_conv_matches_direct(shape, out):
 
 def test_max_pool_matches_numpy():
     from dnet_jax.models.resnet import max_pool_3x3_s2
+
     for h, w in ((7, 10), (8, 9)):
         x = np.random.default_rng(h).normal(size=(1, h, w, 2)).astype(np.float32)
         xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
         ho, wo = (h + 2 - 3) // 2 + 1, (w + 2 - 3) // 2 + 1
-        want = np.array([[xp[0, 2 * i:2 * i + 3, 2 * j:2 * j + 3].max(axis=(0, 1)) for j in range(wo)]
-                         for i in range(ho)])[None]
+        want = np.array(
+            [
+                [xp[0, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3].max(axis=(0, 1)) for j in range(wo)]
+                for i in range(ho)
+            ]
+        )[None]
         np.testing.assert_array_equal(np.asarray(max_pool_3x3_s2(jnp.asarray(x))), want)

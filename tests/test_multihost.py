@@ -11,9 +11,9 @@
 
 Every subprocess runs under a wall-clock bound; on timeout both are killed.
 """
+
 from __future__ import annotations
 
-import os
 
 import json
 import signal
@@ -75,10 +75,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_group(argvs: list[list[str]], env: dict, timeout: float = TIMEOUT_S) -> list[tuple[int, str]]:
+def run_group(
+    argvs: list[list[str]], env: dict, timeout: float = TIMEOUT_S
+) -> list[tuple[int, str]]:
     """Start every command at once; wait (bounded) for all; kill all on timeout. -> [(rc, output)]."""
-    procs = [subprocess.Popen(a, env=env, cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True) for a in argvs]
+    procs = [
+        subprocess.Popen(
+            a, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for a in argvs
+    ]
     deadline = time.monotonic() + timeout
     outs = []
     try:
@@ -108,7 +114,10 @@ def step_results(env, tmp_path_factory):
     one = run_group([[*py, "0", "1", "0", str(d / "one.npz")]], env)
     for rc, out in two + one:
         assert rc == 0, out[-3000:]
-    load = lambda p: dict(np.load(p))
+
+    def load(p):
+        return dict(np.load(p))
+
     return load(d / "one.npz"), load(d / "two_0.npz"), load(d / "two_1.npz")
 
 
@@ -123,7 +132,10 @@ def test_two_process_step_equals_single_process(step_results):
     # it, a gradient that is a cancellation of large terms is reduction-order noise (measured:
     # up to 5e-5·max|g| between the gloo all-reduce and one process) and may flip its sign.
     signal_ = np.abs(one["grads"]) > GRAD_TOL * g_scale
-    assert signal_.sum() > 1_000_000, (int(signal_.sum()), float(signal_.mean()))  # not a vacuous comparison
+    assert signal_.sum() > 1_000_000, (
+        int(signal_.sum()),
+        float(signal_.mean()),
+    )  # not a vacuous comparison
     assert float(np.max(np.abs(one["params"] - p0["params"])[signal_])) <= 1e-5
     assert float(np.max(np.abs(one["stats"] - p0["stats"]))) <= 1e-5
     # Each process holds its own half of the batch's predictions (the eval step after the
@@ -141,11 +153,29 @@ def test_processes_agree_on_replicated_state(step_results):
 
 
 def _files(root: Path) -> list[str]:
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()) if root.exists() else []
+    return (
+        sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+        if root.exists()
+        else []
+    )
 
 
-WRITE_CALLS = ("creat", "mkdir", "mkdirat", "rename", "renameat", "renameat2", "unlink", "unlinkat",
-               "rmdir", "link", "linkat", "symlink", "symlinkat", "truncate")
+WRITE_CALLS = (
+    "creat",
+    "mkdir",
+    "mkdirat",
+    "rename",
+    "renameat",
+    "renameat2",
+    "unlink",
+    "unlinkat",
+    "rmdir",
+    "link",
+    "linkat",
+    "symlink",
+    "symlinkat",
+    "truncate",
+)
 
 
 def writes_under(trace: Path, root: Path) -> list[str]:
@@ -156,8 +186,10 @@ def writes_under(trace: Path, root: Path) -> list[str]:
         if str(root) not in line:
             continue
         call = line.split(None, 1)[-1].split("(", 1)[0]
-        if call in WRITE_CALLS or (call in ("open", "openat") and any(
-                f in line for f in ("O_WRONLY", "O_RDWR", "O_CREAT", "O_TRUNC", "O_APPEND"))):
+        if call in WRITE_CALLS or (
+            call in ("open", "openat")
+            and any(f in line for f in ("O_WRONLY", "O_RDWR", "O_CREAT", "O_TRUNC", "O_APPEND"))
+        ):
             bad.append(line)
     return bad
 
@@ -169,21 +201,54 @@ def test_train_cli_two_processes_only_process0_writes(env, tmp_path):
     of process 1, one events file per mode, one metrics line per logged step)."""
     import shutil
     from dnet_jax.data import synthetic
+
     data = tmp_path / "data"
     synthetic.generate(data, drives=3, frames=6, height=96, width=320, seed=3)
     port = free_port()
     logs = tmp_path / "logs"
 
     def argv(i):
-        return ["-m", "dnet_jax.train", "--data_path", str(data), "--height", str(H), "--width", str(W),
-                "--batch_size", "2", "--steps", "2", "--save_step_frequency", "2", "--log_frequency", "1000",
-                "--num_workers", "1", "--no_progress", "--weights_init", "scratch", "--model_name", "mh",
-                "--log_dir", str(logs), "--num_processes", "2", "--process_id", str(i),
-                "--coordinator_address", f"127.0.0.1:{port}"]
+        return [
+            "-m",
+            "dnet_jax.train",
+            "--data_path",
+            str(data),
+            "--height",
+            str(H),
+            "--width",
+            str(W),
+            "--batch_size",
+            "2",
+            "--steps",
+            "2",
+            "--save_step_frequency",
+            "2",
+            "--log_frequency",
+            "1000",
+            "--num_workers",
+            "1",
+            "--no_progress",
+            "--weights_init",
+            "scratch",
+            "--model_name",
+            "mh",
+            "--log_dir",
+            str(logs),
+            "--num_processes",
+            "2",
+            "--process_id",
+            str(i),
+            "--coordinator_address",
+            f"127.0.0.1:{port}",
+        ]
 
     trace = tmp_path / "p1.strace"
     strace = shutil.which("strace")
-    wrap = [strace, "-f", "-qq", "--seccomp-bpf", "-e", "trace=%file", "-o", str(trace)] if strace else []
+    wrap = (
+        [strace, "-f", "-qq", "--seccomp-bpf", "-e", "trace=%file", "-o", str(trace)]
+        if strace
+        else []
+    )
     outs = run_group([[sys.executable, *argv(0)], [*wrap, sys.executable, *argv(1)]], env)
     for rc, out in outs:
         assert rc == 0, out[-3000:]
@@ -196,7 +261,9 @@ def test_train_cli_two_processes_only_process0_writes(env, tmp_path):
     assert len([f for f in files if f.startswith("train/events.out.tfevents")]) == 1, files
     assert len([f for f in files if f.startswith("val/events.out.tfevents")]) == 1, files
     records = [json.loads(line) for line in (run0 / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records if r["mode"] == "train"] == [2]  # one writer: no duplicate lines
+    assert [r["step"] for r in records if r["mode"] == "train"] == [
+        2
+    ]  # one writer: no duplicate lines
     assert (run0 / "opt.json").exists()
     assert not [f for f in files if "process_1" in f], [f for f in files if "process_1" in f]
     if strace:

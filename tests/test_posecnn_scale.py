@@ -7,6 +7,7 @@ own bilinear upsampling): the poses themselves, the loss of every scale, the tra
 wiring (posecnn scaled, separate_resnet and the stereo pose untouched), and the gradient that
 reaches the depth through m_s.
 """
+
 import dataclasses
 
 import jax
@@ -58,6 +59,7 @@ def pose_np(aa, t, invert):
 def upsample_np(x, f):
     """(B, h, w, 1) -> (B, f·h, f·w, 1): bilinear, half-pixel centres, border clamped
     (``F.interpolate(mode="bilinear", align_corners=False)``), one axis at a time."""
+
     def weights(n):
         src = np.clip((np.arange(n * f) + 0.5) / f - 0.5, 0, n - 1)
         i0 = np.floor(src).astype(int)
@@ -66,6 +68,7 @@ def upsample_np(x, f):
         np.add.at(M, (np.arange(n * f), i0), 1 - (src - i0))
         np.add.at(M, (np.arange(n * f), i1), src - i0)
         return M
+
     My, Mx = weights(x.shape[1]), weights(x.shape[2])
     return np.einsum("ph,bhwc,qw->bpqc", My, x.astype(np.float64), Mx)
 
@@ -88,8 +91,14 @@ def expected_poses_np(aa, t, disp, stereo_T):
 
 
 def unscaled_poses_np(aa, t, stereo_T):
-    return np.stack([np.stack([pose_np(aa[b, 0], t[b, 0], True), pose_np(aa[b, 1], t[b, 1], False),
-                               stereo_T[b]]) for b in range(B)]).astype(np.float32)
+    return np.stack(
+        [
+            np.stack(
+                [pose_np(aa[b, 0], t[b, 0], True), pose_np(aa[b, 1], t[b, 1], False), stereo_T[b]]
+            )
+            for b in range(B)
+        ]
+    ).astype(np.float32)
 
 
 def stereo_T_np():
@@ -113,13 +122,20 @@ def data():
     batch["stereo_T"] = stereo_T_np()
     lo = np.array([0.02, 0.15])[:, None, None, None]
     hi = np.array([0.08, 0.45])[:, None, None, None]
-    disps = {s: (lo + (hi - lo) * rng.random((B, H >> s, W >> s, 1))).astype(np.float32)
-             for s in SCALES}
+    disps = {
+        s: (lo + (hi - lo) * rng.random((B, H >> s, W >> s, 1))).astype(np.float32) for s in SCALES
+    }
     aa = rng.normal(0, 0.02, (B, 2, 3))
     t = rng.normal(0, 0.05, (B, 2, 3))
-    return {"batch": batch, "disps": disps, "aa": aa, "t": t, "key": jax.random.key(3),
-            "colors": {s: batch[f"color_{s}"] for s in SCALES},
-            "Ks": {s: batch[f"K_{s}"] for s in SCALES}}
+    return {
+        "batch": batch,
+        "disps": disps,
+        "aa": aa,
+        "t": t,
+        "key": jax.random.key(3),
+        "colors": {s: batch[f"color_{s}"] for s in SCALES},
+        "Ks": {s: batch[f"K_{s}"] for s in SCALES},
+    }
 
 
 def test_scaled_poses_equal_numpy_transform_of_scaled_translation(data):
@@ -131,8 +147,9 @@ def test_scaled_poses_equal_numpy_transform_of_scaled_translation(data):
         for full_res in (False, True):
             disp = scale_disp(data["disps"][s], s, full_res)
             _, depth = disp_to_depth(jnp.asarray(disp, jnp.float32), MIN_DEPTH, MAX_DEPTH)
-            got = np.asarray(L.scale_pose_translations(jnp.asarray(unscaled), depth,
-                                                       (True, True, False)))
+            got = np.asarray(
+                L.scale_pose_translations(jnp.asarray(unscaled), depth, (True, True, False))
+            )
             want = expected_poses_np(data["aa"], data["t"], disp, stereo)
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
             np.testing.assert_array_equal(got[:, 2], stereo)
@@ -141,8 +158,11 @@ def test_scaled_poses_equal_numpy_transform_of_scaled_translation(data):
     # 1/D is affine in σ, and bilinear ×2^s upsampling (half-pixel, clamped) keeps the mean: both
     # forms scale by the same m_s
     for s in SCALES[1:]:
-        np.testing.assert_allclose(mean_inv_depth_np(upsample_np(data["disps"][s], 2**s)),
-                                   mean_inv_depth_np(data["disps"][s]), rtol=1e-12)
+        np.testing.assert_allclose(
+            mean_inv_depth_np(upsample_np(data["disps"][s], 2**s)),
+            mean_inv_depth_np(data["disps"][s]),
+            rtol=1e-12,
+        )
     assert np.abs(want[:, :2, :3, 3] - unscaled[:, :2, :3, 3]).min() > 1e-4
 
 
@@ -159,8 +179,9 @@ def test_each_scale_warps_with_its_own_mean_inverse_depth(data, full_res):
     _, aux_raw = _total(*args, unscaled, data["Ks"], data["key"], config=off)
     got, raw = np.asarray(aux_on["photometric"]), np.asarray(aux_raw["photometric"])
     for i, s in enumerate(SCALES):
-        T_s = expected_poses_np(data["aa"], data["t"], scale_disp(data["disps"][s], s, full_res),
-                                stereo).astype(np.float32)
+        T_s = expected_poses_np(
+            data["aa"], data["t"], scale_disp(data["disps"][s], s, full_res), stereo
+        ).astype(np.float32)
         _, aux_s = _total(*args, T_s, data["Ks"], data["key"], config=off)
         assert float(aux_s["photometric"][i]) == pytest.approx(float(got[i]), rel=2e-6), s
         assert abs(raw[i] - got[i]) > 1e-3 * got[i], s
@@ -179,8 +200,9 @@ def test_gradient_reaches_the_depth_through_the_translation(data):
         return L.total_loss([disp], colors, poses, K, key, cfg_on)[0]
 
     def loss_stopped(disp, c):
-        m = jax.lax.stop_gradient(jnp.mean(1.0 / disp_to_depth(disp, MIN_DEPTH, MAX_DEPTH)[1],
-                                           axis=(1, 2, 3)))
+        m = jax.lax.stop_gradient(
+            jnp.mean(1.0 / disp_to_depth(disp, MIN_DEPTH, MAX_DEPTH)[1], axis=(1, 2, 3))
+        )
         factor = jnp.stack([m * c, m * c, jnp.ones(B)], axis=1)  # sources (-1, 1, 's')
         scaled = poses.at[..., :3, 3].multiply(factor[..., None])
         return L.total_loss([disp], colors, scaled, K, key, cfg_off)[0]
@@ -196,8 +218,12 @@ def test_gradient_reaches_the_depth_through_the_translation(data):
     # not negligible: the translation path's share of d L / d(uniform shift of σ_b) against the
     # direct path's gradient mass (measured 0.7 % and 1.3 %)
     assert np.all(H * W * np.abs(want) > 1e-3 * np.abs(np.asarray(g_off)).sum(axis=(1, 2, 3)))
-    np.testing.assert_allclose(diff, np.broadcast_to(want[:, None, None, None], diff.shape),
-                               rtol=1e-3, atol=1e-3 * np.abs(want).max())
+    np.testing.assert_allclose(
+        diff,
+        np.broadcast_to(want[:, None, None, None], diff.shape),
+        rtol=1e-3,
+        atol=1e-3 * np.abs(want).max(),
+    )
 
 
 @pytest.mark.parametrize("pose_model_type", POSE_MODEL_TYPES)
@@ -213,10 +239,17 @@ def test_objective_scales_posecnn_and_leaves_separate_resnet(data, pose_model_ty
     """The training objective's L_p,s against the unscaled loss: with numpy's T_s from the raw
     posecnn outputs (and ≠ the unscaled poses), or with forward's separate_resnet poses as they
     are (the path before the scaling)."""
-    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", use_stereo=True,
-                 pose_model_type=pose_model_type)
-    assert loss_config(cfg) == dataclasses.replace(CFG_OFF, scale_translation_by_inv_depth=(
-        pose_model_type == "posecnn"))
+    cfg = Config(
+        height=H,
+        width=W,
+        batch_size=B,
+        weights_init="scratch",
+        use_stereo=True,
+        pose_model_type=pose_model_type,
+    )
+    assert loss_config(cfg) == dataclasses.replace(
+        CFG_OFF, scale_translation_by_inv_depth=(pose_model_type == "posecnn")
+    )
     nets = Networks(cfg)
     variables = nets.init(jax.random.key(0))
     params, stats = variables["params"], variables["batch_stats"]
@@ -229,9 +262,14 @@ def test_objective_scales_posecnn_and_leaves_separate_resnet(data, pose_model_ty
         raw = None
         if pose_model_type == "posecnn":  # the pose net's own outputs, pairs in temporal order
             c = batch["color_aug"]
-            raw = [nets.pose.apply({"params": params["pose"]},
-                                   jnp.concatenate([c[:, a], c[:, b]], axis=-1), train=False)
-                   for a, b in ((1, 0), (0, 2))]  # (I_-1, I_0), (I_0, I_1)
+            raw = [
+                nets.pose.apply(
+                    {"params": params["pose"]},
+                    jnp.concatenate([c[:, a], c[:, b]], axis=-1),
+                    train=False,
+                )
+                for a, b in ((1, 0), (0, 2))
+            ]  # (I_-1, I_0), (I_0, I_1)
         return disps, poses, aux["photometric"], raw
 
     disps, poses, photo, raw = jax.device_get(run(params, stats, batch, data["key"]))

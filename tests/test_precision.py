@@ -7,6 +7,7 @@ tolerance is 2 % relative at every step (measured: ~0.1-0.3 % at 64x192, batch 2
 did nothing (everything still f32) is caught by the HLO check; one that broke the maths (wrong
 casts, bf16 accumulation of the loss, bf16 parameters) by the loss and dtype checks.
 """
+
 from __future__ import annotations
 
 import jax
@@ -24,8 +25,14 @@ REL_TOL = 0.02
 
 
 def _run(precision: str, variables, batch):
-    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", precision=precision,
-                 learning_rate=1e-3)
+    cfg = Config(
+        height=H,
+        width=W,
+        batch_size=B,
+        weights_init="scratch",
+        precision=precision,
+        learning_rate=1e-3,
+    )
     nets = Networks(cfg)
     tx = make_optimizer(cfg, 100)
     mesh = make_mesh(jax.devices()[:1])
@@ -39,7 +46,12 @@ def _run(precision: str, variables, batch):
         state, m = compiled(state, gb, jax.random.PRNGKey(i))
         assert bool(m["finite"])
         losses.append(float(m["loss"]))
-    return {"losses": losses, "state": state, "hlo": lowered.as_text(), "loss_dtype": m["loss"].dtype}
+    return {
+        "losses": losses,
+        "state": state,
+        "hlo": lowered.as_text(),
+        "loss_dtype": m["loss"].dtype,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +77,9 @@ def test_bf16_keeps_f32_params_and_loss(runs):
     assert dtypes == {"float32"}, dtypes
     assert str(runs["bf16"]["loss_dtype"]) == "float32"
     # The two runs' parameters differ (bf16 really changed the arithmetic) but stay close.
-    a = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(runs["f32"]["state"].params)])
+    a = np.concatenate(
+        [np.ravel(x) for x in jax.tree_util.tree_leaves(runs["f32"]["state"].params)]
+    )
     b = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(st.params)])
     assert np.any(a != b)
 

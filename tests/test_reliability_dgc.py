@@ -20,6 +20,7 @@ sigma <= 5 %):
 The bound depends on the view: with a narrower field of view (f_x up to 250 px at this width) and
 the camera pitched up to 3 degrees, per-pixel noise gave up to 5.8 sigma at ground ratios near 2 %.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,11 +41,13 @@ IID_K, SMOOTH_K, FLOOR = 2.0, 1.0, 1e-3  # the documented bound: |f_dgc/f - 1| <
 def kitti_K(dcx=0.0, dcy=0.0, shape=(H, W)):
     """Monodepth2's average KITTI K in pixels of ``shape``, principal point moved by (dcx, dcy)."""
     h, w = shape
-    return np.array([[0.58 * w, 0.0, 0.5 * w + dcx], [0.0, 1.92 * h, 0.5 * h + dcy], [0.0, 0.0, 1.0]])
+    return np.array(
+        [[0.58 * w, 0.0, 0.5 * w + dcx], [0.0, 1.92 * h, 0.5 * h + dcy], [0.0, 0.0, 1.0]]
+    )
 
 
 def rays(K, shape=(H, W)):
-    v, u = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    v, u = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
     return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
 
 
@@ -79,13 +82,18 @@ def interior(mask):
     out = np.ones_like(mask)
     for dv in range(3):
         for du in range(3):
-            out &= m[dv:dv + h, du:du + w]
+            out &= m[dv : dv + h, du : du + w]
     return out
 
 
 def run_dgc(depth_rel, K, cam_h, **kw):
-    r = dgc.dgc_scale(np.asarray(depth_rel, np.float32)[None], np.asarray(K, np.float32), cam_h, **kw)
-    return {k: np.asarray(getattr(r, k))[0] for k in ("scale", "ground_ratio", "valid", "reason", "cam_height_est")}
+    r = dgc.dgc_scale(
+        np.asarray(depth_rel, np.float32)[None], np.asarray(K, np.float32), cam_h, **kw
+    )
+    return {
+        k: np.asarray(getattr(r, k))[0]
+        for k in ("scale", "ground_ratio", "valid", "reason", "cam_height_est")
+    }
 
 
 def noise(rng, sigma, kind):
@@ -100,8 +108,14 @@ def noise(rng, sigma, kind):
 
 
 @SETTINGS
-@given(back_wall=st.floats(2.0, FAR), cam_h=st.floats(1.0, 2.5), pitch=st.floats(-2.0, 2.0),
-       roll=st.floats(-2.0, 2.0), threshold=st.floats(0.0, 0.45), c=st.floats(0.05, 20.0))
+@given(
+    back_wall=st.floats(2.0, FAR),
+    cam_h=st.floats(1.0, 2.5),
+    pitch=st.floats(-2.0, 2.0),
+    roll=st.floats(-2.0, 2.0),
+    threshold=st.floats(0.0, 0.45),
+    c=st.floats(0.05, 20.0),
+)
 def test_ground_ratio_drives_valid(back_wall, cam_h, pitch, roll, threshold, c):
     K = kitti_K()
     depth, on_ground = ground_scene(K, cam_h, pitch, roll, back_wall)
@@ -140,7 +154,11 @@ def test_paper_threshold_splits_a_sweep_of_ground_ratios():
             assert out["valid"]
         rows = int(on_ground.any(axis=1).sum())
         if rows >= 4:
-            assert out["valid"] and abs(out["scale"] / 3.0 - 1) < 1e-3, (wall, rows, out["scale"] / 3.0)
+            assert out["valid"] and abs(out["scale"] / 3.0 - 1) < 1e-3, (
+                wall,
+                rows,
+                out["scale"] / 3.0,
+            )
         elif out["valid"]:
             rows_err.append((rows, float(out["scale"] / 3.0 - 1)))
         seen.add(bool(out["valid"]))
@@ -153,11 +171,20 @@ def test_paper_threshold_splits_a_sweep_of_ground_ratios():
 
 
 @SETTINGS
-@given(sigma=st.floats(0.0, 0.05), kind=st.sampled_from(["iid", "smooth"]), cam_h=st.floats(1.0, 2.5),
-       pitch=st.floats(-2.0, 2.0), roll=st.floats(-2.0, 2.0), dcx=st.floats(-3.0, 3.0),
-       dcy=st.floats(-2.0, 2.0), log_c=st.floats(-3.0, 3.0), seed=st.integers(0, 2**32 - 1))
-def test_noise_up_to_5_percent_keeps_scale_error_within_bound(sigma, kind, cam_h, pitch, roll, dcx, dcy,
-                                                              log_c, seed):
+@given(
+    sigma=st.floats(0.0, 0.05),
+    kind=st.sampled_from(["iid", "smooth"]),
+    cam_h=st.floats(1.0, 2.5),
+    pitch=st.floats(-2.0, 2.0),
+    roll=st.floats(-2.0, 2.0),
+    dcx=st.floats(-3.0, 3.0),
+    dcy=st.floats(-2.0, 2.0),
+    log_c=st.floats(-3.0, 3.0),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_noise_up_to_5_percent_keeps_scale_error_within_bound(
+    sigma, kind, cam_h, pitch, roll, dcx, dcy, log_c, seed
+):
     K = kitti_K(dcx, dcy)
     c = math.exp(log_c)
     depth, _ = ground_scene(K, cam_h, pitch, roll)
@@ -180,15 +207,19 @@ def test_noise_bound_measured_on_a_batch():
             depth, _ = ground_scene(K, h, rng.uniform(-2, 2), rng.uniform(-2, 2))
             depths.append(depth * (1 + noise(rng, s, kind)) / c)
             Ks.append(K), hs.append(h), cs.append(c), sig.append(s)
-        r = dgc.dgc_scale(np.array(depths, np.float32), np.array(Ks, np.float32), np.array(hs, np.float32))
+        r = dgc.dgc_scale(
+            np.array(depths, np.float32), np.array(Ks, np.float32), np.array(hs, np.float32)
+        )
         err = np.abs(np.asarray(r.scale) / np.array(cs) - 1)
         sig = np.array(sig)
         assert np.asarray(r.valid).all()
         assert np.all(err <= k * sig + FLOOR)
         big = sig > 0.005
-        print(f"\nDGC noise ({kind}): worst |f/f_true-1|/sigma = {np.max(err[big] / sig[big]):.2f}, "
-              f"worst error at sigma<=5% = {err.max():.4f}, min ground ratio = "
-              f"{np.asarray(r.ground_ratio).min():.4f}")
+        print(
+            f"\nDGC noise ({kind}): worst |f/f_true-1|/sigma = {np.max(err[big] / sig[big]):.2f}, "
+            f"worst error at sigma<=5% = {err.max():.4f}, min ground ratio = "
+            f"{np.asarray(r.ground_ratio).min():.4f}"
+        )
 
 
 # ------------------------------------------------------------------------------------------
@@ -210,17 +241,26 @@ def wall_scene(K, cam_h, side_wall_x, back_wall, pitch=0.0, roll=0.0):
 
 
 @SETTINGS
-@given(cam_h=st.floats(1.0, 2.5), side=st.floats(1.0, 8.0), back_wall=st.floats(5.0, FAR),
-       pitch=st.floats(-2.0, 2.0), roll=st.floats(-2.0, 2.0), dcx=st.floats(-3.0, 3.0),
-       log_c=st.floats(-3.0, 3.0))
-def test_half_wall_scene_recovers_height_when_ground_over_paper_threshold(cam_h, side, back_wall, pitch,
-                                                                           roll, dcx, log_c):
+@given(
+    cam_h=st.floats(1.0, 2.5),
+    side=st.floats(1.0, 8.0),
+    back_wall=st.floats(5.0, FAR),
+    pitch=st.floats(-2.0, 2.0),
+    roll=st.floats(-2.0, 2.0),
+    dcx=st.floats(-3.0, 3.0),
+    log_c=st.floats(-3.0, 3.0),
+)
+def test_half_wall_scene_recovers_height_when_ground_over_paper_threshold(
+    cam_h, side, back_wall, pitch, roll, dcx, log_c
+):
     K = kitti_K(dcx, shape=(HK, WK))
     c = math.exp(log_c)
     depth, on_ground = wall_scene(K, cam_h, side, back_wall, pitch, roll)
     assert abs(on_ground[:, : WK // 2].mean()) == 0  # the left half is all wall
     out = run_dgc(depth / c, K, cam_h, min_ground_ratio=PAPER_MIN_RATIO)
-    assert round(float(out["ground_ratio"]) * HK * WK) <= on_ground.sum()  # no wall pixel counts as ground
+    assert (
+        round(float(out["ground_ratio"]) * HK * WK) <= on_ground.sum()
+    )  # no wall pixel counts as ground
     if interior(on_ground).mean() > PAPER_MIN_RATIO:
         assert out["valid"]
     if out["valid"]:  # ground > 1.03 %: the right height despite the 50 % wall
@@ -243,6 +283,9 @@ def test_half_wall_sweep_across_the_paper_threshold():
                 assert out["ground_ratio"] >= PAPER_MIN_RATIO and abs(out["scale"] / 2.0 - 1) < 1e-3
                 hit_valid += out["ground_ratio"] < 0.02
             else:
-                assert out["ground_ratio"] < PAPER_MIN_RATIO and interior(on_ground).mean() < PAPER_MIN_RATIO
+                assert (
+                    out["ground_ratio"] < PAPER_MIN_RATIO
+                    and interior(on_ground).mean() < PAPER_MIN_RATIO
+                )
                 hit_invalid += out["ground_ratio"] > 0
     assert hit_valid >= 1 and hit_invalid >= 1  # both sides of the threshold were exercised

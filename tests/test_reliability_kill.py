@@ -24,6 +24,7 @@ The config is reduced to keep the test's wall time modest (posecnn pose network,
 frames 0 and 1, 64x192, batch 2): the checkpoint/resume machinery under test does not depend on
 the architecture. A persistent XLA cache makes every run after the first skip compilation.
 """
+
 from __future__ import annotations
 
 import json
@@ -52,11 +53,40 @@ RUN_TIMEOUT = 600.0
 
 
 def train_argv(data_root: Path, log_dir: Path, name: str) -> list[str]:
-    return ["-m", "dnet_jax.train", "--data_path", str(data_root), "--height", str(H), "--width", str(W),
-            "--batch_size", "2", "--steps", str(STEPS), "--save_step_frequency", str(SAVE_EVERY),
-            "--log_dir", str(log_dir), "--model_name", name, "--log_frequency", "1000",
-            "--num_workers", "2", "--no_progress", "--weights_init", "scratch",
-            "--pose_model_type", "posecnn", "--scales", "0", "--frame_ids", "0", "1"]
+    return [
+        "-m",
+        "dnet_jax.train",
+        "--data_path",
+        str(data_root),
+        "--height",
+        str(H),
+        "--width",
+        str(W),
+        "--batch_size",
+        "2",
+        "--steps",
+        str(STEPS),
+        "--save_step_frequency",
+        str(SAVE_EVERY),
+        "--log_dir",
+        str(log_dir),
+        "--model_name",
+        name,
+        "--log_frequency",
+        "1000",
+        "--num_workers",
+        "2",
+        "--no_progress",
+        "--weights_init",
+        "scratch",
+        "--pose_model_type",
+        "posecnn",
+        "--scales",
+        "0",
+        "--frame_ids",
+        "0",
+        "1",
+    ]
 
 
 def committed_steps(models: Path) -> list[int]:
@@ -84,19 +114,28 @@ def load_every_step(models: Path) -> dict[int, dict]:
     import orbax.checkpoint as ocp
 
     from dnet_jax.checkpoint import Checkpointer
+
     ckpt = Checkpointer(models)
     out = {}
     try:
         for step in ckpt.steps():
             try:
-                r = ckpt.manager.restore(step, args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+                r = ckpt.manager.restore(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()
+                    ),
+                )
             except Exception as e:  # noqa: BLE001 - the assertion names it
-                pytest.fail(f"checkpoint step {step} under {models} is unreadable: {type(e).__name__}: {e}")
+                pytest.fail(
+                    f"checkpoint step {step} under {models} is unreadable: {type(e).__name__}: {e}"
+                )
             state, meta = r["state"], dict(r["meta"])
             assert int(np.asarray(state["step"])) == step == meta["step"], (step, meta)
             leaves = jax.tree_util.tree_leaves(state)
-            assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves), f"step {step}: non-finite values"
+            assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves), (
+                f"step {step}: non-finite values"
+            )
             out[step] = state
     finally:
         ckpt.close()
@@ -105,7 +144,11 @@ def load_every_step(models: Path) -> dict[int, dict]:
 
 def flat(state) -> dict[str, np.ndarray]:
     import jax
-    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(state)}
+
+    return {
+        jax.tree_util.keystr(k): np.asarray(v)
+        for k, v in jax.tree_util.tree_leaves_with_path(state)
+    }
 
 
 def resumed_from(log_text: str) -> int | None:
@@ -117,8 +160,10 @@ def resumed_from(log_text: str) -> int | None:
 def xla_cache(tmp_path_factory) -> Path:
     """One persistent XLA cache for the session's reliability tests (the disk test reuses the
     same program); ``DNET_JAX_TEST_XLA_CACHE`` keeps one across sessions."""
-    return Path(os.environ.get("DNET_JAX_TEST_XLA_CACHE") or
-                tmp_path_factory.getbasetemp() / "reliability_xla_cache")
+    return Path(
+        os.environ.get("DNET_JAX_TEST_XLA_CACHE")
+        or tmp_path_factory.getbasetemp() / "reliability_xla_cache"
+    )
 
 
 class Run:
@@ -128,8 +173,9 @@ class Run:
         self.log_file = log_file
         self.fh = open(log_file, "w")
         self.t0 = time.monotonic()
-        self.proc = subprocess.Popen([sys.executable, *argv], env=env, stdout=self.fh,
-                                     stderr=subprocess.STDOUT, cwd=REPO)
+        self.proc = subprocess.Popen(
+            [sys.executable, *argv], env=env, stdout=self.fh, stderr=subprocess.STDOUT, cwd=REPO
+        )
 
     def elapsed(self) -> float:
         return time.monotonic() - self.t0
@@ -154,14 +200,18 @@ def wait_for(run: Run, cond, what: str, poll=0.005):
     deadline = time.monotonic() + RUN_TIMEOUT
     while not cond():
         if run.proc.poll() is not None:
-            pytest.fail(f"the run ended (rc {run.proc.returncode}) before {what}:\n{run.text()[-3000:]}")
+            pytest.fail(
+                f"the run ended (rc {run.proc.returncode}) before {what}:\n{run.text()[-3000:]}"
+            )
         if time.monotonic() > deadline:
             run.kill()
             pytest.fail(f"timed out waiting for {what}")
         time.sleep(poll)
 
 
-def choose(rng: np.random.Generator, remaining: int, kills_left: int, t_start: float | None) -> dict:
+def choose(
+    rng: np.random.Generator, remaining: int, kills_left: int, t_start: float | None
+) -> dict:
     """The next kill moment, drawn from ``rng``. Modes that let the run commit a step are offered
     only while more than ~0.7 steps per kill still to come remain, so that the kills spread over
     the whole run instead of piling up at its end, and the run can never finish before the kill."""
@@ -175,7 +225,11 @@ def choose(rng: np.random.Generator, remaining: int, kills_left: int, t_start: f
         return {"mode": mode, "j": 1, "delay_s": round(0.5 * u, 3)}
     if mode == "timed":  # 5-90 % of the last measured start-up (to the first save)
         frac = 0.05 + 0.85 * u
-        return {"mode": mode, "frac_of_startup": round(frac, 3), "delay_s": round(frac * t_start, 3)}
+        return {
+            "mode": mode,
+            "frac_of_startup": round(frac, 3),
+            "delay_s": round(frac * t_start, 3),
+        }
     j = 2 if mode == "mid_write_2nd" else 1  # the j-th save's temporary dir, then 0-20 ms
     return {"mode": "mid_write", "j": j, "delay_s": round(0.02 * u, 4)}
 
@@ -183,6 +237,7 @@ def choose(rng: np.random.Generator, remaining: int, kills_left: int, t_start: f
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     from dnet_jax.data import synthetic
+
     root = tmp_path_factory.mktemp("syn_kill")
     synthetic.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
     return root
@@ -217,10 +272,12 @@ def test_sigkill_ten_times_loses_nothing(data_root, tmp_path_factory, tmp_path):
         plan = choose(rng, STEPS - newest, N_KILLS - i - 1, t_start)
         seen_tmp: list[str] = []
         if plan["mode"] == "mid_write":
+
             def cond():
                 new = sorted(tmp_steps(models) - tmp_before - set(seen_tmp))
                 seen_tmp.extend(new)
                 return len(seen_tmp) >= plan["j"]
+
             wait_for(run, cond, f"save {plan['j']} of run {i}")
             if plan["j"] == 1:
                 t_start = run.elapsed()
@@ -232,6 +289,7 @@ def test_sigkill_ten_times_loses_nothing(data_root, tmp_path_factory, tmp_path):
                 if not first_tmp and tmp_steps(models) - tmp_before:
                     first_tmp.append(run.elapsed())
                 return len(set(committed_steps(models)) - set(before)) >= plan["j"]
+
             wait_for(run, cond, f"commit {plan['j']} of run {i}")
             if first_tmp:
                 t_start = first_tmp[0]
@@ -252,7 +310,9 @@ def test_sigkill_ten_times_loses_nothing(data_root, tmp_path_factory, tmp_path):
         # the run itself resumed from the newest committed step of the previous kill
         got = resumed_from(text)
         if got is not None:
-            assert got == newest, f"run {i} resumed from {got}, the newest committed step was {newest}"
+            assert got == newest, (
+                f"run {i} resumed from {got}, the newest committed step was {newest}"
+            )
         # every step on disk loads, and its content is the step it claims
         loaded = load_every_step(models)
         assert sorted(loaded) == after
@@ -261,24 +321,41 @@ def test_sigkill_ten_times_loses_nothing(data_root, tmp_path_factory, tmp_path):
         last_done = max([newest_after] + in_flight)
         lost = last_done - newest_after
         assert lost <= SAVE_EVERY, (lost, in_flight, after)
-        phase = ("mid-checkpoint-write" if in_flight else
-                 "after a commit (retiring a step / exporting weights / next step)" if newest_after > newest
-                 else "start-up (import, init, restore, compile, first step)")
-        kills.append({"kill": i + 1, **plan, "t_kill_s": round(t_kill, 2), "phase": phase,
-                      "resumed_from": got, "committed_before": newest, "committed_after_kill": after,
-                      "interrupted_save_of_step": in_flight or None, "steps_lost": lost})
+        phase = (
+            "mid-checkpoint-write"
+            if in_flight
+            else "after a commit (retiring a step / exporting weights / next step)"
+            if newest_after > newest
+            else "start-up (import, init, restore, compile, first step)"
+        )
+        kills.append(
+            {
+                "kill": i + 1,
+                **plan,
+                "t_kill_s": round(t_kill, 2),
+                "phase": phase,
+                "resumed_from": got,
+                "committed_before": newest,
+                "committed_after_kill": after,
+                "interrupted_save_of_step": in_flight or None,
+                "steps_lost": lost,
+            }
+        )
 
     assert len(kills) == N_KILLS
     assert not tmp_steps(models), "temporary directories of interrupted saves were left behind"
     assert not any((models / "_deleted").glob("*")), "retired steps were left in _deleted/"
     resumes = [k for k in kills if k["committed_before"] > 0]
-    assert sum(k["resumed_from"] is not None for k in resumes) >= len(resumes) // 2, \
+    assert sum(k["resumed_from"] is not None for k in resumes) >= len(resumes) // 2, (
         "too few reruns got as far as resuming: the kills are too early to test resumption"
+    )
 
     rc = ref.wait()
     assert rc == 0, ref.text()[-3000:]
     summary_ref = json.loads(ref.text().strip().splitlines()[-1])
-    summary_chain = json.loads((tmp_path / f"chain_{N_KILLS:02d}.log").read_text().strip().splitlines()[-1])
+    summary_chain = json.loads(
+        (tmp_path / f"chain_{N_KILLS:02d}.log").read_text().strip().splitlines()[-1]
+    )
     assert summary_chain["step"] == summary_ref["step"] == STEPS
 
     final_ref = load_every_step(ref_models)[STEPS]
@@ -292,11 +369,15 @@ def test_sigkill_ten_times_loses_nothing(data_root, tmp_path_factory, tmp_path):
             worst = max(worst, float(np.max(np.abs(b[k] - a[k]), initial=0.0)))
 
     report = {
-        "seed": SEED, "steps": STEPS, "save_every": SAVE_EVERY, "kills": kills,
+        "seed": SEED,
+        "steps": STEPS,
+        "save_every": SAVE_EVERY,
+        "kills": kills,
         "mid_write_kills": sum(k["phase"] == "mid-checkpoint-write" for k in kills),
         "max_steps_lost": max(k["steps_lost"] for k in kills),
         "final_loss": {"reference": summary_ref["loss"], "killed_10x": summary_chain["loss"]},
-        "max_abs_param_diff": worst, "unreadable_checkpoints": 0,
+        "max_abs_param_diff": worst,
+        "unreadable_checkpoints": 0,
         "test_wall_s": round(time.monotonic() - t_test, 1),
     }
     assert report["mid_write_kills"] >= 1, "no kill landed mid-checkpoint-write"
@@ -304,8 +385,12 @@ def test_sigkill_ten_times_loses_nothing(data_root, tmp_path_factory, tmp_path):
     out.write_text(json.dumps(report, indent=1))
     print(f"\nkill report ({out}):")
     for k in kills:
-        print(f"  kill {k['kill']:2d}: {k['mode']:12s} t={k['t_kill_s']:6.2f}s  {k['phase']:<66s} "
-              f"committed {k['committed_before']}->{k['committed_after_kill'][-1:] or [0]}  "
-              f"interrupted save {k['interrupted_save_of_step']}  steps lost {k['steps_lost']}")
-    print(f"  final loss reference {summary_ref['loss']:.6f}, killed 10x {summary_chain['loss']:.6f}; "
-          f"max |param diff| {worst:.2e}; wall {report['test_wall_s']} s")
+        print(
+            f"  kill {k['kill']:2d}: {k['mode']:12s} t={k['t_kill_s']:6.2f}s  {k['phase']:<66s} "
+            f"committed {k['committed_before']}->{k['committed_after_kill'][-1:] or [0]}  "
+            f"interrupted save {k['interrupted_save_of_step']}  steps lost {k['steps_lost']}"
+        )
+    print(
+        f"  final loss reference {summary_ref['loss']:.6f}, killed 10x {summary_chain['loss']:.6f}; "
+        f"max |param diff| {worst:.2e}; wall {report['test_wall_s']} s"
+    )

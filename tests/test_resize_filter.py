@@ -5,6 +5,7 @@ algorithm (output pixel i centred at ``(i + 0.5)·r`` in the input, ``r = n_in /
 ``sinc(x)·sinc(x/3)`` stretched by ``max(r, 1)``, normalised; rows first, then columns, rounding to
 8 bits between the passes), chained over the scales as the reference's ``preprocess`` does.
 """
+
 import numpy as np
 import pytest
 
@@ -46,8 +47,10 @@ def raw():
     """A textured 150x500 frame: smooth gradients plus sharp edges and noise."""
     rng = np.random.default_rng(0)
     v, u = np.mgrid[0:150, 0:500]
-    img = np.stack([127 + 100 * np.sin(u / 7.0), 255 * ((u // 13 + v // 9) % 2),
-                    127 + 100 * np.cos(v / 5.0)], -1) + rng.normal(0, 12, (150, 500, 3))
+    img = np.stack(
+        [127 + 100 * np.sin(u / 7.0), 255 * ((u // 13 + v // 9) % 2), 127 + 100 * np.cos(v / 5.0)],
+        -1,
+    ) + rng.normal(0, 12, (150, 500, 3))
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -81,8 +84,10 @@ def test_lanczos_flip_mirrors_the_raw_frame_first(raw):
 
 
 def test_resize_pyramid_dispatches_and_rejects_an_unknown_filter(raw):
-    np.testing.assert_array_equal(pipeline.resize_pyramid(raw, 64, 192, 1, resize_filter="area")[0],
-                                  pipeline.area_pyramid(raw, 64, 192, 1)[0])
+    np.testing.assert_array_equal(
+        pipeline.resize_pyramid(raw, 64, 192, 1, resize_filter="area")[0],
+        pipeline.area_pyramid(raw, 64, 192, 1)[0],
+    )
     with pytest.raises(ValueError, match="'cubic'.*area, lanczos"):
         pipeline.resize_pyramid(raw, 64, 192, 1, resize_filter="cubic")
 

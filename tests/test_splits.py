@@ -1,4 +1,5 @@
 """Split files: the real eigen split, sha256 pins, the fetcher (against a local mirror)."""
+
 import hashlib
 import shutil
 import subprocess
@@ -13,7 +14,7 @@ from dnet_jax.data.kitti import parse_split_line
 def test_eigen_test_split_has_697_samples_and_matches_its_pin(splits_dir):
     lines = splits.read_split(splits_dir, "eigen", "test")
     assert len(lines) == 697
-    parsed = [parse_split_line(l) for l in lines]
+    parsed = [parse_split_line(ln) for ln in lines]
     assert parsed[0] == ("2011_09_26/2011_09_26_drive_0002_sync", 69, "l")
     assert all(side == "l" for _, _, side in parsed)
     digest = hashlib.sha256((splits_dir / "eigen/test_files.txt").read_bytes()).hexdigest()
@@ -30,7 +31,8 @@ def test_every_pinned_file_matches(splits_dir):
 def test_download_from_a_mirror_checks_pins(splits_dir, tmp_path):
     got = splits.download(tmp_path / "out", ["eigen", "odom"], base_url=splits_dir.as_uri())
     assert sorted(p.relative_to(tmp_path / "out").as_posix() for p in got) == sorted(
-        k for k in splits.SHA256 if k.split("/")[0] in ("eigen", "odom"))
+        k for k in splits.SHA256 if k.split("/")[0] in ("eigen", "odom")
+    )
     assert splits.read_split(tmp_path / "out", "eigen") == splits.read_split(splits_dir, "eigen")
     # a tampered mirror is refused and nothing is written for that file
     mirror = tmp_path / "mirror"
@@ -47,18 +49,59 @@ def test_download_from_a_mirror_checks_pins(splits_dir, tmp_path):
 
 
 def test_read_split_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"eigen/test_files.txt does not exist .*--download"):
+    with pytest.raises(
+        FileNotFoundError, match=r"eigen/test_files.txt does not exist .*--download"
+    ):
         splits.read_split(tmp_path, "eigen")
 
 
 def test_cli(splits_dir, tmp_path):
-    ok = subprocess.run([sys.executable, "-m", "dnet_jax.data.splits", "--verify", str(splits_dir)], capture_output=True, text=True)
-    assert ok.returncode == 0 and f"{len(splits.SHA256)} of {len(splits.SHA256)} split files ok" in ok.stdout
-    dl = subprocess.run([sys.executable, "-m", "dnet_jax.data.splits", "--download", str(tmp_path / "d"), "--split", "eigen",
-                         "--base_url", splits_dir.as_uri()], capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-m", "dnet_jax.data.splits", "--verify", str(splits_dir)],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        ok.returncode == 0
+        and f"{len(splits.SHA256)} of {len(splits.SHA256)} split files ok" in ok.stdout
+    )
+    dl = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.data.splits",
+            "--download",
+            str(tmp_path / "d"),
+            "--split",
+            "eigen",
+            "--base_url",
+            splits_dir.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert dl.returncode == 0, dl.stderr
-    bad = subprocess.run([sys.executable, "-m", "dnet_jax.data.splits", "--download", str(tmp_path / "e"), "--split", "nope"],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.startswith("error: unknown split") and "Traceback" not in bad.stderr
-    missing = subprocess.run([sys.executable, "-m", "dnet_jax.data.splits", "--verify", str(tmp_path / "d")], capture_output=True, text=True)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dnet_jax.data.splits",
+            "--download",
+            str(tmp_path / "e"),
+            "--split",
+            "nope",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        bad.returncode == 2
+        and bad.stderr.startswith("error: unknown split")
+        and "Traceback" not in bad.stderr
+    )
+    missing = subprocess.run(
+        [sys.executable, "-m", "dnet_jax.data.splits", "--verify", str(tmp_path / "d")],
+        capture_output=True,
+        text=True,
+    )
     assert missing.returncode == 1 and "missing:" in missing.stdout

@@ -1,6 +1,7 @@
 """A from-scratch network starts from PyTorch's distributions (torch.nn.Conv2d defaults for the
 decoders, torchvision's kaiming_normal(fan_out) for the ResNet convs), checked against those
 formulas on the initialised variables."""
+
 from __future__ import annotations
 
 import jax
@@ -17,7 +18,9 @@ def depth_vars():
 
 
 def _leaves(tree):
-    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(tree)}
+    return {
+        jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(tree)
+    }
 
 
 def test_encoder_convs_are_kaiming_normal_fan_out(depth_vars):
@@ -50,7 +53,9 @@ def test_decoder_convs_are_torch_defaults(depth_vars):
 
 
 def test_pose_decoder_convs_are_torch_defaults():
-    v = jax.jit(PoseNet("separate_resnet", 18, 2, 1).init)(jax.random.PRNGKey(1), jnp.zeros((1, 64, 64, 6)))
+    v = jax.jit(PoseNet("separate_resnet", 18, 2, 1).init)(
+        jax.random.PRNGKey(1), jnp.zeros((1, 64, 64, 6))
+    )
     dec = _leaves(v["params"])
     heads = {k: w for k, w in dec.items() if "pose_" in k or "squeeze" in k}
     assert any("squeeze" in k for k in heads)

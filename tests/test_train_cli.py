@@ -2,9 +2,9 @@
 
 The runs share a persistent XLA compilation cache, so only the first one compiles.
 """
+
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -23,6 +23,7 @@ H, W = 64, 192
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     from dnet_jax.data import synthetic
+
     root = tmp_path_factory.mktemp("syn")
     synthetic.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
     return root
@@ -34,14 +35,38 @@ def env(tmp_path_factory):
 
 
 def train_args(data_root, log_dir, name, steps):
-    return ["-m", "dnet_jax.train", "--data_path", str(data_root), "--height", str(H), "--width", str(W),
-            "--batch_size", "2", "--steps", str(steps), "--save_step_frequency", "2",
-            "--log_dir", str(log_dir), "--model_name", name, "--log_frequency", "1000",
-            "--num_workers", "2", "--no_progress", "--weights_init", "scratch"]
+    return [
+        "-m",
+        "dnet_jax.train",
+        "--data_path",
+        str(data_root),
+        "--height",
+        str(H),
+        "--width",
+        str(W),
+        "--batch_size",
+        "2",
+        "--steps",
+        str(steps),
+        "--save_step_frequency",
+        "2",
+        "--log_dir",
+        str(log_dir),
+        "--model_name",
+        name,
+        "--log_frequency",
+        "1000",
+        "--num_workers",
+        "2",
+        "--no_progress",
+        "--weights_init",
+        "scratch",
+    ]
 
 
 def leaves(path):
     from dnet_jax.weights import load_weights
+
     w = load_weights(path)
     return jax.tree_util.tree_leaves({"depth": w["depth"], "pose": w["pose"]})
 
@@ -61,11 +86,12 @@ def test_end_to_end_writes_checkpoint_and_events(uninterrupted):
     assert list((run / "val").glob("events.out.tfevents.*"))
     from tensorboardX.proto import event_pb2  # the event file holds our scalars
     import struct
+
     data = next((run / "train").glob("events.out.tfevents.*")).read_bytes()
     tags, off = set(), 0
     while off < len(data):
-        (n,) = struct.unpack("<Q", data[off:off + 8])
-        ev = event_pb2.Event.FromString(data[off + 12: off + 12 + n])
+        (n,) = struct.unpack("<Q", data[off : off + 8])
+        ev = event_pb2.Event.FromString(data[off + 12 : off + 12 + n])
         tags |= {v.tag for v in ev.summary.value}
         off += 12 + n + 4
     assert {"loss", "learning_rate", "loss/scale_0", "loss/scale_3"} <= tags
@@ -76,11 +102,19 @@ def test_end_to_end_writes_checkpoint_and_events(uninterrupted):
 def test_sigkill_then_rerun_resumes_and_matches(uninterrupted, data_root, env, tmp_path):
     """SIGKILL after the step-2 checkpoint; the rerun resumes and ends equal to the uninterrupted run."""
     args = train_args(data_root, tmp_path, "b", 4)
-    proc = subprocess.Popen([sys.executable, *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).resolve().parents[1])
+    proc = subprocess.Popen(
+        [sys.executable, *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     ckpt = tmp_path / "b" / "models" / "2"
     deadline = time.time() + 900
-    while not (ckpt / "commit_success.txt").exists() and not (ckpt / "_CHECKPOINT_METADATA").exists():
+    while (
+        not (ckpt / "commit_success.txt").exists() and not (ckpt / "_CHECKPOINT_METADATA").exists()
+    ):
         assert proc.poll() is None, proc.stdout.read()[-3000:]
         assert time.time() < deadline, "no step-2 checkpoint in time"
         time.sleep(0.2)
@@ -92,15 +126,21 @@ def test_sigkill_then_rerun_resumes_and_matches(uninterrupted, data_root, env, t
     assert "resuming from step" in r.stdout + r.stderr
     resumed_from = int((r.stdout + r.stderr).split("resuming from step")[1].split()[0])
     assert resumed_from in (2, 4)
-    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
-               for a, b in zip(leaves(uninterrupted / "weights"), leaves(tmp_path / "b" / "weights")))
+    diff = max(
+        float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+        for a, b in zip(leaves(uninterrupted / "weights"), leaves(tmp_path / "b" / "weights"))
+    )
     assert diff <= 1e-6, f"resumed from step {resumed_from}: max |Δparam| {diff}"
 
 
 def test_bad_flag_one_line_error(env):
     r = run_module(["-m", "dnet_jax.train", "--height", "100"], env, timeout=120)
     assert r.returncode == 2
-    assert r.stderr.strip().splitlines()[-1].startswith("error: --height 100 is not a positive multiple of 32")
+    assert (
+        r.stderr.strip()
+        .splitlines()[-1]
+        .startswith("error: --height 100 is not a positive multiple of 32")
+    )
     assert "Traceback" not in r.stderr
 
 

@@ -1,4 +1,5 @@
 """The pure train step: data parallelism over 2 CPU devices, the NaN guard, loss sanity."""
+
 from __future__ import annotations
 
 import json
@@ -123,8 +124,9 @@ def test_identity_sources_give_zero_photometric(setup):
     for k in ["color_aug"] + [f"color_{s}" for s in range(4)]:
         batch[k][:, 1:] = batch[k][:, :1]
     dev = {k: jnp.asarray(v) for k, v in batch.items()}
-    loss, (aux, _) = objective(nets, variables["params"], variables["batch_stats"], dev,
-                               jax.random.PRNGKey(0), train=False)
+    loss, (aux, _) = objective(
+        nets, variables["params"], variables["batch_stats"], dev, jax.random.PRNGKey(0), train=False
+    )
     assert float(jnp.max(aux["photometric"])) < 1e-4
     assert np.isfinite(float(loss))
 
@@ -147,11 +149,17 @@ def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup
     # nothing, so both losses would agree): translation = 0.01 · the last 1x1 conv's bias
     variables = jax.tree_util.tree_map(np.array, variables)
     variables["params"]["pose"]["decoder"]["pose_2"]["bias"][3:6] = (10.0, 5.0, -20.0)
-    masked = float(jax.jit(lambda p, s: objective(nets, p, s, dev, key)[0])(
-        variables["params"], variables["batch_stats"]))
+    masked = float(
+        jax.jit(lambda p, s: objective(nets, p, s, dev, key)[0])(
+            variables["params"], variables["batch_stats"]
+        )
+    )
     plain_nets = Networks(cfg.replace(disable_automasking=True))
-    plain = float(jax.jit(lambda p, s: objective(plain_nets, p, s, dev, key)[0])(
-        variables["params"], variables["batch_stats"]))
+    plain = float(
+        jax.jit(lambda p, s: objective(plain_nets, p, s, dev, key)[0])(
+            variables["params"], variables["batch_stats"]
+        )
+    )
     assert plain > masked * 1.05  # the static half's identity candidates win there
     for at, expected in ((0, plain), (n, masked)):
         state = create_state(variables, tx, 0).replace(step=jnp.asarray(at, jnp.int32))
@@ -164,47 +172,80 @@ def test_pose_warmup_freezes_depth_then_releases_it():
     step 1 moves the depth net too, by a fresh Adam's first update: m̂ = g, v̂ = g², so
     Δ = −lr·g/(|g| + ε), |Δ| = lr wherever |g| ≫ ε (a count shared with the pose net's would give
     bias-corrected moments of step 2 from one gradient: |Δ| ≈ 0.74·lr)."""
-    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch", pose_warmup_steps=1,
-                 automask_warmup_steps=0)
+    cfg = Config(
+        height=H,
+        width=W,
+        batch_size=B,
+        weights_init="scratch",
+        pose_warmup_steps=1,
+        automask_warmup_steps=0,
+    )
     nets = Networks(cfg)
     tx = make_optimizer(cfg, 10)
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     mesh = make_mesh(jax.devices()[:1])
     step = compile_train_step(nets, tx, mesh)
     state = replicate(create_state(variables, tx, 0), mesh)
-    leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]
+
+    def leaves(t):
+        return [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]
+
     batch = shard_batch(random_batch(B, H, W), mesh)
-    history = [(leaves(state.params["depth"]), leaves(state.batch_stats["depth"]), leaves(state.params["pose"]))]
+    history = [
+        (
+            leaves(state.params["depth"]),
+            leaves(state.batch_stats["depth"]),
+            leaves(state.params["pose"]),
+        )
+    ]
     for i in range(2):
         if i == 1:
             params1, stats1 = state.params, state.batch_stats
         state, m = step(state, batch, jax.random.PRNGKey(i))
         assert bool(m["finite"])
-        history.append((leaves(state.params["depth"]), leaves(state.batch_stats["depth"]),
-                        leaves(state.params["pose"])))
-    changed = lambda a, b: sum(int(not np.array_equal(x, y)) for x, y in zip(a, b))
+        history.append(
+            (
+                leaves(state.params["depth"]),
+                leaves(state.batch_stats["depth"]),
+                leaves(state.params["pose"]),
+            )
+        )
+
+    def changed(a, b):
+        return sum(int(not np.array_equal(x, y)) for x, y in zip(a, b))
+
     (d0, s0, p0), (d1, s1, p1), (d2, s2, p2) = history
     assert changed(d0, d1) == 0 and changed(s0, s1) == 0  # frozen during the warm-up
-    assert changed(p0, p1) > len(p0) // 2                  # the pose net learns
+    assert changed(p0, p1) > len(p0) // 2  # the pose net learns
     assert changed(d1, d2) > len(d1) // 2 and changed(s1, s2) > 0  # released afterwards
     # the depth gradient of step 1, recomputed outside the step, and a fresh Adam's first update
-    grad_fn = jax.jit(jax.grad(lambda p: objective(nets, p, stats1, batch, jax.random.PRNGKey(1))[0]))
+    grad_fn = jax.jit(
+        jax.grad(lambda p: objective(nets, p, stats1, batch, jax.random.PRNGKey(1))[0])
+    )
     g = leaves(grad_fn(params1)["depth"])
     actual = np.concatenate([(b - a).ravel() for a, b in zip(d1, d2)])
     expected = np.concatenate([(-cfg.learning_rate * gi / (np.abs(gi) + 1e-8)).ravel() for gi in g])
     sel = np.abs(expected) > 0.1 * cfg.learning_rate
     ratio = actual[sel] / expected[sel]
-    assert abs(np.median(ratio) - 1) < 1e-2 and np.mean(np.abs(ratio - 1) < 0.05) > 0.9, \
+    assert abs(np.median(ratio) - 1) < 1e-2 and np.mean(np.abs(ratio - 1) < 0.05) > 0.9, (
         np.percentile(ratio, [5, 50, 95])
+    )
 
 
-@pytest.mark.parametrize("flag,value", [("pose_warmup_steps", -1), ("automask_warmup_steps", -2),
-                                        ("dgc_loss_s_max_deg", 0.0),
-                                        ("dgc_loss_s_max_deg", 90.0),
-                                        ("dgc_loss_min_ground_ratio", -0.1),
-                                        ("dgc_loss_min_ground_ratio", 1.0)])
+@pytest.mark.parametrize(
+    "flag,value",
+    [
+        ("pose_warmup_steps", -1),
+        ("automask_warmup_steps", -2),
+        ("dgc_loss_s_max_deg", 0.0),
+        ("dgc_loss_s_max_deg", 90.0),
+        ("dgc_loss_min_ground_ratio", -0.1),
+        ("dgc_loss_min_ground_ratio", 1.0),
+    ],
+)
 def test_new_step_flags_reject_bad_values_naming_the_flag(flag, value):
     from dnet_jax.config import ConfigError
+
     with pytest.raises(ConfigError, match=f"^--{flag} {value}"):
         Config(**{flag: value}).validate()
 
@@ -216,6 +257,7 @@ def test_dgc_loss_min_ground_ratio_gates_the_frames_entering_the_loss():
     --dgc_loss_min_ground_ratio 0 the loss is |log(h_est / h_R)| = log c."""
     from dnet_jax import camera, dgc
     from dnet_jax.train_step import dgc_loss_term
+
     assert Config().dgc_loss_min_ground_ratio == dgc.DEFAULT_MIN_GROUND_RATIO
     K = camera.intrinsics(H, W)
     v = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
@@ -229,13 +271,21 @@ def test_dgc_loss_min_ground_ratio_gates_the_frames_entering_the_loss():
     disp = (c / depth - 1 / max_d) / (1 / min_d - 1 / max_d)  # disp_to_depth's inverse
     disp0 = jnp.asarray(disp[None, :, :, None], jnp.float32)
     K4 = jnp.asarray(camera.intrinsics(H, W, homogeneous=True)[None])
-    _, aux = dgc.dgc_scale_loss(jnp.asarray(depth[None] / c, jnp.float32), K4, 1.65,
-                                min_ground_ratio=0.0, scale_only=True)
+    _, aux = dgc.dgc_scale_loss(
+        jnp.asarray(depth[None] / c, jnp.float32), K4, 1.65, min_ground_ratio=0.0, scale_only=True
+    )
     assert 0.001 < float(aux.ground_ratio[0]) < dgc.DEFAULT_MIN_GROUND_RATIO
     out = {}
     for ratio in (dgc.DEFAULT_MIN_GROUND_RATIO, 0.0):
-        cfg = Config(height=H, width=W, dgc_loss_weight=1.0, dgc_loss_min_ground_ratio=ratio,
-                     dgc_loss_scale_only=True, min_depth=min_d, max_depth=max_d).validate()
+        cfg = Config(
+            height=H,
+            width=W,
+            dgc_loss_weight=1.0,
+            dgc_loss_min_ground_ratio=ratio,
+            dgc_loss_scale_only=True,
+            min_depth=min_d,
+            max_depth=max_d,
+        ).validate()
         out[ratio] = float(dgc_loss_term(cfg, disp0, K4))
     assert out[dgc.DEFAULT_MIN_GROUND_RATIO] == 0.0
     np.testing.assert_allclose(out[0.0], np.log(c), rtol=0.02)

@@ -8,17 +8,25 @@
 
 Names below are imported lazily, so ``python -m dnet_jax.data.<module>`` runs cleanly.
 """
+
 from __future__ import annotations
 
 import importlib
 
 _LAZY = {
-    "KITTIRAWDataset": "kitti", "KITTIOdomDataset": "kitti", "CorruptImageError": "kitti",
-    "MissingFrameError": "kitti", "FileReport": "kitti", "generate_depth_map": "kitti",
+    "KITTIRAWDataset": "kitti",
+    "KITTIOdomDataset": "kitti",
+    "CorruptImageError": "kitti",
+    "MissingFrameError": "kitti",
+    "FileReport": "kitti",
+    "generate_depth_map": "kitti",
     "read_calib_file": "kitti",
-    "Loader": "pipeline", "BadSampleError": "pipeline", "MONODEPTH2_K": "pipeline",
+    "Loader": "pipeline",
+    "BadSampleError": "pipeline",
+    "MONODEPTH2_K": "pipeline",
     "read_split": "splits",
-    "generate": "synthetic", "ensure_dataset": "synthetic",
+    "generate": "synthetic",
+    "ensure_dataset": "synthetic",
 }
 
 __all__ = sorted(_LAZY)

@@ -16,6 +16,7 @@ object array of N (H_i, W_i) maps (load with ``allow_pickle=True``). Synthetic t
 with ``data``. Defaults: ``--splits_dir`` = ``DATA/splits``; ``--output`` =
 ``<splits_dir>/<split>/gt_depths.npz``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,7 +42,9 @@ def _as_array(maps: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def gt_sources(data_path: str | os.PathLike, split: str, lines: Sequence[str]) -> list[tuple[str, Path]]:
+def gt_sources(
+    data_path: str | os.PathLike, split: str, lines: Sequence[str]
+) -> list[tuple[str, Path]]:
     """(kind, path) of the ground truth of each line: kind is velodyne, png or truth."""
     data_path = Path(data_path)
     out = []
@@ -49,18 +52,34 @@ def gt_sources(data_path: str | os.PathLike, split: str, lines: Sequence[str]) -
         folder, frame, side = parse_split_line(line)
         cam = SIDE_TO_CAM[side or "l"]
         if split == "eigen_benchmark":
-            out.append(("png", data_path / folder / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png"))
+            out.append(
+                (
+                    "png",
+                    data_path
+                    / folder
+                    / "proj_depth"
+                    / "groundtruth"
+                    / "image_02"
+                    / f"{frame:010d}.png",
+                )
+            )
             continue
         truth = data_path / folder / "truth" / f"image_0{cam}" / f"{frame:010d}.npz"
         if split != "eigen" and truth.is_file():
             out.append(("truth", truth))
         else:
-            out.append(("velodyne", data_path / folder / "velodyne_points" / "data" / f"{frame:010d}.bin"))
+            out.append(
+                ("velodyne", data_path / folder / "velodyne_points" / "data" / f"{frame:010d}.bin")
+            )
     return out
 
 
-def export(data_path: str | os.PathLike, split: str, splits_dir: str | os.PathLike | None = None,
-           output: str | os.PathLike | None = None) -> Path:
+def export(
+    data_path: str | os.PathLike,
+    split: str,
+    splits_dir: str | os.PathLike | None = None,
+    output: str | os.PathLike | None = None,
+) -> Path:
     """Write ``gt_depths.npz`` for ``split`` and return its path (see the module docstring).
 
     Raises:
@@ -102,19 +121,34 @@ def export(data_path: str | os.PathLike, split: str, splits_dir: str | os.PathLi
     out.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"data": _as_array(depths)}
     if len(extras["instances"]) == len(depths):
-        arrays.update(instances=_as_array(extras["instances"]),
-                      camera_height=np.array(extras["camera_height"]),
-                      ground_ratio=np.array(extras["ground_ratio"]), K=np.stack(extras["K"]))
+        arrays.update(
+            instances=_as_array(extras["instances"]),
+            camera_height=np.array(extras["camera_height"]),
+            ground_ratio=np.array(extras["ground_ratio"]),
+            K=np.stack(extras["K"]),
+        )
     np.savez_compressed(out, **arrays)
     return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dnet_jax.data.export_gt", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m dnet_jax.data.export_gt", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--data_path", required=True, help="KITTI raw (or synthetic) root")
-    ap.add_argument("--split", required=True, help="eigen, eigen_benchmark, or a split folder name such as synthetic")
-    ap.add_argument("--splits_dir", default=None, help="folder holding <split>/test_files.txt (default DATA/splits)")
-    ap.add_argument("--output", default=None, help="output file (default <splits_dir>/<split>/gt_depths.npz)")
+    ap.add_argument(
+        "--split",
+        required=True,
+        help="eigen, eigen_benchmark, or a split folder name such as synthetic",
+    )
+    ap.add_argument(
+        "--splits_dir",
+        default=None,
+        help="folder holding <split>/test_files.txt (default DATA/splits)",
+    )
+    ap.add_argument(
+        "--output", default=None, help="output file (default <splits_dir>/<split>/gt_depths.npz)"
+    )
     a = ap.parse_args(argv)
     try:
         out = export(a.data_path, a.split, a.splits_dir, a.output)

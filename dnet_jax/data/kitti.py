@@ -33,6 +33,7 @@ always dropped, with a warning, and counted in ``report.missing_neighbours``.
 Corrupt or truncated images raise :class:`CorruptImageError` naming the file when loaded; with
 ``skip_bad`` the :class:`~dnet_jax.data.pipeline.Loader` replaces such samples and counts them.
 """
+
 from __future__ import annotations
 
 import os
@@ -105,7 +106,9 @@ def read_calib_file(path: str | os.PathLike) -> dict[str, np.ndarray | str]:
     return out
 
 
-def write_calib_file(path: str | os.PathLike, entries: dict[str, np.ndarray | str | Sequence[float]]) -> None:
+def write_calib_file(
+    path: str | os.PathLike, entries: dict[str, np.ndarray | str | Sequence[float]]
+) -> None:
     """Write ``entries`` in KITTI's format (numbers as ``%e``, strings verbatim)."""
     lines = []
     for key, value in entries.items():
@@ -116,7 +119,9 @@ def write_calib_file(path: str | os.PathLike, entries: dict[str, np.ndarray | st
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def calib_matrix(calib: dict, key: str, shape: tuple[int, ...], source: str | os.PathLike) -> np.ndarray:
+def calib_matrix(
+    calib: dict, key: str, shape: tuple[int, ...], source: str | os.PathLike
+) -> np.ndarray:
     """``calib[key]`` reshaped to ``shape``, with one clear error when absent or mis-sized."""
     if key not in calib:
         raise ValueError(f"{source}: no {key!r} entry (have {sorted(calib)})")
@@ -191,7 +196,10 @@ def project_velodyne(
 
 
 def generate_depth_map(
-    calib_dir: str | os.PathLike, velo_filename: str | os.PathLike, cam: int = 2, vel_depth: bool = False
+    calib_dir: str | os.PathLike,
+    velo_filename: str | os.PathLike,
+    cam: int = 2,
+    vel_depth: bool = False,
 ) -> np.ndarray:
     """Project one velodyne scan into camera ``cam`` of the drive's date folder ``calib_dir``.
 
@@ -376,7 +384,9 @@ class KITTIDataset:
         if not self.data_path.is_dir():
             raise FileNotFoundError(f"data_path {self.data_path} is not a directory")
         if height < 1 or width < 1 or num_scales < 1:
-            raise ValueError(f"height, width, num_scales must be positive, got {height}, {width}, {num_scales}")
+            raise ValueError(
+                f"height, width, num_scales must be positive, got {height}, {width}, {num_scales}"
+            )
         self.height, self.width, self.num_scales = int(height), int(width), int(num_scales)
         self.frame_ids = tuple(f if f == "s" else int(f) for f in frame_ids)
         if not self.frame_ids:
@@ -397,18 +407,21 @@ class KITTIDataset:
         self.gt_shape = None if gt_shape is None else (int(gt_shape[0]), int(gt_shape[1]))
         self.vel_depth = bool(vel_depth)
         if resize_filter not in RESIZE_FILTERS:
-            raise ValueError(f"resize_filter must be one of {', '.join(RESIZE_FILTERS)}, "
-                             f"got {resize_filter!r}")
+            raise ValueError(
+                f"resize_filter must be one of {', '.join(RESIZE_FILTERS)}, got {resize_filter!r}"
+            )
         self.resize_filter = resize_filter
         self._files = _DirIndex()
         self._cache: dict = {}
         self._cache_lock = threading.Lock()
 
-        parsed = [parse_split_line(str(l)) for l in filenames if str(l).strip()]
+        parsed = [parse_split_line(str(ln)) for ln in filenames if str(ln).strip()]
         if "s" in self.frame_ids:
             nosides = [f"{f} {i}" for f, i, s in parsed if s is None]
             if nosides:
-                raise ValueError(f"frame_ids has 's' but split lines have no side, e.g. {nosides[0]!r}")
+                raise ValueError(
+                    f"frame_ids has 's' but split lines have no side, e.g. {nosides[0]!r}"
+                )
         self.report = self.check_files(parsed)
         if self.report.missing and not self.skip_bad:
             raise FileNotFoundError(str(self.report) + " (pass skip_bad=True to drop those lines)")
@@ -451,7 +464,11 @@ class KITTIDataset:
             if absent is not None:
                 report.missing.append((line, absent))
                 continue
-            neighbours = [self.image_path(folder, frame + f, side) for f in self.frame_ids if f != "s" and f != 0]
+            neighbours = [
+                self.image_path(folder, frame + f, side)
+                for f in self.frame_ids
+                if f != "s" and f != 0
+            ]
             absent = next((p for p in neighbours if self._files.resolve(p) is None), None)
             if absent is not None:
                 report.missing_neighbours.append((line, absent))
@@ -516,15 +533,28 @@ class KITTIDataset:
                 if fid == 0:
                     native_hw = raw.shape[:2]
             dst = [out[f"color_{s}"][i] for s in range(self.num_scales)]
-            resize_pyramid(raw, self.height, self.width, self.num_scales, out=dst, flip=flip,
-                           resize_filter=self.resize_filter)
+            resize_pyramid(
+                raw,
+                self.height,
+                self.width,
+                self.num_scales,
+                out=dst,
+                flip=flip,
+                resize_filter=self.resize_filter,
+            )
         if native_hw is None:
             native_hw = raw.shape[:2]
         if jitter is None:
             out["color_aug"] = out["color_0"].copy()
         else:
             out["color_aug"] = np.stack([apply_jitter(f, jitter) for f in out["color_0"]])
-        Ks = scaled_intrinsics(self.normalised_K(folder, side, native_hw), self.height, self.width, self.num_scales, flip)
+        Ks = scaled_intrinsics(
+            self.normalised_K(folder, side, native_hw),
+            self.height,
+            self.width,
+            self.num_scales,
+            flip,
+        )
         for s, K in enumerate(Ks):
             out[f"K_{s}"] = K
         out["stereo_T"] = stereo_transform(side, flip, "s" in self.frame_ids)
@@ -534,7 +564,9 @@ class KITTIDataset:
             if real is None:
                 raise MissingFrameError(f"depth file {p} does not exist", p)
             depth = self._read_depth(folder, frame, side, real)
-            out["depth_gt"] = np.ascontiguousarray(depth[:, ::-1] if flip else depth, dtype=np.float32)
+            out["depth_gt"] = np.ascontiguousarray(
+                depth[:, ::-1] if flip else depth, dtype=np.float32
+            )
         out["index"] = np.int64(index)
         return out
 
@@ -544,18 +576,32 @@ class KITTIRAWDataset(KITTIDataset):
 
     def image_path(self, folder: str, frame: int, side: str) -> str:
         return os.path.join(
-            str(self.data_path), folder, f"image_0{SIDE_TO_CAM[side]}", "data", f"{frame:010d}{self.img_ext}"
+            str(self.data_path),
+            folder,
+            f"image_0{SIDE_TO_CAM[side]}",
+            "data",
+            f"{frame:010d}{self.img_ext}",
         )
 
     def _uses_truth(self, folder: str) -> bool:
         if self.depth_source == "auto":
-            return self._cached(("truth", folder), lambda: (self.data_path / folder / "truth").is_dir())
+            return self._cached(
+                ("truth", folder), lambda: (self.data_path / folder / "truth").is_dir()
+            )
         return self.depth_source == "truth"
 
     def depth_path(self, folder: str, frame: int, side: str) -> str:
         if self._uses_truth(folder):
-            return os.path.join(str(self.data_path), folder, "truth", f"image_0{SIDE_TO_CAM[side]}", f"{frame:010d}.npz")
-        return os.path.join(str(self.data_path), folder, "velodyne_points", "data", f"{frame:010d}.bin")
+            return os.path.join(
+                str(self.data_path),
+                folder,
+                "truth",
+                f"image_0{SIDE_TO_CAM[side]}",
+                f"{frame:010d}.npz",
+            )
+        return os.path.join(
+            str(self.data_path), folder, "velodyne_points", "data", f"{frame:010d}.bin"
+        )
 
     def calib_dir(self, folder: str) -> Path:
         return self.data_path / folder.split("/")[0]
@@ -568,7 +614,9 @@ class KITTIRAWDataset(KITTIDataset):
             except Exception as e:  # zip/pickle errors of a damaged file
                 raise CorruptImageError(f"truth file {path} could not be read: {e}", path) from None
         cam = SIDE_TO_CAM[side]
-        P, shape = self._cached(("P", folder.split("/")[0], cam), lambda: velo_to_image(self.calib_dir(folder), cam))
+        P, shape = self._cached(
+            ("P", folder.split("/")[0], cam), lambda: velo_to_image(self.calib_dir(folder), cam)
+        )
         depth = project_velodyne(load_velodyne_points(path), P, shape, self.vel_depth)
         if self.gt_shape is not None and depth.shape != self.gt_shape:
             depth = cv2.resize(depth, self.gt_shape[::-1], interpolation=cv2.INTER_NEAREST_EXACT)
@@ -592,20 +640,48 @@ class KITTIOdomDataset(KITTIDataset):
     default, so this dataset defaults to ``load_depth=False``.
     """
 
-    def __init__(self, data_path, filenames, height, width, frame_ids=(0, -1, 1), num_scales=4,
-                 is_train=False, img_ext=".png", use_calib_intrinsics=False, load_depth=False,
-                 skip_bad=False, **kw):
-        super().__init__(data_path, filenames, height, width, frame_ids, num_scales, is_train,
-                         img_ext, use_calib_intrinsics, load_depth, skip_bad, **kw)
+    def __init__(
+        self,
+        data_path,
+        filenames,
+        height,
+        width,
+        frame_ids=(0, -1, 1),
+        num_scales=4,
+        is_train=False,
+        img_ext=".png",
+        use_calib_intrinsics=False,
+        load_depth=False,
+        skip_bad=False,
+        **kw,
+    ):
+        super().__init__(
+            data_path,
+            filenames,
+            height,
+            width,
+            frame_ids,
+            num_scales,
+            is_train,
+            img_ext,
+            use_calib_intrinsics,
+            load_depth,
+            skip_bad,
+            **kw,
+        )
 
     def _seq_dir(self, folder: str) -> str:
         try:
             return os.path.join(str(self.data_path), "sequences", f"{int(folder):02d}")
         except ValueError:
-            raise ValueError(f"odometry split folder must be a sequence number, got {folder!r}") from None
+            raise ValueError(
+                f"odometry split folder must be a sequence number, got {folder!r}"
+            ) from None
 
     def image_path(self, folder: str, frame: int, side: str) -> str:
-        return os.path.join(self._seq_dir(folder), f"image_{SIDE_TO_CAM[side]}", f"{frame:06d}{self.img_ext}")
+        return os.path.join(
+            self._seq_dir(folder), f"image_{SIDE_TO_CAM[side]}", f"{frame:06d}{self.img_ext}"
+        )
 
     def depth_path(self, folder: str, frame: int, side: str) -> str:
         return os.path.join(self._seq_dir(folder), "velodyne", f"{frame:06d}.bin")
@@ -614,7 +690,9 @@ class KITTIOdomDataset(KITTIDataset):
         cam = SIDE_TO_CAM[side]
         calib = os.path.join(self._seq_dir(folder), "calib.txt")
         P = self._cached(("P", folder, cam), lambda: odom_velo_to_image(calib, cam))
-        h, w = self._cached(("hw", folder, side), lambda: self.load_raw(folder, frame, side).shape[:2])
+        h, w = self._cached(
+            ("hw", folder, side), lambda: self.load_raw(folder, frame, side).shape[:2]
+        )
         depth = project_velodyne(load_velodyne_points(path), P, (h, w), self.vel_depth)
         if self.gt_shape is not None and depth.shape != self.gt_shape:
             depth = cv2.resize(depth, self.gt_shape[::-1], interpolation=cv2.INTER_NEAREST_EXACT)

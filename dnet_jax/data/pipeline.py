@@ -24,6 +24,7 @@ avoid pickling ~10 MB samples between processes), keeps ``prefetch`` batches in 
 deterministic per ``(seed, epoch)``: the epoch order is a permutation drawn from
 ``default_rng([seed, epoch])`` and sample i's augmentation from ``default_rng([seed, epoch, i])``.
 """
+
 from __future__ import annotations
 
 import collections
@@ -55,8 +56,14 @@ def scale_shape(height: int, width: int, scale: int) -> tuple[int, int]:
     return height // (2**scale), width // (2**scale)
 
 
-def area_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
-                 out: list[np.ndarray] | None = None, flip: bool = False) -> list[np.ndarray]:
+def area_pyramid(
+    raw: np.ndarray,
+    height: int,
+    width: int,
+    num_scales: int,
+    out: list[np.ndarray] | None = None,
+    flip: bool = False,
+) -> list[np.ndarray]:
     """Area-resize one raw frame to every scale (each level from the raw frame).
 
     Args:
@@ -73,7 +80,11 @@ def area_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
         h, w = scale_shape(height, width, s)
         if h < 1 or w < 1:
             raise ValueError(f"scale {s} of {height}x{width} is empty; use fewer scales")
-        img = raw if raw.shape[:2] == (h, w) else cv2.resize(raw, (w, h), interpolation=cv2.INTER_AREA)
+        img = (
+            raw
+            if raw.shape[:2] == (h, w)
+            else cv2.resize(raw, (w, h), interpolation=cv2.INTER_AREA)
+        )
         if flip:
             img = img[:, ::-1]
         dst = np.empty((h, w, 3), np.float32) if out is None else out[s]
@@ -82,8 +93,14 @@ def area_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
     return res
 
 
-def lanczos_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
-                    out: list[np.ndarray] | None = None, flip: bool = False) -> list[np.ndarray]:
+def lanczos_pyramid(
+    raw: np.ndarray,
+    height: int,
+    width: int,
+    num_scales: int,
+    out: list[np.ndarray] | None = None,
+    flip: bool = False,
+) -> list[np.ndarray]:
     """The reference loader's pyramid: PIL's antialiased Lanczos-3, scale s made from scale s−1.
 
     ``I_0 = lanczos(raw, H, W)``, ``I_s = lanczos(I_{s−1}, H/2^s, W/2^s)``, each an 8-bit image
@@ -109,15 +126,22 @@ def lanczos_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
 RESIZE_FILTERS = {"area": area_pyramid, "lanczos": lanczos_pyramid}
 
 
-def resize_pyramid(raw: np.ndarray, height: int, width: int, num_scales: int,
-                   out: list[np.ndarray] | None = None, flip: bool = False,
-                   resize_filter: str = "area") -> list[np.ndarray]:
+def resize_pyramid(
+    raw: np.ndarray,
+    height: int,
+    width: int,
+    num_scales: int,
+    out: list[np.ndarray] | None = None,
+    flip: bool = False,
+    resize_filter: str = "area",
+) -> list[np.ndarray]:
     """:func:`area_pyramid` or :func:`lanczos_pyramid` by name (a key of ``RESIZE_FILTERS``)."""
     try:
         make = RESIZE_FILTERS[resize_filter]
     except KeyError:
-        raise ValueError(f"resize filter {resize_filter!r} is not one of "
-                         f"{', '.join(RESIZE_FILTERS)}") from None
+        raise ValueError(
+            f"resize filter {resize_filter!r} is not one of {', '.join(RESIZE_FILTERS)}"
+        ) from None
     return make(raw, height, width, num_scales, out=out, flip=flip)
 
 
@@ -292,12 +316,17 @@ class _BatchBuilder:
     def put(self, slot: int, sample: dict) -> None:
         with self._lock:
             if self.batch is None:
-                self.batch = {k: np.empty((self.size,) + np.shape(v), np.asarray(v).dtype) for k, v in sample.items()}
+                self.batch = {
+                    k: np.empty((self.size,) + np.shape(v), np.asarray(v).dtype)
+                    for k, v in sample.items()
+                }
         for k, v in sample.items():
             dst = self.batch.get(k)
             if dst is None or dst.shape[1:] != np.shape(v):
-                raise ValueError(f"cannot batch key {k!r}: sample shape {np.shape(v)} differs from "
-                                 f"{None if dst is None else dst.shape[1:]}")
+                raise ValueError(
+                    f"cannot batch key {k!r}: sample shape {np.shape(v)} differs from "
+                    f"{None if dst is None else dst.shape[1:]}"
+                )
             dst[slot] = v
 
 
@@ -383,7 +412,9 @@ class Loader:
         per = math.ceil(len(glob) / self.process_count)
         return glob[self.process_index * per : (self.process_index + 1) * per]
 
-    def _load_into(self, order: np.ndarray, position: int, builder: "_BatchBuilder", slot: int) -> None:
+    def _load_into(
+        self, order: np.ndarray, position: int, builder: "_BatchBuilder", slot: int
+    ) -> None:
         builder.put(slot, self._load(order, position))
 
     def _load(self, order: np.ndarray, position: int) -> dict:
@@ -392,7 +423,9 @@ class Loader:
         for attempt in range(n):
             idx = int(order[(position + attempt) % n])
             try:
-                return self.dataset.__getitem__(idx, sample_rng(self.seed, self.epoch, index, attempt))
+                return self.dataset.__getitem__(
+                    idx, sample_rng(self.seed, self.epoch, index, attempt)
+                )
             except BadSampleError as e:
                 if not getattr(self.dataset, "skip_bad", False):
                     raise
@@ -400,7 +433,9 @@ class Loader:
                     self.skipped += 1
                     if e.path not in self.bad_files:
                         self.bad_files.append(e.path)
-        raise ValueError(f"every sample of the dataset is bad; first bad file: {self.bad_files[:1]}")
+        raise ValueError(
+            f"every sample of the dataset is bad; first bad file: {self.bad_files[:1]}"
+        )
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         order = epoch_order(len(self.dataset), self.seed, self.epoch, self.shuffle)
@@ -424,7 +459,12 @@ class Loader:
         def submit(step: int) -> None:
             pos = positions(step)
             builder = _BatchBuilder(len(pos))
-            pending.append((builder, [pool.submit(self._load_into, order, p, builder, i) for i, p in enumerate(pos)]))
+            pending.append(
+                (
+                    builder,
+                    [pool.submit(self._load_into, order, p, builder, i) for i, p in enumerate(pos)],
+                )
+            )
 
         step_iter = iter(steps)
         try:

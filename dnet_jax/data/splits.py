@@ -8,6 +8,7 @@ and checks each file against :data:`SHA256`; ``--verify DIR`` checks a local fol
 A folder holds ``<split>/{train,val,test}_files.txt`` (odom: ``test_files_09/10.txt``); each
 line is ``folder frame side`` (``benchmark/test_files.txt`` has ``image N``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,7 +52,7 @@ def readlines(path: str | os.PathLike) -> list[str]:
     if not path.is_file():
         raise FileNotFoundError(f"split file {path} does not exist")
     with open(path) as f:
-        return [l.strip() for l in f if l.strip()]
+        return [ln.strip() for ln in f if ln.strip()]
 
 
 def split_file(splits_dir: str | os.PathLike, split: str, name: str = "test") -> Path:
@@ -69,7 +70,11 @@ def read_split(splits_dir: str | os.PathLike, split: str, name: str = "test") ->
     and the splits available in the folder."""
     p = split_file(splits_dir, split, name)
     if not p.is_file():
-        have = sorted(q.name for q in Path(splits_dir).iterdir() if q.is_dir()) if Path(splits_dir).is_dir() else []
+        have = (
+            sorted(q.name for q in Path(splits_dir).iterdir() if q.is_dir())
+            if Path(splits_dir).is_dir()
+            else []
+        )
         raise FileNotFoundError(
             f"split file {p} does not exist (splits in {splits_dir}: {have or 'none'}; "
             f"fetch them with python -m dnet_jax.data.splits --download {splits_dir})"
@@ -90,8 +95,13 @@ def verify(splits_dir: str | os.PathLike, files: Sequence[str] | None = None) ->
     return out
 
 
-def download(dest: str | os.PathLike, splits: Sequence[str] | None = None, base_url: str = BASE_URL,
-             overwrite: bool = False, timeout: float = 60.0) -> list[Path]:
+def download(
+    dest: str | os.PathLike,
+    splits: Sequence[str] | None = None,
+    base_url: str = BASE_URL,
+    overwrite: bool = False,
+    timeout: float = 60.0,
+) -> list[Path]:
     """Fetch split files into ``dest`` and check their sha256 pins.
 
     Args:
@@ -125,11 +135,15 @@ def download(dest: str | os.PathLike, splits: Sequence[str] | None = None, base_
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dnet_jax.data.splits", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m dnet_jax.data.splits", description=__doc__.split("\n")[0]
+    )
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--download", metavar="DIR", help="fetch the split files into DIR")
     g.add_argument("--verify", metavar="DIR", help="check the split files in DIR against the pins")
-    ap.add_argument("--split", nargs="+", default=None, help=f"only these splits ({', '.join(SPLITS)})")
+    ap.add_argument(
+        "--split", nargs="+", default=None, help=f"only these splits ({', '.join(SPLITS)})"
+    )
     ap.add_argument("--base_url", default=BASE_URL)
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)

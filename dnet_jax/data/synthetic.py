@@ -42,6 +42,7 @@ point one pixel up-left of its exact projection.
 Splits. Test = the last drive (all frames, side l), val = the one before (frames 1..M−2,
 l and r), train = the rest (frames 1..M−2, l and r); with fewer than 3 drives the splits share.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,7 +65,7 @@ from dnet_jax.data.kitti import write_calib_file
 VERSION = 1
 MARKER = "synthetic_dataset.json"
 SPLIT_NAME = "synthetic"
-DEFAULTS = dict(drives=8, frames=40, height=188, width=620, seed=0, camera_height=1.65, png=False)
+DEFAULTS = dict(drives=16, frames=40, height=188, width=620, seed=0, camera_height=1.65, png=False)
 BASELINE = 0.54
 # P_rect_0c = K [I | t_c]: camera c coordinates = rectified camera-0 coordinates + t_c.
 CAM_T = {2: np.array([0.06, 0.0, 0.0027]), 3: np.array([0.06 - BASELINE, 0.0, 0.0027])}
@@ -80,7 +81,9 @@ SKY, GROUND, WALL, BOX = 0, 1, 2, 3
 BODY, GLASS, POLE, DARK = 0, 1, 2, 3  # box materials
 FACADE, FENCE, BACKDROP = 0, 1, 2  # wall kinds
 VEHICLE_KINDS = ("car", "truck", "van")
-_EDGES = np.array([(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6), (5, 7), (6, 7)])
+_EDGES = np.array(
+    [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6), (5, 7), (6, 7)]
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,7 +128,9 @@ class DateCalib:
 def date_calib(seed: int, date_index: int, height: int, width: int) -> DateCalib:
     rng = np.random.default_rng([seed, 100_000 + date_index])
     R_rect = _rodrigues(rng.normal(0, np.deg2rad(0.3), 3))
-    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # velo (fwd,left,up)->cam
+    base = np.array(
+        [[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]
+    )  # velo (fwd,left,up)->cam
     R_velo = _rodrigues(rng.normal(0, np.deg2rad(0.4), 3)) @ base
     T_velo = np.array([-0.004, -0.076, -0.27]) + rng.normal(0, 0.005, 3)
     return DateCalib(intrinsics(height, width), R_rect, R_velo, T_velo, height, width)
@@ -150,8 +155,13 @@ def write_date_calib(date_dir: Path, c: DateCalib) -> None:
     write_calib_file(date_dir / "calib_cam_to_cam.txt", cam)
     write_calib_file(
         date_dir / "calib_velo_to_cam.txt",
-        {"calib_time": "01-Jan-2030 12:00:00", "R": c.R_velo, "T": c.T_velo,
-         "delta_f": [0.0, 0.0], "delta_c": [0.0, 0.0]},
+        {
+            "calib_time": "01-Jan-2030 12:00:00",
+            "R": c.R_velo,
+            "T": c.T_velo,
+            "delta_f": [0.0, 0.0],
+            "delta_c": [0.0, 0.0],
+        },
     )
 
 
@@ -193,7 +203,9 @@ class Texture:
         if n == 0:
             return np.empty((0, 3), np.float32)
         top = len(self.mips) - 1
-        lod = np.clip(np.log2(np.maximum(footprint * self.ppm, 1e-6)), 0.0, max(top - 1e-3, 0.0)).astype(np.float32)
+        lod = np.clip(
+            np.log2(np.maximum(footprint * self.ppm, 1e-6)), 0.0, max(top - 1e-3, 0.0)
+        ).astype(np.float32)
         l0 = lod.astype(np.int8)
         order = np.argsort(l0, kind="stable")  # radix sort for int8
         bounds = np.searchsorted(l0[order], np.arange(top + 2))
@@ -226,17 +238,30 @@ def _remap(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     mx = np.zeros(rows * width, np.float32)
     my = np.zeros(rows * width, np.float32)
     mx[:n], my[:n] = x, y
-    out = cv2.remap(img, mx.reshape(rows, width), my.reshape(rows, width), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_WRAP)
+    out = cv2.remap(
+        img,
+        mx.reshape(rows, width),
+        my.reshape(rows, width),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_WRAP,
+    )
     return out.reshape(rows * width, -1)[:n]
 
 
 def _palette(rng, base, spread):
-    return np.clip(np.asarray(base) + rng.uniform(-spread, spread, 3), 0.02, 0.98).astype(np.float32)
+    return np.clip(np.asarray(base) + rng.uniform(-spread, spread, 3), 0.02, 0.98).astype(
+        np.float32
+    )
 
 
-def ground_texture(rng, road_half: float, sidewalk: float, half_extent: float, ppm: float = 20.0,
-                   period: float = 24.0) -> Texture:
+def ground_texture(
+    rng,
+    road_half: float,
+    sidewalk: float,
+    half_extent: float,
+    ppm: float = 20.0,
+    period: float = 24.0,
+) -> Texture:
     """Road (asphalt, centre dashes, edge lines), kerbs, tiled sidewalks, verges over
     x ∈ [−half_extent, half_extent] (columns) and one z period (rows)."""
     rows, cols = int(period * ppm), int(2 * half_extent * ppm)
@@ -257,15 +282,21 @@ def ground_texture(rng, road_half: float, sidewalk: float, half_extent: float, p
     dash_period = float(rng.choice([6.0, 8.0, 12.0]))
     dash_len = dash_period * rng.uniform(0.35, 0.6)
     centre = (ax < 0.07) & ((Z % dash_period) < dash_len)
-    edge = (ax > road_half - 0.45) & (ax < road_half - 0.3) if rng.random() < 0.8 else np.zeros_like(centre)
+    edge = (
+        (ax > road_half - 0.45) & (ax < road_half - 0.3)
+        if rng.random() < 0.8
+        else np.zeros_like(centre)
+    )
     wear = mid > -0.6
     img = np.where(((centre | edge) & wear)[..., None], paint, img)
     kerb = (ax >= road_half) & (ax < road_half + 0.25)
-    img[kerb] = (_palette(rng, [0.62, 0.62, 0.6], 0.08) * (1 + 0.12 * fine[kerb])[:, None])
+    img[kerb] = _palette(rng, [0.62, 0.62, 0.6], 0.08) * (1 + 0.12 * fine[kerb])[:, None]
     tile = float(rng.choice([0.3, 0.4, 0.5, 0.6]))
     side = (ax >= road_half + 0.25) & (ax < road_half + sidewalk)
     ti = np.floor(X / tile).astype(np.int64) * 7919 + np.floor(Z / tile).astype(np.int64)
-    tile_rand = np.random.default_rng(int(rng.integers(1 << 30))).uniform(0.85, 1.15, 4096)[ti % 4096]
+    tile_rand = np.random.default_rng(int(rng.integers(1 << 30))).uniform(0.85, 1.15, 4096)[
+        ti % 4096
+    ]
     grout = ((X / tile) % 1 < 0.07) | ((Z / tile) % 1 < 0.07)
     stone = _palette(rng, [0.55, 0.5, 0.45], 0.12)
     sw = stone * (tile_rand * (1 + 0.1 * fine) * np.where(grout, 0.6, 1.0))[..., None]
@@ -277,8 +308,9 @@ def ground_texture(rng, road_half: float, sidewalk: float, half_extent: float, p
     return Texture(_mips(np.clip(img, 0, 1)), ppm)
 
 
-def facade_texture(rng, ppm: float = 16.0, period: float = 48.0, height: float = 24.0,
-                   haze: float = 0.0) -> Texture:
+def facade_texture(
+    rng, ppm: float = 16.0, period: float = 48.0, height: float = 24.0, haze: float = 0.0
+) -> Texture:
     """Plaster walls with a window grid (rows = height above ground, columns = along z)."""
     rows, cols = int(height * ppm), int(period * ppm)
     y = (np.arange(rows) + 0.5) / ppm
@@ -294,13 +326,25 @@ def facade_texture(rng, ppm: float = 16.0, period: float = 48.0, height: float =
     sill = rng.uniform(0.7, 1.0)
     fy = Y % floor_h
     fz = Z % spacing
-    window = (fy > sill) & (fy < sill + win_h) & (fz > (spacing - win_w) / 2) & (fz < (spacing + win_w) / 2)
+    window = (
+        (fy > sill)
+        & (fy < sill + win_h)
+        & (fz > (spacing - win_w) / 2)
+        & (fz < (spacing + win_w) / 2)
+    )
     window &= Y > floor_h * (0.0 if rng.random() < 0.5 else 1.0)
-    frame = (fy > sill - 0.1) & (fy < sill + win_h + 0.1) & (fz > (spacing - win_w) / 2 - 0.1) & (fz < (spacing + win_w) / 2 + 0.1)
+    frame = (
+        (fy > sill - 0.1)
+        & (fy < sill + win_h + 0.1)
+        & (fz > (spacing - win_w) / 2 - 0.1)
+        & (fz < (spacing + win_w) / 2 + 0.1)
+    )
     glass = _palette(rng, [0.18, 0.22, 0.28], 0.06)
-    img = np.where(frame[..., None], np.float32(rng.uniform(0.7, 0.95)) * (1 + 0.05 * n1)[..., None], img)
+    img = np.where(
+        frame[..., None], np.float32(rng.uniform(0.7, 0.95)) * (1 + 0.05 * n1)[..., None], img
+    )
     img = np.where(window[..., None], glass * (1 + 0.25 * n2 + 0.1 * n1)[..., None], img)
-    cornice = (fy < 0.15)
+    cornice = fy < 0.15
     img[cornice] *= 0.8
     if haze:
         img = img * (1 - haze) + haze * np.array([0.7, 0.75, 0.82], np.float32)
@@ -358,7 +402,12 @@ class Boxes:
 
     @staticmethod
     def concat(parts: Sequence["Boxes"]) -> "Boxes":
-        return Boxes(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("lo", "hi", "inst", "albedo", "mat")))
+        return Boxes(
+            *(
+                np.concatenate([getattr(p, f) for p in parts])
+                for f in ("lo", "hi", "inst", "albedo", "mat")
+            )
+        )
 
 
 @dataclass
@@ -385,7 +434,9 @@ class Scene:
         if self.jam is None:
             return None
         j = self.jam
-        gap = j["gap_min"] + (j["gap_max"] - j["gap_min"]) * (1 - np.exp(-(((frame - j["centre"]) / j["width"]) ** 2)))
+        gap = j["gap_min"] + (j["gap_max"] - j["gap_min"]) * (
+            1 - np.exp(-(((frame - j["centre"]) / j["width"]) ** 2))
+        )
         parts = []
         for v, g in ((j["truck"], gap), (j["van"], gap * j["van_ratio"] + 1.0)):
             z0 = rig_z + g
@@ -395,23 +446,49 @@ class Scene:
         return Boxes.concat(parts)
 
 
-def _car(rng, x_centre: float, z0: float, inst: int, length=None, width=None, facing=1) -> tuple[Boxes, float]:
+def _car(
+    rng, x_centre: float, z0: float, inst: int, length=None, width=None, facing=1
+) -> tuple[Boxes, float]:
     L = length or rng.uniform(3.8, 4.8)
     W = width or rng.uniform(1.65, 1.9)
     body_top = rng.uniform(0.95, 1.15)
     cab_top = body_top + rng.uniform(0.4, 0.55)
-    colour = _palette(rng, rng.choice([[0.7, 0.1, 0.1], [0.1, 0.2, 0.6], [0.8, 0.8, 0.8], [0.15, 0.15, 0.15],
-                                       [0.5, 0.5, 0.55], [0.1, 0.45, 0.2], [0.85, 0.7, 0.2]]), 0.08)
+    colour = _palette(
+        rng,
+        rng.choice(
+            [
+                [0.7, 0.1, 0.1],
+                [0.1, 0.2, 0.6],
+                [0.8, 0.8, 0.8],
+                [0.15, 0.15, 0.15],
+                [0.5, 0.5, 0.55],
+                [0.1, 0.45, 0.2],
+                [0.85, 0.7, 0.2],
+            ]
+        ),
+        0.08,
+    )
     cab_front = rng.uniform(0.8, 1.2)
     cab_back = rng.uniform(0.6, 1.0)
-    lo = np.array([[x_centre - W / 2, -body_top, z0], [x_centre - W / 2 + 0.1, -cab_top, z0 + cab_back]])
-    hi = np.array([[x_centre + W / 2, -0.12, z0 + L], [x_centre + W / 2 - 0.1, -body_top + 0.01, z0 + L - cab_front]])
+    lo = np.array(
+        [[x_centre - W / 2, -body_top, z0], [x_centre - W / 2 + 0.1, -cab_top, z0 + cab_back]]
+    )
+    hi = np.array(
+        [
+            [x_centre + W / 2, -0.12, z0 + L],
+            [x_centre + W / 2 - 0.1, -body_top + 0.01, z0 + L - cab_front],
+        ]
+    )
     if facing < 0:
         lo[1, 2], hi[1, 2] = z0 + cab_front, z0 + L - cab_back
-    return Boxes(lo, hi, np.array([inst, inst]), np.stack([colour, colour]), np.array([BODY, GLASS])), L
+    return Boxes(
+        lo, hi, np.array([inst, inst]), np.stack([colour, colour]), np.array([BODY, GLASS])
+    ), L
 
 
-def _segments(rng, z_from, z_to, kinds_p, length_range, height_range) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _segments(
+    rng, z_from, z_to, kinds_p, length_range, height_range
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     bounds, kinds, heights = [z_from], [], []
     while bounds[-1] < z_to:
         kind = rng.choice(len(kinds_p), p=kinds_p)
@@ -421,25 +498,39 @@ def _segments(rng, z_from, z_to, kinds_p, length_range, height_range) -> tuple[n
     return np.array(bounds), np.array(kinds), np.array(heights)
 
 
-def make_scene(rng: np.random.Generator, z_from: float, z_to: float, jam: bool, lane_x: float,
-               road_half: float) -> Scene:
+def make_scene(
+    rng: np.random.Generator, z_from: float, z_to: float, jam: bool, lane_x: float, road_half: float
+) -> Scene:
     sidewalk = rng.uniform(1.8, 3.5)
     wall_x = road_half + sidewalk
     back_off = rng.uniform(8.0, 18.0)
     ground_half = wall_x + back_off + 2.0
     # walls: kinds 0 facade, 1 fence, 2 gap (height 0)
-    wall_tex = [facade_texture(rng), facade_texture(rng), fence_texture(rng), facade_texture(rng, haze=0.35)]
+    wall_tex = [
+        facade_texture(rng),
+        facade_texture(rng),
+        fence_texture(rng),
+        facade_texture(rng, haze=0.35),
+    ]
     xs, sides, bounds, seg_start = [], [], [], []
     heights, kinds, tints, offsets, texs = [], [], [], [], []
     for side in (-1, 1):
         for layer in (0, 1):
             if layer == 0:
                 p = np.array([0.65, 0.2, 0.15]) if rng.random() < 0.7 else np.array([0.2, 0.6, 0.2])
-                b, k, h = _segments(rng, z_from, z_to, p, [(8, 30), (6, 25), (4, 12)], [(5, 18), (1.2, 2.2), (0, 0)])
+                b, k, h = _segments(
+                    rng, z_from, z_to, p, [(8, 30), (6, 25), (4, 12)], [(5, 18), (1.2, 2.2), (0, 0)]
+                )
                 x = side * wall_x
             else:
-                b, k, h = _segments(rng, z_from, z_to, np.array([0.85, 0.0, 0.15]), [(10, 40), (1, 2), (5, 15)],
-                                    [(10, 24), (0, 0), (0, 0)])
+                b, k, h = _segments(
+                    rng,
+                    z_from,
+                    z_to,
+                    np.array([0.85, 0.0, 0.15]),
+                    [(10, 40), (1, 2), (5, 15)],
+                    [(10, 24), (0, 0), (0, 0)],
+                )
                 x = side * (wall_x + back_off)
             seg_start.append(len(heights))
             xs.append(x)
@@ -451,8 +542,17 @@ def make_scene(rng: np.random.Generator, z_from: float, z_to: float, jam: bool, 
                 tints.append(rng.uniform(0.75, 1.25, 3) * rng.uniform(0.85, 1.15))
                 offsets.append(rng.uniform(0, 48))
                 texs.append(3 if layer else (2 if kk == 1 else (0 if side < 0 else 1)))
-    walls = Walls(np.array(xs), np.array(sides), bounds, np.array(seg_start), np.array(heights),
-                  np.array(kinds), np.array(tints, dtype=np.float32), np.array(offsets), texs)
+    walls = Walls(
+        np.array(xs),
+        np.array(sides),
+        bounds,
+        np.array(seg_start),
+        np.array(heights),
+        np.array(kinds),
+        np.array(tints, dtype=np.float32),
+        np.array(offsets),
+        texs,
+    )
 
     parts, instances = [], []
     inst = 0
@@ -487,37 +587,85 @@ def make_scene(rng: np.random.Generator, z_from: float, z_to: float, jam: bool, 
     if pole:
         lo, hi = (np.array(v, dtype=np.float64) for v in zip(*pole))
         grey = _palette(rng, [0.45, 0.45, 0.47], 0.1)
-        parts.append(Boxes(lo, hi, np.zeros(len(lo), np.int64), np.tile(grey, (len(lo), 1)), np.full(len(lo), POLE)))
-    boxes = Boxes.concat(parts) if parts else Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64))
+        parts.append(
+            Boxes(
+                lo,
+                hi,
+                np.zeros(len(lo), np.int64),
+                np.tile(grey, (len(lo), 1)),
+                np.full(len(lo), POLE),
+            )
+        )
+    boxes = (
+        Boxes.concat(parts)
+        if parts
+        else Boxes(
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+        )
+    )
 
     jam_spec = None
     if jam:
         t_id, v_id = inst + 1, inst + 2
-        instances += [{"id": t_id, "kind": "truck", "parked": False}, {"id": v_id, "kind": "van", "parked": False}]
+        instances += [
+            {"id": t_id, "kind": "truck", "parked": False},
+            {"id": v_id, "kind": "van", "parked": False},
+        ]
         tw, th, tl = rng.uniform(2.4, 2.55), rng.uniform(3.4, 3.9), rng.uniform(7, 10)
         tcol = _palette(rng, [0.75, 0.75, 0.72], 0.2)
-        truck = dict(lo=np.array([[lane_x - tw / 2, -th, 0.0], [lane_x - tw / 2 + 0.15, -0.45, 0.3]]),
-                     hi=np.array([[lane_x + tw / 2, -0.45, tl], [lane_x + tw / 2 - 0.15, 0.0, tl - 0.5]]),
-                     inst=np.array([t_id, t_id]), albedo=np.stack([tcol, np.full(3, 0.08, np.float32)]),
-                     mat=np.array([BODY, DARK]))
+        truck = dict(
+            lo=np.array([[lane_x - tw / 2, -th, 0.0], [lane_x - tw / 2 + 0.15, -0.45, 0.3]]),
+            hi=np.array([[lane_x + tw / 2, -0.45, tl], [lane_x + tw / 2 - 0.15, 0.0, tl - 0.5]]),
+            inst=np.array([t_id, t_id]),
+            albedo=np.stack([tcol, np.full(3, 0.08, np.float32)]),
+            mat=np.array([BODY, DARK]),
+        )
         vw, vh, vl = rng.uniform(1.9, 2.1), rng.uniform(2.3, 2.8), rng.uniform(4.8, 6)
         vcol = _palette(rng, [0.8, 0.8, 0.85], 0.15)
         vx = -lane_x
-        van = dict(lo=np.array([[vx - vw / 2, -vh, 0.0]]), hi=np.array([[vx + vw / 2, -0.15, vl]]),
-                   inst=np.array([v_id]), albedo=vcol[None], mat=np.array([BODY]))
-        jam_spec = dict(truck=truck, van=van, gap_min=rng.uniform(1.0, 1.4), gap_max=rng.uniform(25, 40),
-                        centre=None, width=None, van_ratio=rng.uniform(0.8, 1.1))
+        van = dict(
+            lo=np.array([[vx - vw / 2, -vh, 0.0]]),
+            hi=np.array([[vx + vw / 2, -0.15, vl]]),
+            inst=np.array([v_id]),
+            albedo=vcol[None],
+            mat=np.array([BODY]),
+        )
+        jam_spec = dict(
+            truck=truck,
+            van=van,
+            gap_min=rng.uniform(1.0, 1.4),
+            gap_max=rng.uniform(25, 40),
+            centre=None,
+            width=None,
+            van_ratio=rng.uniform(0.8, 1.1),
+        )
 
     sun_el, sun_az = np.deg2rad(rng.uniform(25, 65)), rng.uniform(-np.pi, np.pi)
-    sun = np.array([np.cos(sun_el) * np.sin(sun_az), -np.sin(sun_el), np.cos(sun_el) * np.cos(sun_az)])
+    sun = np.array(
+        [np.cos(sun_el) * np.sin(sun_az), -np.sin(sun_el), np.cos(sun_el) * np.cos(sun_az)]
+    )
     clouds = np.clip(spectral_noise(rng, 128, 512, 3.0) * 0.6 + rng.uniform(-0.8, 0.2), 0, 1)
     return Scene(
-        road_half=road_half, sidewalk=sidewalk, ground_half=ground_half, walls=walls, boxes=boxes,
-        ground_tex=ground_texture(rng, road_half, sidewalk, ground_half), wall_tex=wall_tex,
-        box_tex=noise_texture(rng), sun=sun, ambient=float(rng.uniform(0.45, 0.6)),
+        road_half=road_half,
+        sidewalk=sidewalk,
+        ground_half=ground_half,
+        walls=walls,
+        boxes=boxes,
+        ground_tex=ground_texture(rng, road_half, sidewalk, ground_half),
+        wall_tex=wall_tex,
+        box_tex=noise_texture(rng),
+        sun=sun,
+        ambient=float(rng.uniform(0.45, 0.6)),
         sun_colour=rng.uniform(0.95, 1.1, 3).astype(np.float32),
-        sky_horizon=_palette(rng, [0.78, 0.84, 0.92], 0.06), sky_zenith=_palette(rng, [0.35, 0.55, 0.85], 0.08),
-        clouds=clouds.astype(np.float32), jam=jam_spec, instances=instances,
+        sky_horizon=_palette(rng, [0.78, 0.84, 0.92], 0.06),
+        sky_zenith=_palette(rng, [0.35, 0.55, 0.85], 0.08),
+        clouds=clouds.astype(np.float32),
+        jam=jam_spec,
+        instances=instances,
     )
 
 
@@ -537,7 +685,9 @@ def rotate(R: np.ndarray, d: Sequence[np.ndarray]) -> list[np.ndarray]:
     return [R[i, 0] * d[0] + R[i, 1] * d[1] + R[i, 2] * d[2] for i in range(3)]
 
 
-def cast(origin: np.ndarray, d: Sequence[np.ndarray], scene: Scene, boxes: Boxes, rects=None) -> Hits:
+def cast(
+    origin: np.ndarray, d: Sequence[np.ndarray], scene: Scene, boxes: Boxes, rects=None
+) -> Hits:
     """Nearest surface along the rays ``origin + t·d`` (world frame).
 
     Args:
@@ -576,13 +726,14 @@ def cast(origin: np.ndarray, d: Sequence[np.ndarray], scene: Scene, boxes: Boxes
         if rect is None:
             continue
         sl = (slice(rect[0], rect[1]), slice(rect[2], rect[3]))
+        tmin = np.full(t[sl].shape, -np.inf)
+        tmax = np.full(t[sl].shape, np.inf)
         for a in range(3):
             iv = inv[a][sl]
             ta = (boxes.lo[k, a] - origin[a]) * iv
             tb = (boxes.hi[k, a] - origin[a]) * iv
-            near, far = np.minimum(ta, tb), np.maximum(ta, tb)
-            tmin = near if a == 0 else np.maximum(tmin, near)
-            tmax = far if a == 0 else np.minimum(tmax, far)
+            tmin = np.maximum(tmin, np.minimum(ta, tb))
+            tmax = np.minimum(tmax, np.maximum(ta, tb))
         tc = t[sl]
         hit = (tmax >= tmin) & (tmin > 1e-6) & (tmin < tc)
         if hit.any():
@@ -598,8 +749,16 @@ def _corners(boxes: Boxes) -> np.ndarray:
     return np.where(bits[None], boxes.hi[:, None], boxes.lo[:, None])
 
 
-def _box_rects(boxes: Boxes, R: np.ndarray, centre: np.ndarray, K: np.ndarray, h: int, w: int,
-               max_range: float = 150.0, near: float = 0.05):
+def _box_rects(
+    boxes: Boxes,
+    R: np.ndarray,
+    centre: np.ndarray,
+    K: np.ndarray,
+    h: int,
+    w: int,
+    max_range: float = 150.0,
+    near: float = 0.05,
+):
     """Each box's screen bounding rectangle ``(r0, r1, c0, c1)`` (None when off screen).
 
     The box is clipped to ``z ≥ near`` (corners in front plus edge crossings), then its points
@@ -629,8 +788,14 @@ def _box_rects(boxes: Boxes, R: np.ndarray, centre: np.ndarray, K: np.ndarray, h
     return out
 
 
-def _lidar_rects(boxes: Boxes, A_world: np.ndarray, origin: np.ndarray, az: np.ndarray, n_beams: int,
-                 max_range: float = LIDAR_MAX_RANGE):
+def _lidar_rects(
+    boxes: Boxes,
+    A_world: np.ndarray,
+    origin: np.ndarray,
+    az: np.ndarray,
+    n_beams: int,
+    max_range: float = LIDAR_MAX_RANGE,
+):
     """Each box's azimuth interval on the (beam, azimuth) grid, all beams (None when unseen).
 
     The top view of a box is a convex polygon; when it lies in front of the scanner its
@@ -658,8 +823,15 @@ def _lidar_rects(boxes: Boxes, A_world: np.ndarray, origin: np.ndarray, az: np.n
 # Shading
 
 
-def shade(origin: np.ndarray, d: Sequence[np.ndarray], hits: Hits, scene: Scene, boxes: Boxes,
-          fx: float, rects=None) -> np.ndarray:
+def shade(
+    origin: np.ndarray,
+    d: Sequence[np.ndarray],
+    hits: Hits,
+    scene: Scene,
+    boxes: Boxes,
+    fx: float,
+    rects=None,
+) -> np.ndarray:
     """RGB in [0, 1], (R·C, 3), of camera rays (directions with camera-z = 1, so t = z-depth).
 
     ``rects`` (the boxes' screen rectangles) enables contact shadows under vehicles."""
@@ -683,8 +855,11 @@ def shade(origin: np.ndarray, d: Sequence[np.ndarray], hits: Hits, scene: Scene,
         a = (np.clip(el / 0.6, 0, 1) ** 0.7)[:, None]
         col = scene.sky_horizon * (1 - a) + scene.sky_zenith * a
         az = np.arctan2(dx[s], dz[s])
-        cl = _remap(scene.clouds, ((az / (2 * np.pi)) % 1.0) * scene.clouds.shape[1],
-                    np.clip(el, 0, 1) * (scene.clouds.shape[0] - 1))
+        cl = _remap(
+            scene.clouds,
+            ((az / (2 * np.pi)) % 1.0) * scene.clouds.shape[1],
+            np.clip(el, 0, 1) * (scene.clouds.shape[0] - 1),
+        )
         rgb[s] = col * (1 - 0.8 * cl) + 0.76 * cl
     g = np.nonzero(mat == GROUND)[0]
     if g.size:
@@ -694,7 +869,9 @@ def shade(origin: np.ndarray, d: Sequence[np.ndarray], hits: Hits, scene: Scene,
         alb = tex.sample(col, gz * tex.ppm - 0.5, footprint(g, dy[g] / norm_d[g]))
         ax = np.abs(gx)
         wall_x = scene.road_half + scene.sidewalk
-        shade_g = (1 - 0.35 * np.exp(-np.abs(ax - wall_x) / 0.6) * (ax < wall_x)) * (amb + (1 - amb) * max(0.0, -scene.sun[1]))
+        shade_g = (1 - 0.35 * np.exp(-np.abs(ax - wall_x) / 0.6) * (ax < wall_x)) * (
+            amb + (1 - amb) * max(0.0, -scene.sun[1])
+        )
         if rects is not None:  # contact shadows around the base of visible vehicles
             hh, ww = hits.t.shape
             occl = np.ones((hh, ww))
@@ -746,7 +923,10 @@ def shade(origin: np.ndarray, d: Sequence[np.ndarray], hits: Hits, scene: Scene,
         alb = boxes.albedo[k] * nse
         bm = boxes.mat[k]
         glass = bm == GLASS
-        alb[glass] = np.array([0.12, 0.14, 0.18], np.float32) * nse[glass] + 0.15 * ((axis[glass] == 1) & (sign[glass] < 0))[:, None]
+        alb[glass] = (
+            np.array([0.12, 0.14, 0.18], np.float32) * nse[glass]
+            + 0.15 * ((axis[glass] == 1) & (sign[glass] < 0))[:, None]
+        )
         band = (bm == BODY) & (axis != 1) & (local[:, 1] > (hi[:, 1] - lo[:, 1]) - 0.25)
         alb[band] *= 0.45  # bumper / wheel band near the ground
         lam = amb + (1 - amb) * np.maximum(0.0, sign * scene.sun[axis])
@@ -786,13 +966,17 @@ def _trajectory(rng, frames: int, lane_x: float, height: float):
     x = lane_x + 0.25 * np.sin(2 * np.pi * f / rng.uniform(20, 40) + ph[1])
     yaw = np.deg2rad(1.5) * np.sin(2 * np.pi * f / rng.uniform(12, 30) + ph[2])
     pitch = np.deg2rad(0.7) * np.sin(2 * np.pi * f / rng.uniform(6, 14) + ph[3])
-    return [(np.array([x[i], -height, z[i]]), _rot_y(yaw[i]) @ _rot_x(pitch[i])) for i in range(frames)]
+    return [
+        (np.array([x[i], -height, z[i]]), _rot_y(yaw[i]) @ _rot_x(pitch[i])) for i in range(frames)
+    ]
 
 
 def _lidar_dirs():
     """Unit beam directions on the (beam, azimuth) grid in the velodyne frame (x fwd, y left,
     z up), as three (64, n_az) arrays, and the azimuths (radians, ascending)."""
-    az = np.deg2rad(np.arange(-LIDAR_AZ_HALF_FOV_DEG, LIDAR_AZ_HALF_FOV_DEG + 1e-9, LIDAR_AZ_STEP_DEG))
+    az = np.deg2rad(
+        np.arange(-LIDAR_AZ_HALF_FOV_DEG, LIDAR_AZ_HALF_FOV_DEG + 1e-9, LIDAR_AZ_STEP_DEG)
+    )
     el = np.deg2rad(LIDAR_ELEV_DEG)
     E, A = np.meshgrid(el, az, indexing="ij")
     return [np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], az
@@ -806,7 +990,9 @@ def save_npz(path: Path, level: int = 1, **arrays) -> None:
                 np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
-def render_drive(root: Path, drive: Drive, calib: DateCalib, seed: int, png: bool, jpeg_quality: int) -> dict:
+def render_drive(
+    root: Path, drive: Drive, calib: DateCalib, seed: int, png: bool, jpeg_quality: int
+) -> dict:
     """Write one drive; returns its summary (ground ratios etc)."""
     rng = np.random.default_rng([seed, drive.index])
     h, w = calib.height, calib.width
@@ -819,15 +1005,25 @@ def render_drive(root: Path, drive: Drive, calib: DateCalib, seed: int, png: boo
         scene.jam["centre"] = float(rng.uniform(0.35, 0.65) * (drive.frames - 1))
         scene.jam["width"] = float(max(2.0, drive.frames * rng.uniform(0.12, 0.2)))
     K = calib.K
-    cam_d = [((np.arange(w) - K[0, 2]) / K[0, 0])[None, :], ((np.arange(h) - K[1, 2]) / K[1, 1])[:, None], 1.0]
+    cam_d = [
+        ((np.arange(w) - K[0, 2]) / K[0, 0])[None, :],
+        ((np.arange(h) - K[1, 2]) / K[1, 1])[:, None],
+        1.0,
+    ]
     lidar_d, lidar_az = _lidar_dirs()
     n_beams = len(LIDAR_ELEV_DEG)
     refl_base = np.array([0.0, 0.25, 0.4, 0.55])
     base = root / drive.folder
     ext = ".png" if png else ".jpg"
     params = [] if png else [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-    for sub in ("image_02/data", "image_03/data", "velodyne_points/data", "truth/image_02", "truth/image_03",
-                "object_masks/image_02"):
+    for sub in (
+        "image_02/data",
+        "image_03/data",
+        "velodyne_points/data",
+        "truth/image_02",
+        "truth/image_03",
+        "object_masks/image_02",
+    ):
         (base / sub).mkdir(parents=True, exist_ok=True)
     ratios = []
     for f, (p, R) in enumerate(poses):
@@ -845,26 +1041,51 @@ def render_drive(root: Path, drive: Drive, calib: DateCalib, seed: int, png: boo
             on_box = hits.mat == BOX
             inst[on_box] = boxes.inst[hits.ref[on_box]]
             ground = hits.mat == GROUND
-            cv2.imwrite(str(base / f"image_0{cam}/data/{f:010d}{ext}"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params)
+            cv2.imwrite(
+                str(base / f"image_0{cam}/data/{f:010d}{ext}"),
+                cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                params,
+            )
             pose = np.eye(4)
             pose[:3, :3] = R
             pose[:3, 3] = centre
             ratio = float(ground.mean())
-            save_npz(base / f"truth/image_0{cam}/{f:010d}.npz", depth=depth, instance=inst, ground=ground,
-                     pose=pose, camera_height=np.float64(-centre[1]), K=K, ground_ratio=np.float64(ratio))
+            save_npz(
+                base / f"truth/image_0{cam}/{f:010d}.npz",
+                depth=depth,
+                instance=inst,
+                ground=ground,
+                pose=pose,
+                camera_height=np.float64(-centre[1]),
+                K=K,
+                ground_ratio=np.float64(ratio),
+            )
             if cam == 2:
                 ratios.append(ratio)
-                cv2.imwrite(str(base / f"object_masks/image_02/{f:010d}.png"), inst.astype(np.uint16))
+                cv2.imwrite(
+                    str(base / f"object_masks/image_02/{f:010d}.png"), inst.astype(np.uint16)
+                )
         # velodyne: rays from the scanner centre; points = range · unit direction (velodyne frame)
         A = R @ calib.R_rect @ calib.R_velo
         o = p + R @ (calib.R_rect @ calib.T_velo)
-        hits = cast(o, rotate(A, lidar_d), scene, boxes, _lidar_rects(boxes, A, o, lidar_az, n_beams))
+        hits = cast(
+            o, rotate(A, lidar_d), scene, boxes, _lidar_rects(boxes, A, o, lidar_az, n_beams)
+        )
         ok = np.isfinite(hits.t) & (hits.t < LIDAR_MAX_RANGE) & (hits.mat != SKY)
         pts = np.stack([c[ok] * hits.t[ok] for c in lidar_d], axis=1)
         refl = refl_base[hits.mat[ok]] + rng.uniform(-0.05, 0.05, int(ok.sum()))
-        np.hstack([pts, refl[:, None]]).astype(np.float32).tofile(base / f"velodyne_points/data/{f:010d}.bin")
-    info = dict(folder=drive.folder, camera_height=drive.camera_height, frames=drive.frames, jam=drive.jam,
-                instances=scene.instances, ground_ratio=ratios, road_half_width=road_half)
+        np.hstack([pts, refl[:, None]]).astype(np.float32).tofile(
+            base / f"velodyne_points/data/{f:010d}.bin"
+        )
+    info = dict(
+        folder=drive.folder,
+        camera_height=drive.camera_height,
+        frames=drive.frames,
+        jam=drive.jam,
+        instances=scene.instances,
+        ground_ratio=ratios,
+        road_half_width=road_half,
+    )
     (base / "truth" / "drive.json").write_text(json.dumps(info, indent=1))
     return info
 
@@ -874,13 +1095,27 @@ def render_drive(root: Path, drive: Drive, calib: DateCalib, seed: int, png: boo
 
 
 def _params(drives, frames, height, width, seed, camera_height, png) -> dict:
-    ch = [float(camera_height)] * drives if np.isscalar(camera_height) else [float(c) for c in camera_height]
+    ch = (
+        [float(camera_height)] * drives
+        if np.isscalar(camera_height)
+        else [float(c) for c in camera_height]
+    )
     if len(ch) != drives:
         raise ValueError(f"camera_height has {len(ch)} values for {drives} drives")
     if drives < 1 or frames < 3 or height < 8 or width < 8:
-        raise ValueError(f"need drives >= 1, frames >= 3, height/width >= 8; got {drives}, {frames}, {height}x{width}")
-    return dict(version=VERSION, drives=int(drives), frames=int(frames), height=int(height), width=int(width),
-                seed=int(seed), camera_height=ch, png=bool(png))
+        raise ValueError(
+            f"need drives >= 1, frames >= 3, height/width >= 8; got {drives}, {frames}, {height}x{width}"
+        )
+    return dict(
+        version=VERSION,
+        drives=int(drives),
+        frames=int(frames),
+        height=int(height),
+        width=int(width),
+        seed=int(seed),
+        camera_height=ch,
+        png=bool(png),
+    )
 
 
 def split_drives(drives: int) -> dict[str, list[int]]:
@@ -899,9 +1134,18 @@ def _jam_drives(drives: int, seed: int) -> set[int]:
     return jam
 
 
-def generate(out_dir: str | os.PathLike, drives: int = 8, frames: int = 40, height: int = 188, width: int = 620,
-             seed: int = 0, camera_height: float | Sequence[float] = 1.65, png: bool = False,
-             jpeg_quality: int = 95, workers: int | None = None) -> Path:
+def generate(
+    out_dir: str | os.PathLike,
+    drives: int = DEFAULTS["drives"],
+    frames: int = DEFAULTS["frames"],
+    height: int = DEFAULTS["height"],
+    width: int = DEFAULTS["width"],
+    seed: int = DEFAULTS["seed"],
+    camera_height: float | Sequence[float] = DEFAULTS["camera_height"],
+    png: bool = DEFAULTS["png"],
+    jpeg_quality: int = 95,
+    workers: int | None = None,
+) -> Path:
     """Write the dataset under ``out_dir`` (see the module docstring) and return its path.
 
     Drives render in parallel in ``workers`` processes (default: min(drives, cpu count)); the
@@ -916,7 +1160,10 @@ def generate(out_dir: str | os.PathLike, drives: int = 8, frames: int = 40, heig
     for d in range(min(2, drives)):
         calibs[d] = date_calib(seed, d, height, width)
         write_date_calib(root / _date_name(d), calibs[d])
-    jobs = [Drive(d, _date_name(d % 2), drive_folder(d), params["camera_height"][d], frames, d in jam) for d in range(drives)]
+    jobs = [
+        Drive(d, _date_name(d % 2), drive_folder(d), params["camera_height"][d], frames, d in jam)
+        for d in range(drives)
+    ]
     for j in jobs:
         shutil.rmtree(root / j.folder, ignore_errors=True)
     workers = min(drives, os.cpu_count() or 1) if workers is None else max(1, int(workers))
@@ -924,7 +1171,10 @@ def generate(out_dir: str | os.PathLike, drives: int = 8, frames: int = 40, heig
         infos = [render_drive(root, j, calibs[j.index % 2], seed, png, jpeg_quality) for j in jobs]
     else:
         with cf.ThreadPoolExecutor(workers) as pool:
-            futs = [pool.submit(render_drive, root, j, calibs[j.index % 2], seed, png, jpeg_quality) for j in jobs]
+            futs = [
+                pool.submit(render_drive, root, j, calibs[j.index % 2], seed, png, jpeg_quality)
+                for j in jobs
+            ]
             infos = [f.result() for f in futs]
     split_dir = root / "splits" / SPLIT_NAME
     split_dir.mkdir(parents=True, exist_ok=True)
@@ -934,11 +1184,23 @@ def generate(out_dir: str | os.PathLike, drives: int = 8, frames: int = 40, heig
             if name == "test":
                 lines += [f"{drive_folder(d)} {f} l" for f in range(frames)]
             else:
-                lines += [f"{drive_folder(d)} {f} {s}" for f in range(1, frames - 1) for s in ("l", "r")]
+                lines += [
+                    f"{drive_folder(d)} {f} {s}" for f in range(1, frames - 1) for s in ("l", "r")
+                ]
         (split_dir / f"{name}_files.txt").write_text("\n".join(lines) + "\n")
-    summary = dict(params, drives_info=[dict(folder=i["folder"], jam=i["jam"], camera_height=i["camera_height"],
-                                             ground_ratio_min=min(i["ground_ratio"]),
-                                             ground_ratio_max=max(i["ground_ratio"])) for i in infos])
+    summary = dict(
+        params,
+        drives_info=[
+            dict(
+                folder=i["folder"],
+                jam=i["jam"],
+                camera_height=i["camera_height"],
+                ground_ratio_min=min(i["ground_ratio"]),
+                ground_ratio_max=max(i["ground_ratio"]),
+            )
+            for i in infos
+        ],
+    )
     (root / MARKER).write_text(json.dumps(summary, indent=1))
     return root
 
@@ -954,9 +1216,17 @@ def read_marker(root: str | os.PathLike) -> dict | None:
         return None
 
 
-def ensure_dataset(root: str | os.PathLike, drives: int = 8, frames: int = 40, height: int = 188, width: int = 620,
-                   seed: int = 0, camera_height: float | Sequence[float] = 1.65, png: bool = False,
-                   workers: int | None = None) -> Path:
+def ensure_dataset(
+    root: str | os.PathLike,
+    drives: int = DEFAULTS["drives"],
+    frames: int = DEFAULTS["frames"],
+    height: int = DEFAULTS["height"],
+    width: int = DEFAULTS["width"],
+    seed: int = DEFAULTS["seed"],
+    camera_height: float | Sequence[float] = DEFAULTS["camera_height"],
+    png: bool = DEFAULTS["png"],
+    workers: int | None = None,
+) -> Path:
     """Generate the dataset under ``root`` unless a complete one with these parameters is there."""
     params = _params(drives, frames, height, width, seed, camera_height, png)
     marker = read_marker(root)
@@ -974,7 +1244,9 @@ def truth_path(root: str | os.PathLike, folder: str, frame: int, side: str = "l"
     return Path(root) / folder / "truth" / f"image_0{cam}" / f"{int(frame):010d}.npz"
 
 
-def load_truth(root: str | os.PathLike, folder: str, frame: int, side: str = "l") -> dict[str, np.ndarray]:
+def load_truth(
+    root: str | os.PathLike, folder: str, frame: int, side: str = "l"
+) -> dict[str, np.ndarray]:
     """The truth of one frame (keys in the module docstring)."""
     p = truth_path(root, folder, frame, side)
     if not p.is_file():
@@ -997,21 +1269,30 @@ def load_object_mask(root: str | os.PathLike, folder: str, frame: int) -> np.nda
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dnet_jax.data.synthetic", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m dnet_jax.data.synthetic", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--drives", type=int, default=DEFAULTS["drives"])
     ap.add_argument("--frames", type=int, default=DEFAULTS["frames"])
     ap.add_argument("--height", type=int, default=DEFAULTS["height"])
     ap.add_argument("--width", type=int, default=DEFAULTS["width"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
-    ap.add_argument("--camera_height", type=float, nargs="+", default=[DEFAULTS["camera_height"]],
-                    help="one value, or one per drive")
+    ap.add_argument(
+        "--camera_height",
+        type=float,
+        nargs="+",
+        default=[DEFAULTS["camera_height"]],
+        help="one value, or one per drive",
+    )
     ap.add_argument("--png", action="store_true", help="write PNG instead of JPEG")
     ap.add_argument("--workers", type=int, default=None)
     a = ap.parse_args(argv)
     ch = a.camera_height[0] if len(a.camera_height) == 1 else a.camera_height
     try:
-        root = generate(a.out, a.drives, a.frames, a.height, a.width, a.seed, ch, a.png, workers=a.workers)
+        root = generate(
+            a.out, a.drives, a.frames, a.height, a.width, a.seed, ch, a.png, workers=a.workers
+        )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

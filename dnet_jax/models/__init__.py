@@ -5,6 +5,7 @@
 Submodules are named ``encoder`` and ``decoder``, so variables are
 ``{'params': {'encoder': …, 'decoder': …}, 'batch_stats': {'encoder': …}}``.
 """
+
 from __future__ import annotations
 
 import flax.linen as nn
@@ -13,12 +14,21 @@ from .depth_decoder import DepthDecoder
 from .pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
 from .resnet import ResnetEncoder, num_ch_enc
 
-__all__ = ["DepthNet", "DepthDecoder", "ResnetEncoder", "num_ch_enc", "PoseDecoder", "PoseCNN",
-           "PoseNet", "num_pose_frames"]
+__all__ = [
+    "DepthNet",
+    "DepthDecoder",
+    "ResnetEncoder",
+    "num_ch_enc",
+    "PoseDecoder",
+    "PoseCNN",
+    "PoseNet",
+    "num_pose_frames",
+]
 
 
 class DepthNet(nn.Module):
     """ResnetEncoder(num_layers) followed by DepthDecoder(num_ch_enc(num_layers), dcp)."""
+
     num_layers: int = 18
     dcp: bool = True
 

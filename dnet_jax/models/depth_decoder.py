@@ -23,6 +23,7 @@ it in equivalent forms that XLA:CPU runs faster (see :func:`reflect_conv3x3`; po
 upsampled input, so up2(x) and the skip concatenation are never materialised).
 Flax names: ``upconv_{i}_{j}``, ``dispconv_{s}``, and for DCP ``dcpconv_{s}`` (the 8-channel r_s).
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -34,8 +35,17 @@ from jax import lax
 from ..cotangent import materialize_cotangent
 from .torch_init import torch_conv_bias, torch_conv_kernel
 
-__all__ = ["DepthDecoder", "ReflectConv3x3", "NUM_CH_DEC", "DCP_CHANNELS", "upsample_nearest2x", "reflect_pad1",
-           "reflect_conv3x3", "upsampled_reflect_conv3x3", "conv3x3_by_taps"]
+__all__ = [
+    "DepthDecoder",
+    "ReflectConv3x3",
+    "NUM_CH_DEC",
+    "DCP_CHANNELS",
+    "upsample_nearest2x",
+    "reflect_pad1",
+    "reflect_conv3x3",
+    "upsampled_reflect_conv3x3",
+    "conv3x3_by_taps",
+]
 
 NUM_CH_DEC = (16, 32, 64, 128, 256)
 DCP_CHANNELS = 8
@@ -55,7 +65,9 @@ def upsample_nearest2x(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def _conv(x, k, padding):
-    return lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return lax.conv_general_dilated(
+        x, k, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
 
 
 def conv3x3_by_taps(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
@@ -71,7 +83,9 @@ def conv3x3_by_taps(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
     z = z.reshape(b, hp, wp, 3, 3, o)
     h, w = hp - 2, wp - 2
     # the cotangent feeds nine shifted pads in the backward pass: read it once (see cotangent.py)
-    return materialize_cotangent(sum(z[:, u:u + h, v:v + w, u, v, :] for u in range(3) for v in range(3)))
+    return materialize_cotangent(
+        sum(z[:, u : u + h, v : v + w, u, v, :] for u in range(3) for v in range(3))
+    )
 
 
 def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
@@ -97,9 +111,16 @@ def _phase_kernels(k: jnp.ndarray) -> jnp.ndarray:
     low-res rows i−1+a+p, p ∈ {0, 1}: phase 0 gets (k0, k1+k2), phase 1 gets (k0+k1, k2).
     (Sums of slices rather than an einsum: XLA:CPU runs this mixing far faster as adds.)
     """
-    r = jnp.stack([jnp.stack([k[0], k[1] + k[2]]), jnp.stack([k[0] + k[1], k[2]])])  # (a, p, v, C, O)
-    return jnp.stack([jnp.stack([r[:, :, 0], r[:, :, 1] + r[:, :, 2]], 2),
-                      jnp.stack([r[:, :, 0] + r[:, :, 1], r[:, :, 2]], 2)], 2)
+    r = jnp.stack(
+        [jnp.stack([k[0], k[1] + k[2]]), jnp.stack([k[0] + k[1], k[2]])]
+    )  # (a, p, v, C, O)
+    return jnp.stack(
+        [
+            jnp.stack([r[:, :, 0], r[:, :, 1] + r[:, :, 2]], 2),
+            jnp.stack([r[:, :, 0] + r[:, :, 1], r[:, :, 2]], 2),
+        ],
+        2,
+    )
 
 
 def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
@@ -116,16 +137,34 @@ def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
     if o == 1:  # taps form (see conv3x3_by_taps)
         zt = jnp.einsum("bhwi,in->bhwn", xe, jnp.moveaxis(kp, 4, 0).reshape(c, 16 * o))
         zt = zt.reshape(b, h + 2, w + 2, 2, 2, 2, 2, o)
-        rows = [[sum(zt[:, a + p:a + p + h, cc + q:cc + q + w, a, p, cc, q] for p in range(2) for q in range(2))
-                 for cc in range(2)] for a in range(2)]
+        rows = [
+            [
+                sum(
+                    zt[:, a + p : a + p + h, cc + q : cc + q + w, a, p, cc, q]
+                    for p in range(2)
+                    for q in range(2)
+                )
+                for cc in range(2)
+            ]
+            for a in range(2)
+        ]
     elif h * w >= 1024:  # one convolution with the four phase kernels side by side, then slice
-        k4 = jnp.concatenate([kp[a, :, cc] for a in range(2) for cc in range(2)], axis=-1)  # (2,2,C,4O)
+        k4 = jnp.concatenate(
+            [kp[a, :, cc] for a in range(2) for cc in range(2)], axis=-1
+        )  # (2,2,C,4O)
         z = _conv(xe, k4, ((0, 1), (0, 1)))  # z[i, j] = Σ xe[i:i+2, j:j+2] · k4
-        rows = [[z[:, a:a + h, cc:cc + w, (2 * a + cc) * o:(2 * a + cc + 1) * o] for cc in range(2)]
-                for a in range(2)]
+        rows = [
+            [
+                z[:, a : a + h, cc : cc + w, (2 * a + cc) * o : (2 * a + cc + 1) * o]
+                for cc in range(2)
+            ]
+            for a in range(2)
+        ]
     else:
-        rows = [[_conv(xe[:, a:a + h + 1, cc:cc + w + 1], kp[a, :, cc], "VALID") for cc in range(2)]
-                for a in range(2)]
+        rows = [
+            [_conv(xe[:, a : a + h + 1, cc : cc + w + 1], kp[a, :, cc], "VALID") for cc in range(2)]
+            for a in range(2)
+        ]
     y = jnp.stack([jnp.stack(r, axis=3) for r in rows], axis=2)  # (B, H, 2, W, 2, O)
     return materialize_cotangent(y.reshape(b, 2 * h, 2 * w, o))
 
@@ -136,6 +175,7 @@ class ReflectConv3x3(nn.Module):
     Either input may be None. Parameters are laid out as ``nn.Conv``'s: ``kernel`` (3, 3, C_coarse +
     C_fine, features), input channels in concatenation order, and ``bias`` (features,).
     """
+
     features: int
 
     @nn.compact
@@ -160,14 +200,17 @@ class DepthDecoder(nn.Module):
 
     ``num_ch_enc``: channels of f0..f4 (see ``resnet.num_ch_enc``); ``dcp``: DCP (True) or baseline.
     """
+
     num_ch_enc: Sequence[int]
     dcp: bool = True
 
     @nn.compact
     def __call__(self, features: Sequence[jnp.ndarray]) -> tuple[jnp.ndarray, ...]:
         if len(features) != 5 or len(self.num_ch_enc) != 5:
-            raise ValueError(f"DepthDecoder expects 5 encoder features and 5 num_ch_enc, got "
-                             f"{len(features)} and {len(self.num_ch_enc)}")
+            raise ValueError(
+                f"DepthDecoder expects 5 encoder features and 5 num_ch_enc, got "
+                f"{len(features)} and {len(self.num_ch_enc)}"
+            )
         for i, (f, c) in enumerate(zip(features, self.num_ch_enc)):
             if f.shape[-1] != c:
                 raise ValueError(f"feature {i} has {f.shape[-1]} channels, num_ch_enc says {c}")
@@ -184,7 +227,9 @@ class DepthDecoder(nn.Module):
             for s in sorted(SCALES, reverse=True):
                 r = ReflectConv3x3(DCP_CHANNELS, name=f"dcpconv_{s}")(trunk[s])
                 disps[s] = nn.sigmoid(ReflectConv3x3(1, name=f"dispconv_{s}")(r, coarse=stack))
-                stack = r if stack is None else jnp.concatenate([upsample_nearest2x(stack), r], axis=-1)
+                stack = (
+                    r if stack is None else jnp.concatenate([upsample_nearest2x(stack), r], axis=-1)
+                )
         else:
             for s in SCALES:
                 disps[s] = nn.sigmoid(ReflectConv3x3(1, name=f"dispconv_{s}")(trunk[s]))

@@ -24,6 +24,7 @@ Outputs are (B, F, 3) each. ``pose_model_input`` = ``pairs`` | ``all`` only choo
 Flax names: PoseDecoder ``squeeze``, ``pose_0``, ``pose_1``, ``pose_2`` (torch ``net.0..3``);
 PoseCNN ``conv_0..6``, ``pose_conv`` (torch ``net.0..6``, ``pose_conv``).
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -56,23 +57,35 @@ def _split_pose(y: jnp.ndarray, frames: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     return p[..., :3], p[..., 3:]
 
 
-
-def _torch_conv(features: int, k: int, c_in: int, stride: int = 1, name: str | None = None) -> nn.Conv:
+def _torch_conv(
+    features: int, k: int, c_in: int, stride: int = 1, name: str | None = None
+) -> nn.Conv:
     """``nn.Conv2d(c_in, features, k, stride, padding=k // 2)`` with torch's default initialisation."""
     p = k // 2
-    return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
-                   kernel_init=torch_conv_kernel, bias_init=torch_conv_bias(k * k * c_in), name=name)
+    return nn.Conv(
+        features,
+        (k, k),
+        strides=(stride, stride),
+        padding=((p, p), (p, p)),
+        kernel_init=torch_conv_kernel,
+        bias_init=torch_conv_bias(k * k * c_in),
+        name=name,
+    )
+
 
 class PoseDecoder(nn.Module):
     """``__call__(last_features: list over N inputs of (B,h,w,C)) -> (axisangle, translation)``."""
+
     num_input_features: int
     num_frames_to_predict_for: int | None = None
 
     @nn.compact
     def __call__(self, last_features: Sequence[jnp.ndarray]):
         if len(last_features) != self.num_input_features:
-            raise ValueError(f"PoseDecoder(num_input_features={self.num_input_features}) got "
-                             f"{len(last_features)} feature maps")
+            raise ValueError(
+                f"PoseDecoder(num_input_features={self.num_input_features}) got "
+                f"{len(last_features)} feature maps"
+            )
         frames = self.num_frames_to_predict_for or self.num_input_features - 1
         squeeze = _torch_conv(256, 1, last_features[0].shape[-1], name="squeeze")
         x = jnp.concatenate([nn.relu(squeeze(f)) for f in last_features], axis=-1)
@@ -84,6 +97,7 @@ class PoseDecoder(nn.Module):
 
 class PoseCNN(nn.Module):
     """``__call__(images (B,H,W,3N)) -> (axisangle, translation)`` each (B, N−1, 3)."""
+
     num_input_frames: int
 
     @nn.compact
@@ -96,6 +110,7 @@ class PoseCNN(nn.Module):
 
 class PoseNet(nn.Module):
     """Pose network of type ``pose_model_type`` over ``num_input_frames`` frames (see module doc)."""
+
     pose_model_type: str = "separate_resnet"
     num_layers: int = 18
     num_input_frames: int = 2
@@ -111,14 +126,18 @@ class PoseNet(nn.Module):
     def __call__(self, inputs, train: bool = False):
         t = self.pose_model_type
         if t == "separate_resnet":
-            feats = ResnetEncoder(self.num_layers, self.num_input_frames, name="encoder")(inputs, train)
+            feats = ResnetEncoder(self.num_layers, self.num_input_frames, name="encoder")(
+                inputs, train
+            )
             return PoseDecoder(1, self.frames_out(), name="decoder")([feats[-1]])
         if t == "shared":
             last = [f[-1] if isinstance(f, (list, tuple)) else f for f in inputs]
             return PoseDecoder(self.num_input_frames, self.frames_out(), name="decoder")(last)
         if t == "posecnn":
             if self.frames_out() != self.num_input_frames - 1:
-                raise ValueError("posecnn predicts num_input_frames - 1 poses; "
-                                 f"num_frames_to_predict_for={self.num_frames_to_predict_for} is invalid")
+                raise ValueError(
+                    "posecnn predicts num_input_frames - 1 poses; "
+                    f"num_frames_to_predict_for={self.num_frames_to_predict_for} is invalid"
+                )
             return PoseCNN(self.num_input_frames, name="posecnn")(inputs)
         raise ValueError(f"pose_model_type={t!r}; expected one of {POSE_MODEL_TYPES}")

@@ -17,6 +17,7 @@ BatchNorm uses batch statistics when ``train`` and running statistics otherwise
 Flax names mirror torch's: ``conv1``, ``bn1``, ``layer{L}_{B}`` with ``conv{1,2[,3]}``, ``bn{..}``,
 ``downsample_conv``, ``downsample_bn`` (torch ``layerL.B.downsample.{0,1}``).
 """
+
 from __future__ import annotations
 
 import flax.linen as nn
@@ -27,7 +28,13 @@ from .torch_init import resnet_conv_kernel
 __all__ = ["ResnetEncoder", "num_ch_enc", "max_pool_3x3_s2", "BLOCKS", "BOTTLENECK"]
 
 # Blocks per stage (layer1..layer4) for each supported depth.
-BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3), 50: (3, 4, 6, 3), 101: (3, 4, 23, 3), 152: (3, 8, 36, 3)}
+BLOCKS = {
+    18: (2, 2, 2, 2),
+    34: (3, 4, 6, 3),
+    50: (3, 4, 6, 3),
+    101: (3, 4, 23, 3),
+    152: (3, 8, 36, 3),
+}
 BOTTLENECK = {18: False, 34: False, 50: True, 101: True, 152: True}
 IMAGE_MEAN, IMAGE_STD = 0.45, 0.225
 
@@ -41,13 +48,22 @@ def num_ch_enc(num_layers: int) -> tuple[int, ...]:
 
 def _check_layers(num_layers: int) -> None:
     if num_layers not in BLOCKS:
-        raise ValueError(f"num_layers={num_layers} is not a valid ResNet depth; choose one of {sorted(BLOCKS)}")
+        raise ValueError(
+            f"num_layers={num_layers} is not a valid ResNet depth; choose one of {sorted(BLOCKS)}"
+        )
 
 
 def _conv(features: int, k: int, stride: int = 1, name: str | None = None) -> nn.Conv:
     p = k // 2
-    return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
-                   use_bias=False, kernel_init=resnet_conv_kernel, name=name)
+    return nn.Conv(
+        features,
+        (k, k),
+        strides=(stride, stride),
+        padding=((p, p), (p, p)),
+        use_bias=False,
+        kernel_init=resnet_conv_kernel,
+        name=name,
+    )
 
 
 def _bn(train: bool, name: str) -> nn.BatchNorm:
@@ -66,13 +82,14 @@ def max_pool_3x3_s2(x: jnp.ndarray) -> jnp.ndarray:
     out = None
     for u in range(3):
         for v in range(3):
-            s = xp[:, u:u + 2 * ho - 1:2, v:v + 2 * wo - 1:2, :]
+            s = xp[:, u : u + 2 * ho - 1 : 2, v : v + 2 * wo - 1 : 2, :]
             out = s if out is None else jnp.maximum(out, s)
     return out
 
 
 class BasicBlock(nn.Module):
     """y = ReLU(BN(conv3x3(ReLU(BN(conv3x3/s(x))))) + shortcut(x)); shortcut = BN(conv1x1/s) if shape changes."""
+
     planes: int
     stride: int = 1
 
@@ -83,12 +100,15 @@ class BasicBlock(nn.Module):
         y = nn.relu(_bn(train, "bn1")(_conv(self.planes, 3, self.stride, "conv1")(x)))
         y = _bn(train, "bn2")(_conv(self.planes, 3, 1, "conv2")(y))
         if self.stride != 1 or x.shape[-1] != self.planes:
-            x = _bn(train, "downsample_bn")(_conv(self.planes, 1, self.stride, "downsample_conv")(x))
+            x = _bn(train, "downsample_bn")(
+                _conv(self.planes, 1, self.stride, "downsample_conv")(x)
+            )
         return nn.relu(y + x)
 
 
 class Bottleneck(nn.Module):
     """torchvision v1.5 bottleneck: 1x1 → 3x3/s → 1x1 (×4 channels), stride on the 3x3."""
+
     planes: int
     stride: int = 1
 
@@ -110,6 +130,7 @@ class ResnetEncoder(nn.Module):
 
     ``__call__(x: (B,H,W,3n), train) -> [f0, f1, f2, f3, f4]`` (see module docstring).
     """
+
     num_layers: int = 18
     num_input_images: int = 1
 
@@ -117,14 +138,18 @@ class ResnetEncoder(nn.Module):
     def __call__(self, x, train: bool = False) -> list[jnp.ndarray]:
         _check_layers(self.num_layers)
         if x.shape[-1] != 3 * self.num_input_images:
-            raise ValueError(f"ResnetEncoder(num_input_images={self.num_input_images}) expects "
-                             f"{3 * self.num_input_images} input channels, got input shape {x.shape}")
+            raise ValueError(
+                f"ResnetEncoder(num_input_images={self.num_input_images}) expects "
+                f"{3 * self.num_input_images} input channels, got input shape {x.shape}"
+            )
         block = Bottleneck if BOTTLENECK[self.num_layers] else BasicBlock
         x = (x - IMAGE_MEAN) / IMAGE_STD
         x = nn.relu(_bn(train, "bn1")(_conv(64, 7, 2, "conv1")(x)))
         features = [x]
         x = max_pool_3x3_s2(x)
-        for stage, (n_blocks, planes) in enumerate(zip(BLOCKS[self.num_layers], (64, 128, 256, 512))):
+        for stage, (n_blocks, planes) in enumerate(
+            zip(BLOCKS[self.num_layers], (64, 128, 256, 512))
+        ):
             for b in range(n_blocks):
                 stride = 2 if (stage > 0 and b == 0) else 1
                 x = block(planes, stride, name=f"layer{stage + 1}_{b}")(x, train)

@@ -12,6 +12,7 @@ encoders from torchvision's ResNet, which re-initialises every convolution. With
 Flax's own defaults (LeCun normal, zero bias) differ by √3 in the decoder's weight scale and by
 √2 in the encoder's, which changes how far each Adam step moves a from-scratch network.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,4 +36,5 @@ def torch_conv_bias(fan_in: int):
 
     def init(key, shape, dtype=jnp.float32):
         return jax.random.uniform(key, shape, dtype, -bound, bound)
+
     return init

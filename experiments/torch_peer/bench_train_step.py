@@ -4,6 +4,7 @@ Random images in [0, 1] for frames 0, -1, 1 at scales 0..3 and a KITTI-like K; -
 steps, then --repeats timed full steps (depth net on frame 0, pose net on (I-1, I0) and (I0, I1),
 DNet multi-scale loss, backward, Adam lr 1e-4). Prints one JSON object.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,13 +21,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import dnet_torch  # noqa: E402
 
 # Monodepth2's KITTI intrinsics, normalised by image width / height
-K_NORMALISED = ((0.58, 0.0, 0.5, 0.0), (0.0, 1.92, 0.5, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+K_NORMALISED = (
+    (0.58, 0.0, 0.5, 0.0),
+    (0.0, 1.92, 0.5, 0.0),
+    (0.0, 0.0, 1.0, 0.0),
+    (0.0, 0.0, 0.0, 1.0),
+)
 
 
 def make_batch(b, h, w, seed=0):
     g = torch.Generator().manual_seed(seed)
-    colors = {(f, s): torch.rand(b, 3, h // 2 ** s, w // 2 ** s, generator=g)
-              for f in (0, -1, 1) for s in dnet_torch.SCALES}
+    colors = {
+        (f, s): torch.rand(b, 3, h // 2**s, w // 2**s, generator=g)
+        for f in (0, -1, 1)
+        for s in dnet_torch.SCALES
+    }
     K = torch.tensor(K_NORMALISED)
     K[0] *= w
     K[1] *= h
@@ -64,14 +73,23 @@ def main(argv=None) -> int:
         losses.append(float(loss))
     med = statistics.median(times)
     out = {
-        "torch_version": torch.__version__, "threads": torch.get_num_threads(),
-        "height": args.height, "width": args.width, "batch_size": args.batch_size,
-        "repeats": args.repeats, "warmup": args.warmup,
-        "step_s_median": med, "step_s_min": min(times), "step_s_max": max(times),
-        "samples_per_s": args.batch_size / med, "warmup_s": warmup_s,
-        "loss_first": losses[0] if losses else None, "loss_last": losses[-1] if losses else None,
+        "torch_version": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "height": args.height,
+        "width": args.width,
+        "batch_size": args.batch_size,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+        "step_s_median": med,
+        "step_s_min": min(times),
+        "step_s_max": max(times),
+        "samples_per_s": args.batch_size / med,
+        "warmup_s": warmup_s,
+        "loss_first": losses[0] if losses else None,
+        "loss_last": losses[-1] if losses else None,
         "n_params": sum(p.numel() for p in model.parameters()),
-        "machine": platform.machine(), "python": platform.python_version(),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
     }
     print(json.dumps(out))
     return 0

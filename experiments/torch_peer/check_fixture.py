@@ -4,6 +4,7 @@ Loads shared/fixtures/dnet_reference/{encoder,depth}.pth into dnet_torch.ResnetE
 DepthDecoder with strict=True, runs them in eval mode on expected.npz's image and prints JSON with
 the max abs difference of each encoder feature and each disparity scale vs the stored ones.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,9 +43,12 @@ def main(argv=None) -> int:
     with torch.no_grad():
         feats = encoder(x)
         disps = decoder(feats)
-    out = {"torch_version": torch.__version__, "strict_load": True,
-           "encoder_extras": {k: (v.item() if hasattr(v, "item") else v) for k, v in extras.items()},
-           "input_shape": list(x.shape)}
+    out = {
+        "torch_version": torch.__version__,
+        "strict_load": True,
+        "encoder_extras": {k: (v.item() if hasattr(v, "item") else v) for k, v in extras.items()},
+        "input_shape": list(x.shape),
+    }
     for i, f in enumerate(feats):
         want = exp[f"feature_{i}"]
         got = f[0].permute(1, 2, 0).numpy()

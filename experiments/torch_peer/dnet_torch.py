@@ -8,6 +8,7 @@ checkpoints (``encoder.pth``: ``encoder.<torchvision resnet name>``; ``depth.pth
 
 Not part of the dnet_jax package or its tests.
 """
+
 from __future__ import annotations
 
 import torch
@@ -19,11 +20,12 @@ NUM_CH_DEC = (16, 32, 64, 128, 256)
 DCP_CHANNELS = 8
 SCALES = (0, 1, 2, 3)
 IMAGE_MEAN, IMAGE_STD = 0.45, 0.225
-SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2
+SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2
 AUTOMASK_NOISE = 1e-5
 
 
 # ----------------------------------------------------------------------------- encoder (ResNet-18)
+
 
 class BasicBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, stride: int = 1):
@@ -35,8 +37,9 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(c_out)
         self.downsample = None
         if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False),
-                                            nn.BatchNorm2d(c_out))
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
@@ -57,8 +60,13 @@ class ResNet18(nn.Module):
         chans = (64, 64, 128, 256, 512)
         for i in range(1, 5):
             stride = 1 if i == 1 else 2
-            setattr(self, f"layer{i}", nn.Sequential(BasicBlock(chans[i - 1], chans[i], stride),
-                                                     BasicBlock(chans[i], chans[i], 1)))
+            setattr(
+                self,
+                f"layer{i}",
+                nn.Sequential(
+                    BasicBlock(chans[i - 1], chans[i], stride), BasicBlock(chans[i], chans[i], 1)
+                ),
+            )
         self.avgpool = nn.AdaptiveAvgPool2d(1)
         self.fc = nn.Linear(512, 1000)  # unused; present so checkpoints load strictly
         for m in self.modules():
@@ -89,6 +97,7 @@ class ResnetEncoder(nn.Module):
 
 
 # ----------------------------------------------------------------------------- DCP depth decoder
+
 
 class Conv3x3(nn.Module):
     """Reflection pad 1 then 3x3 conv with bias (keys ``conv.weight``/``conv.bias``)."""
@@ -131,12 +140,12 @@ class DepthDecoder(nn.Module):
         mods = []
         for i in range(4, -1, -1):
             c_in = num_ch_enc[-1] if i == 4 else NUM_CH_DEC[i + 1]
-            mods.append(ConvBlock(c_in, NUM_CH_DEC[i]))                     # (i, 0)
+            mods.append(ConvBlock(c_in, NUM_CH_DEC[i]))  # (i, 0)
             c_in = NUM_CH_DEC[i] + (num_ch_enc[i - 1] if i > 0 else 0)
-            mods.append(ConvBlock(c_in, NUM_CH_DEC[i]))                     # (i, 1)
+            mods.append(ConvBlock(c_in, NUM_CH_DEC[i]))  # (i, 1)
         for s in SCALES:
-            mods.append(Conv3x3(NUM_CH_DEC[s], DCP_CHANNELS))                 # r_s
-            mods.append(Conv3x3((4 - s) * DCP_CHANNELS, 1))                   # disp_s
+            mods.append(Conv3x3(NUM_CH_DEC[s], DCP_CHANNELS))  # r_s
+            mods.append(Conv3x3((4 - s) * DCP_CHANNELS, 1))  # disp_s
         self.decoder = nn.ModuleList(mods)
 
     def forward(self, features):
@@ -160,18 +169,21 @@ class DepthDecoder(nn.Module):
 
 # ----------------------------------------------------------------------------- pose decoder
 
+
 class PoseDecoder(nn.Module):
     """last encoder features (B, 512, h, w) -> axisangle, translation (B, F, 3) each (F = 2)."""
 
     def __init__(self, c_enc: int = 512, num_input_features: int = 1, frames: int = 2):
         super().__init__()
         self.frames = frames
-        self.net = nn.ModuleList([
-            nn.Conv2d(c_enc, 256, 1),                               # squeeze
-            nn.Conv2d(256 * num_input_features, 256, 3, 1, 1),      # pose_0
-            nn.Conv2d(256, 256, 3, 1, 1),                           # pose_1
-            nn.Conv2d(256, 6 * frames, 1),                          # pose_2
-        ])
+        self.net = nn.ModuleList(
+            [
+                nn.Conv2d(c_enc, 256, 1),  # squeeze
+                nn.Conv2d(256 * num_input_features, 256, 3, 1, 1),  # pose_0
+                nn.Conv2d(256, 256, 3, 1, 1),  # pose_1
+                nn.Conv2d(256, 6 * frames, 1),  # pose_2
+            ]
+        )
 
     def forward(self, last_features):
         x = torch.cat([F.relu(self.net[0](f)) for f in last_features], 1)
@@ -183,6 +195,7 @@ class PoseDecoder(nn.Module):
 
 
 # ----------------------------------------------------------------------------- geometry
+
 
 def disp_to_depth(disp, min_depth=0.1, max_depth=100.0):
     lo, hi = 1.0 / max_depth, 1.0 / min_depth
@@ -197,11 +210,20 @@ def rot_from_axisangle(vec):
     ca, sa = torch.cos(angle)[:, 0], torch.sin(angle)[:, 0]
     c1 = 1.0 - ca
     x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
-    R = torch.stack([
-        ca + x * x * c1, x * y * c1 - z * sa, x * z * c1 + y * sa,
-        y * x * c1 + z * sa, ca + y * y * c1, y * z * c1 - x * sa,
-        z * x * c1 - y * sa, z * y * c1 + x * sa, ca + z * z * c1,
-    ], -1).view(-1, 3, 3)
+    R = torch.stack(
+        [
+            ca + x * x * c1,
+            x * y * c1 - z * sa,
+            x * z * c1 + y * sa,
+            y * x * c1 + z * sa,
+            ca + y * y * c1,
+            y * z * c1 - x * sa,
+            z * x * c1 - y * sa,
+            z * y * c1 + x * sa,
+            ca + z * z * c1,
+        ],
+        -1,
+    ).view(-1, 3, 3)
     out = torch.zeros(vec.shape[0], 4, 4, dtype=vec.dtype, device=vec.device)
     out[:, :3, :3] = R
     out[:, 3, 3] = 1.0
@@ -261,11 +283,11 @@ _refl1 = nn.ReflectionPad2d(1)
 def ssim(x, y):
     x, y = _refl1(x), _refl1(y)
     mu_x, mu_y = _pool3(x), _pool3(y)
-    sigma_x = _pool3(x * x) - mu_x ** 2
-    sigma_y = _pool3(y * y) - mu_y ** 2
+    sigma_x = _pool3(x * x) - mu_x**2
+    sigma_y = _pool3(y * y) - mu_y**2
     sigma_xy = _pool3(x * y) - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
-    den = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     return torch.clamp((1 - num / den) / 2, 0, 1)
 
 
@@ -285,12 +307,23 @@ def smoothness(disp, img):
 
 def scale_K(K, s):
     """K (B,4,4) in full-resolution pixels -> K at scale s (rows 0 and 1 divided by 2^s)."""
-    f = torch.tensor([1.0 / 2 ** s, 1.0 / 2 ** s, 1.0, 1.0], dtype=K.dtype).view(1, 4, 1)
+    f = torch.tensor([1.0 / 2**s, 1.0 / 2**s, 1.0, 1.0], dtype=K.dtype).view(1, 4, 1)
     return K * f
 
 
-def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_depth=100.0,
-              noise=None, identity_on=True, return_terms=False, select=None):
+def dnet_loss(
+    disps,
+    colors,
+    poses,
+    K,
+    smooth_weight=1e-3,
+    min_depth=0.1,
+    max_depth=100.0,
+    noise=None,
+    identity_on=True,
+    return_terms=False,
+    select=None,
+):
     """DNet's multi-scale loss: (1/N) Σ_s (1/2^s)·(L_p,s + λ·L_s,s), every term at scale s's size.
 
     The sum over the N scales is divided by N, as the reference trainer's ``total_loss /=
@@ -311,8 +344,7 @@ def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_de
     take the minimum's branch of another run, e.g. float32's in a float64 copy).
     """
     total = 0.0
-    terms = {"per_scale": [], "photometric": [], "smoothness": [], "automask_0": None,
-             "index": {}}
+    terms = {"per_scale": [], "photometric": [], "smoothness": [], "automask_0": None, "index": {}}
     for s in SCALES:
         disp = disps[s]
         h, w = disp.shape[2:]
@@ -343,7 +375,7 @@ def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_de
             lp_pix = combined.gather(1, index.unsqueeze(1)).squeeze(1)
         lp = lp_pix.mean()
         ls = smoothness(disp, target)
-        scale_total = (lp + smooth_weight * ls) / 2 ** s
+        scale_total = (lp + smooth_weight * ls) / 2**s
         total = total + scale_total
         if return_terms:
             terms["index"][s] = index
@@ -359,6 +391,7 @@ def dnet_loss(disps, colors, poses, K, smooth_weight=1e-3, min_depth=0.1, max_de
 
 
 # ----------------------------------------------------------------------------- trainer pieces
+
 
 class DNetPeer(nn.Module):
     """Depth net (encoder + DCP decoder) and separate-ResNet pose net (encoder + decoder)."""
@@ -392,16 +425,18 @@ def make_optimizer(model: DNetPeer, lr: float = 1e-4, betas=(0.9, 0.999), eps: f
     return torch.optim.Adam(model.parameters(), lr=lr, betas=betas, eps=eps)
 
 
-def train_step(model, opt, colors, K, inputs=None, noise=None, identity_on=True,
-               return_terms=False):
+def train_step(
+    model, opt, colors, K, inputs=None, noise=None, identity_on=True, return_terms=False
+):
     """One Adam step on ``dnet_loss``; the step's gradients stay in each ``p.grad`` afterwards.
 
     ``inputs``, ``noise``, ``identity_on``: see :meth:`DNetPeer.forward` and :func:`dnet_loss`.
     Returns the loss (detached), and with ``return_terms`` also the per-scale terms.
     """
     disps, poses = model(colors, inputs)
-    loss, terms = dnet_loss(disps, colors, poses, K, noise=noise, identity_on=identity_on,
-                            return_terms=True)
+    loss, terms = dnet_loss(
+        disps, colors, poses, K, noise=noise, identity_on=identity_on, return_terms=True
+    )
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()

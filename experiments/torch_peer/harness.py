@@ -30,6 +30,7 @@ Modes (torch interpreter):
 
 ``jax-steps`` and ``jax-loader`` are the dnet_jax halves, started by the modes above.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,7 +54,9 @@ FRAMES = (0, -1, 1)
 PROTOCOL = "HARNESS "
 SINGLE_THREAD_ENV = {
     "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
-    "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
     "JAX_PLATFORMS": "cpu",
 }
 
@@ -70,6 +73,7 @@ def default_jax_python() -> str:
 
 
 # ============================================================================ flax <-> torch names
+
 
 def _torch_module(name: str) -> str:
     """One flax encoder module name -> its torchvision name (``layer1_0`` -> ``layer1.0``)."""
@@ -90,8 +94,13 @@ def _decoder_module(name: str) -> str:
 
 
 POSE_DECODER = {"squeeze": "net.0", "pose_0": "net.1", "pose_1": "net.2", "pose_2": "net.3"}
-LEAF = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean",
-        "var": "running_var"}
+LEAF = {
+    "kernel": "weight",
+    "scale": "weight",
+    "bias": "bias",
+    "mean": "running_mean",
+    "var": "running_var",
+}
 
 
 def _walk(tree: dict, path: tuple = ()):
@@ -130,32 +139,49 @@ def flax_to_torch(variables: dict) -> dict[str, np.ndarray]:
 
 
 def _strip(state: dict, prefix: str, new_prefix: str = "") -> dict:
-    return {new_prefix + k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    return {new_prefix + k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
 
 def check_round_trip(variables: dict, torch_state: dict) -> dict:
     """Convert ``torch_state`` back with dnet_jax.convert and compare with ``variables`` exactly."""
     import jax
     from dnet_jax import convert
-    depth = convert.depth_variables(_strip(torch_state, "depth_encoder.", ""),
-                                    _strip(torch_state, "depth_decoder.", ""), 18, True)
-    pose, pose_cfg = convert.pose_variables(_strip(torch_state, "pose_decoder.", ""),
-                                            _strip(torch_state, "pose_encoder.", ""))
-    want = {"depth": {"params": variables["params"]["depth"],
-                      "batch_stats": variables["batch_stats"]["depth"]},
-            "pose": {"params": variables["params"]["pose"],
-                     "batch_stats": variables["batch_stats"]["pose"]}}
+
+    depth = convert.depth_variables(
+        _strip(torch_state, "depth_encoder.", ""),
+        _strip(torch_state, "depth_decoder.", ""),
+        18,
+        True,
+    )
+    pose, pose_cfg = convert.pose_variables(
+        _strip(torch_state, "pose_decoder.", ""), _strip(torch_state, "pose_encoder.", "")
+    )
+    want = {
+        "depth": {
+            "params": variables["params"]["depth"],
+            "batch_stats": variables["batch_stats"]["depth"],
+        },
+        "pose": {
+            "params": variables["params"]["pose"],
+            "batch_stats": variables["batch_stats"]["pose"],
+        },
+    }
     got = {"depth": depth, "pose": pose}
     leaves_w = jax.tree_util.tree_leaves_with_path(want)
     leaves_g = dict(jax.tree_util.tree_leaves_with_path(got))
     worst = 0.0
     for k, v in leaves_w:
         worst = max(worst, float(np.max(np.abs(np.asarray(v) - np.asarray(leaves_g[k])))))
-    return {"leaves": len(leaves_w), "same_tree": len(leaves_w) == len(leaves_g),
-            "max_abs_diff": worst, "pose_config": pose_cfg}
+    return {
+        "leaves": len(leaves_w),
+        "same_tree": len(leaves_w) == len(leaves_g),
+        "max_abs_diff": worst,
+        "pose_config": pose_cfg,
+    }
 
 
 # ============================================================================ jax side: steps
+
 
 def _send(msg: dict) -> None:
     sys.stdout.write(PROTOCOL + json.dumps(msg) + "\n")
@@ -169,11 +195,21 @@ def _wait_go() -> bool:
 
 def _harness_config(args):
     from dnet_jax.config import DEFAULT_DATA_ROOT, Config
+
     root = Path(args.data_path).expanduser() if args.data_path else DEFAULT_DATA_ROOT
-    cfg = Config(data_path=str(root), dataset="synthetic", height=args.height, width=args.width,
-                 batch_size=args.batch_size, frame_ids=FRAMES, seed=args.seed,
-                 learning_rate=args.lr, weights_init="scratch", num_workers=0,
-                 automask_warmup_steps=args.automask_warmup_steps).validate()
+    cfg = Config(
+        data_path=str(root),
+        dataset="synthetic",
+        height=args.height,
+        width=args.width,
+        batch_size=args.batch_size,
+        frame_ids=FRAMES,
+        seed=args.seed,
+        learning_rate=args.lr,
+        weights_init="scratch",
+        num_workers=0,
+        automask_warmup_steps=args.automask_warmup_steps,
+    ).validate()
     return cfg, root
 
 
@@ -208,8 +244,15 @@ def _load_or_make_batches(cfg, root: Path, n: int, path: Path) -> BatchFile:
     from dnet_jax.data import synthetic
     from dnet_jax.data.pipeline import Loader
     from dnet_jax.train_step import device_batch
-    meta = {"height": cfg.height, "width": cfg.width, "batch_size": cfg.batch_size, "steps": n,
-            "seed": cfg.seed, "root": str(root)}
+
+    meta = {
+        "height": cfg.height,
+        "width": cfg.width,
+        "batch_size": cfg.batch_size,
+        "steps": n,
+        "seed": cfg.seed,
+        "root": str(root),
+    }
     if path.is_file():
         bf = BatchFile(path)
         if {k: bf.meta.get(k) for k in meta} == meta:
@@ -219,8 +262,15 @@ def _load_or_make_batches(cfg, root: Path, n: int, path: Path) -> BatchFile:
     batches: list[dict] = []
     epoch = 0
     while len(batches) < n:
-        loader = Loader(train_set, batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed,
-                        epoch=epoch, num_workers=0, drop_last=True)
+        loader = Loader(
+            train_set,
+            batch_size=cfg.batch_size,
+            shuffle=True,
+            seed=cfg.seed,
+            epoch=epoch,
+            num_workers=0,
+            drop_last=True,
+        )
         for b in loader:
             batches.append(device_batch(b))
             if len(batches) == n:
@@ -237,10 +287,17 @@ def automask_noise(key, batch_size: int, height: int, width: int, n_sources: int
     import jax
     import jax.numpy as jnp
     from dnet_jax import losses
+
     keys = jax.random.split(key, len(SCALES))
-    return [np.asarray(jax.random.normal(keys[i], (batch_size, height >> s, width >> s, n_sources),
-                                         jnp.float32) * losses.AUTOMASK_NOISE)
-            for i, s in enumerate(SCALES)]
+    return [
+        np.asarray(
+            jax.random.normal(
+                keys[i], (batch_size, height >> s, width >> s, n_sources), jnp.float32
+            )
+            * losses.AUTOMASK_NOISE
+        )
+        for i, s in enumerate(SCALES)
+    ]
 
 
 def check_noise_reproduction() -> float:
@@ -249,6 +306,7 @@ def check_noise_reproduction() -> float:
     import jax
     import jax.numpy as jnp
     from dnet_jax import losses
+
     key = jax.random.PRNGKey(123)
     k1, k2, k3 = jax.random.split(key, 3)
     reproj = jax.random.uniform(k1, (2, 8, 12, 2))
@@ -288,37 +346,59 @@ def jax_steps(args) -> int:
     mesh = train_step.make_mesh(jax.devices()[:1])
     state = train_step.replicate(create_state(variables, tx, cfg.seed), mesh)
     step_fn = train_step.compile_train_step(nets, tx, mesh)
-    batch_at = lambda k: train_step.shard_batch(batches[k], mesh)
+
+    def batch_at(k):
+        return train_step.shard_batch(batches[k], mesh)
 
     # ---- step-0 diagnostics: forward pass, loss per scale, gradients of the production objective
     warm = cfg.automask_warmup_steps
     on0 = None if warm <= 0 else jnp.asarray(0 >= warm)
 
     def diag(params, stats, batch, key, on):
-        fn = lambda p: train_step.objective(nets, p, stats, batch, key, True, on)
+        def fn(p):
+            return train_step.objective(nets, p, stats, batch, key, True, on)
+
         (loss, (aux, _)), grads = jax.value_and_grad(fn, has_aux=True)(params)
         disps, poses, _ = nets.forward(params, stats, batch, True)
         # the loss's own gradient with respect to its inputs (disparities, pose matrices)
         colors = {s: batch[f"color_{s}"] for s in SCALES}
         ks = {s: batch[f"K_{s}"] for s in SCALES}
-        lfn = lambda d, p: losses.total_loss(dict(zip(SCALES, d)), colors, p, ks, key,
-                                             train_step.loss_config(cfg), automask_on=on)[0]
+
+        def lfn(d, p):
+            return losses.total_loss(
+                dict(zip(SCALES, d)),
+                colors,
+                p,
+                ks,
+                key,
+                train_step.loss_config(cfg),
+                automask_on=on,
+            )[0]
+
         g_disp, g_pose = jax.grad(lfn, argnums=(0, 1))(disps, poses)
         return loss, aux, grads, disps, poses, g_disp, g_pose
 
     key0 = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 0)
     t0 = time.perf_counter()
     loss0, aux0, grads0, disps0, poses0, g_disp0, g_pose0 = jax.jit(diag)(
-        state.params, state.batch_stats, batch_at(0), key0, on0)
-    np.savez(work / "jax_step0.npz", poses=np.asarray(poses0), automask_0=np.asarray(
-        aux0["automask"]), **{f"disp_{s}": np.asarray(d) for s, d in zip(SCALES, disps0)},
+        state.params, state.batch_stats, batch_at(0), key0, on0
+    )
+    np.savez(
+        work / "jax_step0.npz",
+        poses=np.asarray(poses0),
+        automask_0=np.asarray(aux0["automask"]),
+        **{f"disp_{s}": np.asarray(d) for s, d in zip(SCALES, disps0)},
         **{f"loss_grad_disp_{s}": np.asarray(d) for s, d in zip(SCALES, g_disp0)},
         loss_grad_poses=np.asarray(g_pose0),
-        **{f"grad/{k}": v for k, v in torch_leaves({"params": jax.device_get(grads0)})})
-    diag0 = {"diag_s": time.perf_counter() - t0, "loss0": float(loss0),
-             "per_scale0": np.asarray(aux0["per_scale"]).tolist(),
-             "photometric0": np.asarray(aux0["photometric"]).tolist(),
-             "smoothness0": np.asarray(aux0["smoothness"]).tolist()}
+        **{f"grad/{k}": v for k, v in torch_leaves({"params": jax.device_get(grads0)})},
+    )
+    diag0 = {
+        "diag_s": time.perf_counter() - t0,
+        "loss0": float(loss0),
+        "per_scale0": np.asarray(aux0["per_scale"]).tolist(),
+        "photometric0": np.asarray(aux0["photometric"]).tolist(),
+        "smoothness0": np.asarray(aux0["smoothness"]).tolist(),
+    }
     del loss0, aux0, grads0, disps0, poses0, g_disp0, g_pose0, torch_init
     jax.clear_caches()  # the diagnostic's executable; the step compiles on its first call
     gc.collect()
@@ -332,13 +412,24 @@ def jax_steps(args) -> int:
     del variables
     params_mm = np.memmap(work / "jax_params.f32", np.float32, "w+", shape=(o,))
     noise_shapes = [(b, h >> s, w >> s, 2) for s in SCALES]
-    noise_mm = np.memmap(work / "noise.f32", np.float32, "w+",
-                         shape=(sum(int(np.prod(s)) for s in noise_shapes),))
-    _send({"ready": True, "manifest": manifest, "noise_shapes": noise_shapes,
-           "round_trip": round_trip, "noise_reproduction_max_abs": check_noise_reproduction(),
-           **diag0,
-           "automask_warmup_steps": warm, "noise": args.noise, "jax": jax.__version__,
-           "device": str(jax.devices()[0]), "mesh_devices": int(mesh.devices.size)})
+    noise_mm = np.memmap(
+        work / "noise.f32", np.float32, "w+", shape=(sum(int(np.prod(s)) for s in noise_shapes),)
+    )
+    _send(
+        {
+            "ready": True,
+            "manifest": manifest,
+            "noise_shapes": noise_shapes,
+            "round_trip": round_trip,
+            "noise_reproduction_max_abs": check_noise_reproduction(),
+            **diag0,
+            "automask_warmup_steps": warm,
+            "noise": args.noise,
+            "jax": jax.__version__,
+            "device": str(jax.devices()[0]),
+            "mesh_devices": int(mesh.devices.size),
+        }
+    )
     if not _wait_go():
         return 0
     for k in range(args.steps):
@@ -355,14 +446,21 @@ def jax_steps(args) -> int:
         host = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
         for name, a in torch_leaves(host):
             o, n = offsets[name]
-            params_mm[o:o + n] = a.ravel()
+            params_mm[o : o + n] = a.ravel()
         params_mm.flush()
         del host
-        _send({"step": k + 1, "loss": loss, "finite": bool(m["finite"]), "step_s": dt,
-               "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-               "per_scale": np.asarray(m["per_scale"]).tolist(),
-               "photometric": np.asarray(m["photometric"]).tolist(),
-               "smoothness": np.asarray(m["smoothness"]).tolist()})
+        _send(
+            {
+                "step": k + 1,
+                "loss": loss,
+                "finite": bool(m["finite"]),
+                "step_s": dt,
+                "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "per_scale": np.asarray(m["per_scale"]).tolist(),
+                "photometric": np.asarray(m["photometric"]).tolist(),
+                "smoothness": np.asarray(m["smoothness"]).tolist(),
+            }
+        )
         if not _wait_go():
             return 0
     return 0
@@ -370,12 +468,14 @@ def jax_steps(args) -> int:
 
 # ============================================================================ torch side: steps
 
+
 def _torch_batch(batch: dict, dtype):
     """One batch of batches.npz (NHWC, frames in 0, -1, 1 order) as the peer's NCHW dicts."""
     import torch
 
     def t(a):
         return torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).to(dtype).contiguous()
+
     colors = {(f, s): t(batch[f"color_{s}"][:, i]) for i, f in enumerate(FRAMES) for s in SCALES}
     inputs = {f: t(batch["color_aug"][:, i]) for i, f in enumerate(FRAMES)}
     K = {s: torch.from_numpy(batch[f"K_{s}"]).to(dtype) for s in SCALES}
@@ -384,10 +484,11 @@ def _torch_batch(batch: dict, dtype):
 
 def _read_noise(mm: np.memmap, shapes, dtype):
     import torch
+
     out, o = {}, 0
     for s, shape in zip(SCALES, shapes):
         n = int(np.prod(shape))
-        out[s] = torch.from_numpy(np.array(mm[o:o + n]).reshape(shape)).permute(0, 3, 1, 2)
+        out[s] = torch.from_numpy(np.array(mm[o : o + n]).reshape(shape)).permute(0, 3, 1, 2)
         out[s] = out[s].to(dtype).contiguous()
         o += n
     return out
@@ -408,16 +509,21 @@ def _distance(a_of: dict, b_of: dict, keys) -> dict:
         sq_b += nb
         shares.append((k, dd))
         mx = float(np.max(np.abs(d))) if d.size else 0.0
-        rel = (dd ** 0.5) / (nb ** 0.5) if nb > 0 else (0.0 if dd == 0 else float("inf"))
+        rel = (dd**0.5) / (nb**0.5) if nb > 0 else (0.0 if dd == 0 else float("inf"))
         if rel > worst_rel[1]:
             worst_rel = (k, rel, mx)
         if mx > worst_abs[1]:
             worst_abs = (k, mx)
     top = sorted(shares, key=lambda x: -x[1])[:3]
-    return {"rel_l2": (sq_d ** 0.5) / (sq_b ** 0.5), "max_abs": worst_abs[1],
-            "top_share": [{"tensor": k, "share": v / max(sq_d, 1e-300)} for k, v in top],
-            "max_abs_tensor": worst_abs[0], "worst_tensor": worst_rel[0],
-            "worst_tensor_rel_l2": worst_rel[1], "worst_tensor_max_abs": worst_rel[2]}
+    return {
+        "rel_l2": (sq_d**0.5) / (sq_b**0.5),
+        "max_abs": worst_abs[1],
+        "top_share": [{"tensor": k, "share": v / max(sq_d, 1e-300)} for k, v in top],
+        "max_abs_tensor": worst_abs[0],
+        "worst_tensor": worst_rel[0],
+        "worst_tensor_rel_l2": worst_rel[1],
+        "worst_tensor_max_abs": worst_rel[2],
+    }
 
 
 def _peer_arrays(model, keys) -> dict:
@@ -431,7 +537,7 @@ def _jax_arrays(mm: np.memmap, manifest) -> dict:
     out, o = {}, 0
     for name, shape in manifest:
         n = int(np.prod(shape))
-        out[name] = mm[o:o + n].reshape(shape)
+        out[name] = mm[o : o + n].reshape(shape)
         o += n
     return out
 
@@ -444,6 +550,7 @@ def _rel(a, b) -> float:
 def run_steps(args) -> int:
     """The ``steps`` mode (see the module docstring)."""
     import torch
+
     torch.set_num_threads(args.threads)
     sys.path.insert(0, str(HERE))
     import dnet_torch
@@ -451,15 +558,35 @@ def run_steps(args) -> int:
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(REPO), **SINGLE_THREAD_ENV)
-    cmd = [args.jax_python, str(Path(__file__).resolve()), "jax-steps", "--workdir", str(work),
-           "--steps", str(args.steps), "--height", str(args.height), "--width", str(args.width),
-           "--batch_size", str(args.batch_size), "--seed", str(args.seed), "--lr", str(args.lr),
-           "--automask_warmup_steps", str(args.automask_warmup_steps), "--noise", args.noise]
+    cmd = [
+        args.jax_python,
+        str(Path(__file__).resolve()),
+        "jax-steps",
+        "--workdir",
+        str(work),
+        "--steps",
+        str(args.steps),
+        "--height",
+        str(args.height),
+        "--width",
+        str(args.width),
+        "--batch_size",
+        str(args.batch_size),
+        "--seed",
+        str(args.seed),
+        "--lr",
+        str(args.lr),
+        "--automask_warmup_steps",
+        str(args.automask_warmup_steps),
+        "--noise",
+        args.noise,
+    ]
     if args.data_path:
         cmd += ["--data_path", args.data_path]
     t_start = time.perf_counter()
-    child = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                             env=env, cwd=str(REPO))
+    child = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=str(REPO)
+    )
 
     def receive() -> dict:
         while True:
@@ -467,7 +594,7 @@ def run_steps(args) -> int:
             if not line:
                 raise RuntimeError(f"the jax side ended (exit {child.wait()}) before answering")
             if line.startswith(PROTOCOL):
-                return json.loads(line[len(PROTOCOL):])
+                return json.loads(line[len(PROTOCOL) :])
 
     def go() -> None:
         child.stdin.write("go\n")
@@ -485,8 +612,9 @@ def run_steps(args) -> int:
         missing, unexpected = model.load_state_dict(init, strict=False)
         bad_missing = [k for k in missing if ".fc." not in k and "num_batches_tracked" not in k]
         if bad_missing or unexpected:
-            raise RuntimeError(f"state dict mismatch: missing {bad_missing[:5]}, "
-                               f"unexpected {unexpected[:5]}")
+            raise RuntimeError(
+                f"state dict mismatch: missing {bad_missing[:5]}, unexpected {unexpected[:5]}"
+            )
         opt = dnet_torch.make_optimizer(model, args.lr, (0.9, 0.999), 1e-8)
         model64 = opt64 = None
         if args.f64:
@@ -504,20 +632,41 @@ def run_steps(args) -> int:
         colors, inputs, K = _torch_batch(batches[0], torch.float32)
         with torch.no_grad():
             disps, poses = copy.deepcopy(model)(colors, inputs)
-        forward = {f"disp_{s}_max_abs": float(np.max(np.abs(
-            disps[s].permute(0, 2, 3, 1).numpy() - step0[f"disp_{s}"]))) for s in SCALES}
+        forward = {
+            f"disp_{s}_max_abs": float(
+                np.max(np.abs(disps[s].permute(0, 2, 3, 1).numpy() - step0[f"disp_{s}"]))
+            )
+            for s in SCALES
+        }
         tp = torch.stack([poses[f] for f in (-1, 1)], 1).numpy()
         forward["pose_max_abs"] = float(np.max(np.abs(tp - step0["poses"])))
         forward["pose_translation_rel"] = _rel(tp[..., :3, 3], step0["poses"][..., :3, 3])
         go()
 
-        records, diag = [], {"forward": forward, "jax": {k: ready[k] for k in (
-            "loss0", "per_scale0", "photometric0", "smoothness0")}}
-        print(json.dumps({"round_trip": ready["round_trip"],
-                          "noise_reproduction_max_abs": ready["noise_reproduction_max_abs"],
-                          "forward": forward}), flush=True)
-        print(f"{'step':>4} {'loss_jax':>10} {'loss_torch':>10} {'|dloss|':>9} {'rel_l2':>9} "
-              f"{'max_abs':>9}  worst tensor", flush=True)
+        records, diag = (
+            [],
+            {
+                "forward": forward,
+                "jax": {
+                    k: ready[k] for k in ("loss0", "per_scale0", "photometric0", "smoothness0")
+                },
+            },
+        )
+        print(
+            json.dumps(
+                {
+                    "round_trip": ready["round_trip"],
+                    "noise_reproduction_max_abs": ready["noise_reproduction_max_abs"],
+                    "forward": forward,
+                }
+            ),
+            flush=True,
+        )
+        print(
+            f"{'step':>4} {'loss_jax':>10} {'loss_torch':>10} {'|dloss|':>9} {'rel_l2':>9} "
+            f"{'max_abs':>9}  worst tensor",
+            flush=True,
+        )
         for k in range(args.steps):
             msg = receive()
             on = k >= args.automask_warmup_steps
@@ -525,13 +674,15 @@ def run_steps(args) -> int:
             colors, inputs, K = _torch_batch(batch, torch.float32)
             noise = _read_noise(noise_mm, shapes, torch.float32)
             t = time.perf_counter()
-            loss_t, terms = dnet_torch.train_step(model, opt, colors, K, inputs, noise, on,
-                                                  return_terms=True)
+            loss_t, terms = dnet_torch.train_step(
+                model, opt, colors, K, inputs, noise, on, return_terms=True
+            )
             dt = time.perf_counter() - t
             if k == 0:
                 diag.update(_step0_diag(model, terms, step0, ready, param_keys))
-                jax_g = {n: step0[f"loss_grad_{n}"] for n in [f"disp_{s}" for s in SCALES]
-                         + ["poses"]}
+                jax_g = {
+                    n: step0[f"loss_grad_{n}"] for n in [f"disp_{s}" for s in SCALES] + ["poses"]
+                }
                 t32 = loss_input_grads(batch, step0, noise, on, torch.float32, dnet_torch)
                 t64 = None
                 if args.f64:
@@ -540,25 +691,38 @@ def run_steps(args) -> int:
                 diag["loss_input_grads"] = compare_loss_input_grads(jax_g, t32, t64)
             jax_now = _jax_arrays(params_mm, manifest)
             peer_now = _peer_arrays(model, param_keys)
-            rec = {"step": k + 1, "loss_jax": msg["loss"], "loss_torch": float(loss_t),
-                   "abs_dloss": abs(msg["loss"] - float(loss_t)),
-                   "per_scale_jax": msg["per_scale"],
-                   "per_scale_torch": [float(x) for x in terms["per_scale"]],
-                   "params": _distance(jax_now, peer_now, param_keys),
-                   "bn_running_mean": _distance(jax_now, _peer_arrays(model, stat_keys[
-                       "running_mean"]), stat_keys["running_mean"])["rel_l2"],
-                   "bn_running_var": _distance(jax_now, _peer_arrays(model, stat_keys[
-                       "running_var"]), stat_keys["running_var"])["rel_l2"],
-                   "step_s_jax": msg["step_s"], "step_s_torch": dt}
+            rec = {
+                "step": k + 1,
+                "loss_jax": msg["loss"],
+                "loss_torch": float(loss_t),
+                "abs_dloss": abs(msg["loss"] - float(loss_t)),
+                "per_scale_jax": msg["per_scale"],
+                "per_scale_torch": [float(x) for x in terms["per_scale"]],
+                "params": _distance(jax_now, peer_now, param_keys),
+                "bn_running_mean": _distance(
+                    jax_now,
+                    _peer_arrays(model, stat_keys["running_mean"]),
+                    stat_keys["running_mean"],
+                )["rel_l2"],
+                "bn_running_var": _distance(
+                    jax_now, _peer_arrays(model, stat_keys["running_var"]), stat_keys["running_var"]
+                )["rel_l2"],
+                "step_s_jax": msg["step_s"],
+                "step_s_torch": dt,
+            }
             if model64 is not None:
                 c64, i64, k64 = _torch_batch(batch, torch.float64)
                 n64 = _read_noise(noise_mm, shapes, torch.float64)
-                loss64, terms64 = dnet_torch.train_step(model64, opt64, c64, k64, i64, n64, on,
-                                                        return_terms=True)
+                loss64, terms64 = dnet_torch.train_step(
+                    model64, opt64, c64, k64, i64, n64, on, return_terms=True
+                )
                 if k == 0:
                     diag["f64"] = _step0_f64(model, model64, terms, terms64, step0, param_keys)
-                    diag["f64"].update(_forced_branch_grads(init64, batch, n64, on, terms, model,
-                                                            param_keys, dnet_torch))
+                    diag["f64"].update(
+                        _forced_branch_grads(
+                            init64, batch, n64, on, terms, model, param_keys, dnet_torch
+                        )
+                    )
                     del init64
                 ref = _peer_arrays(model64, param_keys)
                 d_t64 = _distance(peer_now, ref, param_keys)
@@ -575,11 +739,17 @@ def run_steps(args) -> int:
                 step0 = None
             records.append(rec)
             p = rec["params"]
-            extra = (f"  f64: torch {rec['torch_vs_f64']:.2e} jax {rec['jax_vs_f64']:.2e}"
-                     if model64 is not None else "")
-            print(f"{k + 1:>4} {rec['loss_jax']:>10.6f} {rec['loss_torch']:>10.6f} "
-                  f"{rec['abs_dloss']:>9.2e} {p['rel_l2']:>9.2e} {p['max_abs']:>9.2e}  "
-                  f"{p['worst_tensor']} ({p['worst_tensor_rel_l2']:.1e}){extra}", flush=True)
+            extra = (
+                f"  f64: torch {rec['torch_vs_f64']:.2e} jax {rec['jax_vs_f64']:.2e}"
+                if model64 is not None
+                else ""
+            )
+            print(
+                f"{k + 1:>4} {rec['loss_jax']:>10.6f} {rec['loss_torch']:>10.6f} "
+                f"{rec['abs_dloss']:>9.2e} {p['rel_l2']:>9.2e} {p['max_abs']:>9.2e}  "
+                f"{p['worst_tensor']} ({p['worst_tensor_rel_l2']:.1e}){extra}",
+                flush=True,
+            )
             go()
     finally:
         if child.poll() is None:
@@ -592,72 +762,126 @@ def run_steps(args) -> int:
             except subprocess.TimeoutExpired:
                 child.kill()
 
-    parted = next((r["step"] for r in records if r["params"]["rel_l2"] > args.part_threshold),
-                  None)
+    parted = next((r["step"] for r in records if r["params"]["rel_l2"] > args.part_threshold), None)
     drift = {}
     if args.f64:
         for r in records:
             r["ratio_jax_over_torch_vs_f64"] = r["jax_vs_f64"] / max(r["torch_vs_f64"], 1e-30)
-            r["ratio_jax_torch_over_torch_f64"] = (r["params"]["rel_l2"]
-                                                   / max(r["torch_vs_f64"], 1e-30))
-        beyond = [r["step"] for r in records
-                  if r["ratio_jax_over_torch_vs_f64"] > args.drift_factor]
-        torch_crossed = next((r["step"] for r in records
-                              if r["torch_vs_f64"] > args.part_threshold), None)
-        drift = {"drift_factor": args.drift_factor, "steps_beyond_drift": beyond,
-                 "first_step_beyond_drift": beyond[0] if beyond else None,
-                 "torch_vs_f64_first_step_beyond_threshold": torch_crossed,
-                 "ratio_jax_over_torch_vs_f64_max_from_step_2": max(
-                     (r["ratio_jax_over_torch_vs_f64"] for r in records[1:]), default=None)}
-    at = {str(s): {"loss_jax": records[s - 1]["loss_jax"],
-                   "loss_torch": records[s - 1]["loss_torch"],
-                   "abs_dloss": records[s - 1]["abs_dloss"], **records[s - 1]["params"],
-                   **({k: records[s - 1][k] for k in (
-                       "torch_vs_f64", "jax_vs_f64", "loss_f64", "ratio_jax_over_torch_vs_f64",
-                       "ratio_jax_torch_over_torch_f64")} if args.f64 else {})}
-          for s in (1, 10, 50) if s <= len(records)}
-    summary = {"mode": "steps", "steps": args.steps, "height": args.height, "width": args.width,
-               "batch_size": args.batch_size, "seed": args.seed, "lr": args.lr,
-               "adam": {"betas": [0.9, 0.999], "eps": 1e-8},
-               "automask_warmup_steps": args.automask_warmup_steps, "noise": args.noise,
-               "part_threshold_rel_l2": args.part_threshold, "first_step_beyond_threshold": parted,
-               **drift,
-               "at_steps": at, "round_trip": ready["round_trip"],
-               "noise_reproduction_max_abs": ready["noise_reproduction_max_abs"],
-               "step0": diag, "jax": ready["jax"], "jax_device": ready["device"],
-               "mesh_devices": ready["mesh_devices"], "torch": torch.__version__,
-               "threads": torch.get_num_threads(), "machine": platform.machine(),
-               "cpus": os.cpu_count(), "wall_s": time.perf_counter() - t_start,
-               "records": records}
+            r["ratio_jax_torch_over_torch_f64"] = r["params"]["rel_l2"] / max(
+                r["torch_vs_f64"], 1e-30
+            )
+        beyond = [
+            r["step"] for r in records if r["ratio_jax_over_torch_vs_f64"] > args.drift_factor
+        ]
+        torch_crossed = next(
+            (r["step"] for r in records if r["torch_vs_f64"] > args.part_threshold), None
+        )
+        drift = {
+            "drift_factor": args.drift_factor,
+            "steps_beyond_drift": beyond,
+            "first_step_beyond_drift": beyond[0] if beyond else None,
+            "torch_vs_f64_first_step_beyond_threshold": torch_crossed,
+            "ratio_jax_over_torch_vs_f64_max_from_step_2": max(
+                (r["ratio_jax_over_torch_vs_f64"] for r in records[1:]), default=None
+            ),
+        }
+    at = {
+        str(s): {
+            "loss_jax": records[s - 1]["loss_jax"],
+            "loss_torch": records[s - 1]["loss_torch"],
+            "abs_dloss": records[s - 1]["abs_dloss"],
+            **records[s - 1]["params"],
+            **(
+                {
+                    k: records[s - 1][k]
+                    for k in (
+                        "torch_vs_f64",
+                        "jax_vs_f64",
+                        "loss_f64",
+                        "ratio_jax_over_torch_vs_f64",
+                        "ratio_jax_torch_over_torch_f64",
+                    )
+                }
+                if args.f64
+                else {}
+            ),
+        }
+        for s in (1, 10, 50)
+        if s <= len(records)
+    }
+    summary = {
+        "mode": "steps",
+        "steps": args.steps,
+        "height": args.height,
+        "width": args.width,
+        "batch_size": args.batch_size,
+        "seed": args.seed,
+        "lr": args.lr,
+        "adam": {"betas": [0.9, 0.999], "eps": 1e-8},
+        "automask_warmup_steps": args.automask_warmup_steps,
+        "noise": args.noise,
+        "part_threshold_rel_l2": args.part_threshold,
+        "first_step_beyond_threshold": parted,
+        **drift,
+        "at_steps": at,
+        "round_trip": ready["round_trip"],
+        "noise_reproduction_max_abs": ready["noise_reproduction_max_abs"],
+        "step0": diag,
+        "jax": ready["jax"],
+        "jax_device": ready["device"],
+        "mesh_devices": ready["mesh_devices"],
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "wall_s": time.perf_counter() - t_start,
+        "records": records,
+    }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1))
-    print(json.dumps({"first_step_beyond_threshold": parted,
-                      "threshold_rel_l2": args.part_threshold, **drift, "at_steps": at},
-                     indent=1))
+    print(
+        json.dumps(
+            {
+                "first_step_beyond_threshold": parted,
+                "threshold_rel_l2": args.part_threshold,
+                **drift,
+                "at_steps": at,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {out}")
     return 0
 
 
 def _step0_diag(model, terms, step0: dict, ready: dict, param_keys) -> dict:
     """Loss per scale, auto-mask agreement and gradient per tensor at step 0 (before any update)."""
-    out = {"torch": {"per_scale0": [float(x) for x in terms["per_scale"]],
-                     "photometric0": [float(x) for x in terms["photometric"]],
-                     "smoothness0": [float(x) for x in terms["smoothness"]]}}
+    out = {
+        "torch": {
+            "per_scale0": [float(x) for x in terms["per_scale"]],
+            "photometric0": [float(x) for x in terms["photometric"]],
+            "smoothness0": [float(x) for x in terms["smoothness"]],
+        }
+    }
     mask_t = terms["automask_0"].permute(0, 2, 3, 1).numpy()
     out["automask_0_disagree_px"] = int(np.sum(mask_t != step0["automask_0"]))
     out["automask_0_px"] = int(mask_t.size)
     out["automask_0_share_kept_torch"] = float(mask_t.mean())
-    out["photometric_rel"] = [abs(a - b) / abs(b) for a, b in zip(
-        ready["photometric0"], out["torch"]["photometric0"])]
-    out["smoothness_rel"] = [abs(a - b) / abs(b) for a, b in zip(
-        ready["smoothness0"], out["torch"]["smoothness0"])]
+    out["photometric_rel"] = [
+        abs(a - b) / abs(b) for a, b in zip(ready["photometric0"], out["torch"]["photometric0"])
+    ]
+    out["smoothness_rel"] = [
+        abs(a - b) / abs(b) for a, b in zip(ready["smoothness0"], out["torch"]["smoothness0"])
+    ]
     grads = _grads(model, param_keys)
     jg = {k: step0[f"grad/{k}"] for k in grads}
     per = sorted(((_rel(jg[k], grads[k]), k) for k in grads), reverse=True)
-    out["grad"] = {**_distance(jg, grads, list(grads)),
-                   "worst5": [{"tensor": k, "rel_l2": r} for r, k in per[:5]],
-                   "median_tensor_rel_l2": float(np.median([r for r, _ in per]))}
+    out["grad"] = {
+        **_distance(jg, grads, list(grads)),
+        "worst5": [{"tensor": k, "rel_l2": r} for r, k in per[:5]],
+        "median_tensor_rel_l2": float(np.median([r for r, _ in per])),
+    }
     for net in ("depth", "pose"):
         sub = [k for k in grads if k.startswith(net)]
         out["grad"][f"{net}_rel_l2"] = _distance(jg, grads, sub)["rel_l2"]
@@ -671,8 +895,11 @@ def torch_sum_ne(a, b) -> int:
 
 
 def _grads(model, keys) -> dict:
-    return {k: p.grad.detach().double().numpy() for k, p in model.named_parameters()
-            if k in keys and p.grad is not None}
+    return {
+        k: p.grad.detach().double().numpy()
+        for k, p in model.named_parameters()
+        if k in keys and p.grad is not None
+    }
 
 
 def _step0_f64(model, model64, terms, terms64, step0: dict, param_keys) -> dict:
@@ -685,23 +912,35 @@ def _step0_f64(model, model64, terms, terms64, step0: dict, param_keys) -> dict:
     keys = list(g64)
     per = [(k, _rel(gj[k], g64[k]), _rel(g32[k], g64[k])) for k in keys]
     per.sort(key=lambda x: x[1] / max(x[2], 1e-30), reverse=True)
-    out = {"automask_0_disagree_px_torch_vs_f64": int(np.sum(m32 != m64)),
-           "argmin_0_disagree_px_torch_vs_f64": int(torch_sum_ne(terms["index_0"],
-                                                                   terms64["index_0"])),
-           "automask_0_disagree_px_jax_vs_f64": int(np.sum(step0["automask_0"] != m64)),
-           "grad_rel_l2_torch_vs_f64": _distance(g32, g64, keys)["rel_l2"],
-           "grad_rel_l2_jax_vs_f64": _distance(gj, g64, keys)["rel_l2"]}
+    out = {
+        "automask_0_disagree_px_torch_vs_f64": int(np.sum(m32 != m64)),
+        "argmin_0_disagree_px_torch_vs_f64": int(
+            torch_sum_ne(terms["index_0"], terms64["index_0"])
+        ),
+        "automask_0_disagree_px_jax_vs_f64": int(np.sum(step0["automask_0"] != m64)),
+        "grad_rel_l2_torch_vs_f64": _distance(g32, g64, keys)["rel_l2"],
+        "grad_rel_l2_jax_vs_f64": _distance(gj, g64, keys)["rel_l2"],
+    }
     for net in ("depth", "pose"):
         sub = [k for k in keys if k.startswith(net)]
         out[f"grad_rel_l2_{net}_torch_vs_f64"] = _distance(g32, g64, sub)["rel_l2"]
         out[f"grad_rel_l2_{net}_jax_vs_f64"] = _distance(gj, g64, sub)["rel_l2"]
     out["grad_per_tensor"] = [
-        {"tensor": k, "norm_f64": float(np.linalg.norm(g64[k])), "jax_vs_f64": a,
-         "torch_vs_f64": b, "jax_vs_torch": _rel(gj[k], g32[k])} for k, a, b in sorted(per)]
+        {
+            "tensor": k,
+            "norm_f64": float(np.linalg.norm(g64[k])),
+            "jax_vs_f64": a,
+            "torch_vs_f64": b,
+            "jax_vs_torch": _rel(gj[k], g32[k]),
+        }
+        for k, a, b in sorted(per)
+    ]
     out["grad_tensors_jax_worse_than_torch"] = [
-        {"tensor": k, "jax_vs_f64": a, "torch_vs_f64": b} for k, a, b in per[:5]]
+        {"tensor": k, "jax_vs_f64": a, "torch_vs_f64": b} for k, a, b in per[:5]
+    ]
     out["grad_tensors_torch_worse_than_jax"] = [
-        {"tensor": k, "jax_vs_f64": a, "torch_vs_f64": b} for k, a, b in per[::-1][:5]]
+        {"tensor": k, "jax_vs_f64": a, "torch_vs_f64": b} for k, a, b in per[::-1][:5]
+    ]
     return out
 
 
@@ -709,12 +948,16 @@ def loss_input_grads(batch, step0, noise, on, dtype, dnet_torch) -> dict:
     """The peer loss's gradient with respect to its inputs, evaluated at dnet_jax's step-0
     disparities and poses: ``{"disp_s": (B,H,W,1), "poses": (B,2,4,4)}`` (NHWC, numpy)."""
     import torch
+
     colors, _, K = _torch_batch(batch, dtype)
-    disps = {s: torch.from_numpy(step0[f"disp_{s}"]).permute(0, 3, 1, 2).to(dtype)
-             .requires_grad_() for s in SCALES}
+    disps = {
+        s: torch.from_numpy(step0[f"disp_{s}"]).permute(0, 3, 1, 2).to(dtype).requires_grad_()
+        for s in SCALES
+    }
     P = torch.from_numpy(step0["poses"]).to(dtype).requires_grad_()
-    loss = dnet_torch.dnet_loss(disps, colors, {-1: P[:, 0], 1: P[:, 1]}, K, noise=noise,
-                                identity_on=on)
+    loss = dnet_torch.dnet_loss(
+        disps, colors, {-1: P[:, 0], 1: P[:, 1]}, K, noise=noise, identity_on=on
+    )
     loss.backward()
     out = {f"disp_{s}": disps[s].grad.permute(0, 2, 3, 1).double().numpy() for s in SCALES}
     out["poses"] = P.grad.double().numpy()
@@ -738,10 +981,12 @@ def _forced_branch_grads(model_init64, batch, noise64, on, terms32, model, param
     minimum branch (``select``) at every scale, against the float32 gradients: what remains once
     the argmin flips at near-ties are taken out."""
     import torch
+
     colors, inputs, K = _torch_batch(batch, torch.float64)
     disps, poses = model_init64(colors, inputs)
-    loss = dnet_torch.dnet_loss(disps, colors, poses, K, noise=noise64, identity_on=on,
-                                select=terms32["index"])
+    loss = dnet_torch.dnet_loss(
+        disps, colors, poses, K, noise=noise64, identity_on=on, select=terms32["index"]
+    )
     model_init64.zero_grad(set_to_none=True)
     loss.backward()
     g64, g32 = _grads(model_init64, param_keys), _grads(model, param_keys)
@@ -755,16 +1000,27 @@ def _forced_branch_grads(model_init64, batch, noise64, on, terms32, model, param
 
 # ============================================================================ loader
 
+
 def jax_loader(args) -> int:
     """The dnet_jax half of ``loader``: its samples for the chosen lines, plus raw frames."""
     from dnet_jax.config import DEFAULT_DATA_ROOT
     from dnet_jax.data import kitti, splits, synthetic
     from dnet_jax.data.pipeline import apply_jitter, sample_jitter
+
     root = Path(args.data_path).expanduser() if args.data_path else DEFAULT_DATA_ROOT
     synthetic.ensure_dataset(root)
     files = splits.read_split(root / "splits", "synthetic", "train")
-    ds = kitti.KITTIRAWDataset(str(root), files, args.height, args.width, FRAMES, 4,
-                               is_train=True, load_depth=False, resize_filter=args.resize_filter)
+    ds = kitti.KITTIRAWDataset(
+        str(root),
+        files,
+        args.height,
+        args.width,
+        FRAMES,
+        4,
+        is_train=True,
+        load_depth=False,
+        resize_filter=args.resize_filter,
+    )
     out, meta = {}, []
     for j, idx in enumerate(args.lines):
         jit = sample_jitter(np.random.default_rng([args.seed, idx]))
@@ -775,12 +1031,24 @@ def jax_loader(args) -> int:
             out[f"raw_{j}_{i}"] = ds.load_raw(folder, frame + f, side)
         for s in SCALES:
             out[f"color_{j}_{s}"] = sample[f"color_{s}"]
-            aug = sample["color_aug"] if s == 0 else np.stack(
-                [apply_jitter(c, jit) for c in sample[f"color_{s}"]])
+            aug = (
+                sample["color_aug"]
+                if s == 0
+                else np.stack([apply_jitter(c, jit) for c in sample[f"color_{s}"]])
+            )
             out[f"aug_{j}_{s}"] = aug
-        meta.append({"index": idx, "line": ds.filenames[idx], "flip": flip,
-                     "order": list(jit.order), "brightness": jit.brightness,
-                     "contrast": jit.contrast, "saturation": jit.saturation, "hue": jit.hue})
+        meta.append(
+            {
+                "index": idx,
+                "line": ds.filenames[idx],
+                "flip": flip,
+                "order": list(jit.order),
+                "brightness": jit.brightness,
+                "contrast": jit.contrast,
+                "saturation": jit.saturation,
+                "hue": jit.hue,
+            }
+        )
     path = Path(args.workdir) / f"loader_{args.height}x{args.width}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, meta=json.dumps(meta), **out)
@@ -813,6 +1081,7 @@ def reference_sample(raws: list, p: dict, height: int, width: int) -> dict:
     import torchvision.transforms.functional as F
     from PIL import Image
     from torchvision import transforms
+
     out = {}
     lanczos = transforms.InterpolationMode.LANCZOS
     for raw in raws:
@@ -821,21 +1090,28 @@ def reference_sample(raws: list, p: dict, height: int, width: int) -> dict:
             first = first.transpose(Image.FLIP_LEFT_RIGHT)
         img = first
         for s in SCALES:
-            size = (height // 2 ** s, width // 2 ** s)
+            size = (height // 2**s, width // 2**s)
             img = transforms.Resize(size, interpolation=lanczos)(img)
-            out.setdefault(("color", s), []).append(
-                F.to_tensor(img).permute(1, 2, 0).numpy())
+            out.setdefault(("color", s), []).append(F.to_tensor(img).permute(1, 2, 0).numpy())
             out.setdefault(("aug", s), []).append(
-                F.to_tensor(_tv_jitter(img, p, F)).permute(1, 2, 0).numpy())
+                F.to_tensor(_tv_jitter(img, p, F)).permute(1, 2, 0).numpy()
+            )
             direct = transforms.Resize(size, interpolation=lanczos)(first)
             out.setdefault(("lanczos_from_raw", s), []).append(
-                F.to_tensor(direct).permute(1, 2, 0).numpy())
+                F.to_tensor(direct).permute(1, 2, 0).numpy()
+            )
     return {k: np.stack(v) for k, v in out.items()}
 
 
 KINDS = ("color", "aug", "jitter_only", "filter_only", "chain_only", "pil_jitter")
-LABELS = ("unaugmented", "augmented", "jitter alone", "vs lanczos from raw", "lanczos chain",
-          "PIL vs float jitter")
+LABELS = (
+    "unaugmented",
+    "augmented",
+    "jitter alone",
+    "vs lanczos from raw",
+    "lanczos chain",
+    "PIL vs float jitter",
+)
 
 
 def run_loader(args) -> int:
@@ -852,23 +1128,38 @@ def run_loader(args) -> int:
     """
     import torch
     import torchvision.transforms.functional as F
+
     torch.set_num_threads(args.threads)
     env = dict(os.environ, PYTHONPATH=str(REPO), **SINGLE_THREAD_ENV)
     results = {}
     for height, width in args.sizes:
-        cmd = [args.jax_python, str(Path(__file__).resolve()), "jax-loader", "--workdir",
-               args.workdir, "--height", str(height), "--width", str(width), "--seed",
-               str(args.seed), "--resize_filter", args.resize_filter,
-               "--lines", *[str(i) for i in args.lines]]
+        cmd = [
+            args.jax_python,
+            str(Path(__file__).resolve()),
+            "jax-loader",
+            "--workdir",
+            args.workdir,
+            "--height",
+            str(height),
+            "--width",
+            str(width),
+            "--seed",
+            str(args.seed),
+            "--resize_filter",
+            args.resize_filter,
+            "--lines",
+            *[str(i) for i in args.lines],
+        ]
         if args.data_path:
             cmd += ["--data_path", args.data_path]
-        res = subprocess.run(cmd, check=False, capture_output=True, text=True, env=env,
-                             cwd=str(REPO))
+        res = subprocess.run(
+            cmd, check=False, capture_output=True, text=True, env=env, cwd=str(REPO)
+        )
         line = next((x for x in res.stdout.splitlines() if x.startswith(PROTOCOL)), None)
         if res.returncode or line is None:
             sys.stderr.write(res.stderr)
             raise RuntimeError(f"jax-loader failed (exit {res.returncode})")
-        z = np.load(json.loads(line[len(PROTOCOL):])["path"])
+        z = np.load(json.loads(line[len(PROTOCOL) :])["path"])
         meta = json.loads(str(z["meta"]))
         acc = {(kind, s): [] for kind in KINDS for s in SCALES}
         per_line = []
@@ -880,46 +1171,77 @@ def run_loader(args) -> int:
                 mine = z[f"color_{j}_{s}"]
                 d_col = (mine - ref[("color", s)]) * 255
                 d_aug = (z[f"aug_{j}_{s}"] - ref[("aug", s)]) * 255
-                tv = np.stack([_tv_jitter(torch.from_numpy(c).permute(2, 0, 1), p, F)
-                               .permute(1, 2, 0).numpy() for c in mine])
+                tv = np.stack(
+                    [
+                        _tv_jitter(torch.from_numpy(c).permute(2, 0, 1), p, F)
+                        .permute(1, 2, 0)
+                        .numpy()
+                        for c in mine
+                    ]
+                )
                 d_jit = (z[f"aug_{j}_{s}"] - tv) * 255
                 d_filter = (mine - ref[("lanczos_from_raw", s)]) * 255
                 d_chain = (ref[("lanczos_from_raw", s)] - ref[("color", s)]) * 255
-                tv_ref = np.stack([_tv_jitter(torch.from_numpy(c).permute(2, 0, 1), p, F)
-                                   .permute(1, 2, 0).numpy() for c in ref[("color", s)]])
+                tv_ref = np.stack(
+                    [
+                        _tv_jitter(torch.from_numpy(c).permute(2, 0, 1), p, F)
+                        .permute(1, 2, 0)
+                        .numpy()
+                        for c in ref[("color", s)]
+                    ]
+                )
                 d_pil = (ref[("aug", s)] - tv_ref) * 255
                 for kind, d in zip(KINDS, (d_col, d_aug, d_jit, d_filter, d_chain, d_pil)):
                     acc[(kind, s)].append(d)
-                line_res[f"scale_{s}"] = {"color_mean": float(np.abs(d_col).mean()),
-                                          "aug_mean": float(np.abs(d_aug).mean())}
+                line_res[f"scale_{s}"] = {
+                    "color_mean": float(np.abs(d_col).mean()),
+                    "aug_mean": float(np.abs(d_aug).mean()),
+                }
             per_line.append(line_res)
         table = {}
         for (kind, s), ds in acc.items():
             signed = np.concatenate([x.ravel() for x in ds])
             d = np.abs(signed)
-            table.setdefault(kind, {})[f"scale_{s}"] = {"mean": float(d.mean()),
-                                                        "max": float(d.max()),
-                                                        "p99": float(np.quantile(d, 0.99)),
-                                                        "mean_signed": float(signed.mean())}
+            table.setdefault(kind, {})[f"scale_{s}"] = {
+                "mean": float(d.mean()),
+                "max": float(d.max()),
+                "p99": float(np.quantile(d, 0.99)),
+                "mean_signed": float(signed.mean()),
+            }
         key = f"{height}x{width}"
         results[key] = {"per_scale": table, "lines": per_line, "jitter": meta}
-        print(f"{key}, dnet_jax --resize_filter {args.resize_filter} (1/255 units; "
-              f"{len(meta)} lines x 3 frames; mean / p99 / max)")
+        print(
+            f"{key}, dnet_jax --resize_filter {args.resize_filter} (1/255 units; "
+            f"{len(meta)} lines x 3 frames; mean / p99 / max)"
+        )
         for kind, label in zip(KINDS, LABELS):
-            row = "  ".join(f"s{s} {table[kind][f'scale_{s}']['mean']:.3f} / "
-                            f"{table[kind][f'scale_{s}']['p99']:.1f} / "
-                            f"{table[kind][f'scale_{s}']['max']:.1f}" for s in SCALES)
+            row = "  ".join(
+                f"s{s} {table[kind][f'scale_{s}']['mean']:.3f} / "
+                f"{table[kind][f'scale_{s}']['p99']:.1f} / "
+                f"{table[kind][f'scale_{s}']['max']:.1f}"
+                for s in SCALES
+            )
             print(f"  {label:<19} {row}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"mode": "loader", "seed": args.seed, "lines": args.lines,
-                               "resize_filter": args.resize_filter,
-                               "results": results}, indent=1))
+    out.write_text(
+        json.dumps(
+            {
+                "mode": "loader",
+                "seed": args.seed,
+                "lines": args.lines,
+                "resize_filter": args.resize_filter,
+                "results": results,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {out}")
     return 0
 
 
 # ============================================================================ CLI
+
 
 def _size(text: str) -> tuple[int, int]:
     h, w = text.lower().split("x")
@@ -931,41 +1253,73 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="mode", required=True)
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--workdir", default="/tmp/dnet_harness",
-                        help="exchange folder (batches.npz, initial weights, per-step files)")
-    common.add_argument("--data_path", default="",
-                        help="synthetic set root (default dnet_jax.config.DEFAULT_DATA_ROOT)")
+    common.add_argument(
+        "--workdir",
+        default="/tmp/dnet_harness",
+        help="exchange folder (batches.npz, initial weights, per-step files)",
+    )
+    common.add_argument(
+        "--data_path",
+        default="",
+        help="synthetic set root (default dnet_jax.config.DEFAULT_DATA_ROOT)",
+    )
     common.add_argument("--seed", type=int, default=0)
-    common.add_argument("--resize_filter", choices=("area", "lanczos"), default="area",
-                        help="loader mode: dnet_jax's resize filter (lanczos is the reference's)")
+    common.add_argument(
+        "--resize_filter",
+        choices=("area", "lanczos"),
+        default="area",
+        help="loader mode: dnet_jax's resize filter (lanczos is the reference's)",
+    )
     step_flags = argparse.ArgumentParser(add_help=False)
     step_flags.add_argument("--steps", type=int, default=50)
     step_flags.add_argument("--height", type=int, default=64)
     step_flags.add_argument("--width", type=int, default=192)
     step_flags.add_argument("--batch_size", type=int, default=4)
     step_flags.add_argument("--lr", type=float, default=1e-4)
-    step_flags.add_argument("--automask_warmup_steps", type=int, default=0,
-                            help="dnet_jax's auto-mask warm-up, mirrored in the peer (default 0)")
-    step_flags.add_argument("--noise", choices=("jax", "zero"), default="jax",
-                            help="auto-mask noise: dnet_jax's draw handed to both, or none")
+    step_flags.add_argument(
+        "--automask_warmup_steps",
+        type=int,
+        default=0,
+        help="dnet_jax's auto-mask warm-up, mirrored in the peer (default 0)",
+    )
+    step_flags.add_argument(
+        "--noise",
+        choices=("jax", "zero"),
+        default="jax",
+        help="auto-mask noise: dnet_jax's draw handed to both, or none",
+    )
     p = sub.add_parser("steps", parents=[common, step_flags], help="train both, step by step")
     p.add_argument("--jax_python", default=default_jax_python())
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--f64", action="store_true", help="also train a float64 copy of the peer")
-    p.add_argument("--part_threshold", type=float, default=1e-3,
-                   help="relative L2 parameter distance counted as parting")
-    p.add_argument("--drift_factor", type=float, default=2.0,
-                   help="with --f64: parting when dnet_jax is this many times further from the "
-                        "float64 peer than the float32 peer is")
+    p.add_argument(
+        "--part_threshold",
+        type=float,
+        default=1e-3,
+        help="relative L2 parameter distance counted as parting",
+    )
+    p.add_argument(
+        "--drift_factor",
+        type=float,
+        default=2.0,
+        help="with --f64: parting when dnet_jax is this many times further from the "
+        "float64 peer than the float32 peer is",
+    )
     p.add_argument("--out", default=str(HERE / "results" / "steps.json"))
     sub.add_parser("jax-steps", parents=[common, step_flags])
     p = sub.add_parser("loader", parents=[common], help="compare the loaders")
     p.add_argument("--jax_python", default=default_jax_python())
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--lines", type=int, nargs="+", default=[0, 150, 300, 450],
-                   help="indices into the synthetic train split")
-    p.add_argument("--sizes", type=_size, nargs="+", default=[(64, 192), (192, 640)],
-                   help="HxW of scale 0")
+    p.add_argument(
+        "--lines",
+        type=int,
+        nargs="+",
+        default=[0, 150, 300, 450],
+        help="indices into the synthetic train split",
+    )
+    p.add_argument(
+        "--sizes", type=_size, nargs="+", default=[(64, 192), (192, 640)], help="HxW of scale 0"
+    )
     p.add_argument("--out", default=str(HERE / "results" / "loader.json"))
     p = sub.add_parser("jax-loader", parents=[common])
     p.add_argument("--height", type=int, default=64)
@@ -977,8 +1331,12 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     """Dispatch to the mode named on the command line."""
     args = parser().parse_args(argv)
-    return {"steps": run_steps, "jax-steps": jax_steps, "loader": run_loader,
-            "jax-loader": jax_loader}[args.mode](args)
+    return {
+        "steps": run_steps,
+        "jax-steps": jax_steps,
+        "loader": run_loader,
+        "jax-loader": jax_loader,
+    }[args.mode](args)
 
 
 if __name__ == "__main__":
