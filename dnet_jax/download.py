@@ -1,7 +1,7 @@
 """Fetch one URL into one file, checked against a sha256 pin, never leaving a partial file.
 
 Used by the split files (:mod:`dnet_jax.data.splits`, full 64-hex pins) and the torchvision
-ImageNet weights (:func:`dnet_jax.convert.resolve_imagenet_weights`, 8-hex prefixes taken from
+ImageNet weights (:func:`dnet_jax.from_torch.resolve_imagenet_weights`, 8-hex prefixes taken from
 the file names, as ``torch.hub``'s ``check_hash`` does).
 """
 

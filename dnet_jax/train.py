@@ -104,13 +104,13 @@ def check_first_samples(*datasets) -> None:
 def imagenet_weights_path(cfg: Config) -> Path | None:
     """The torchvision ImageNet file for ``--weights_init pretrained`` (the default for KITTI),
     None for scratch: ``--imagenet_weights`` / ``$DNET_JAX_IMAGENET_WEIGHTS``, else the cached
-    or newly downloaded file (:func:`dnet_jax.convert.resolve_imagenet_weights`). Called before
+    or newly downloaded file (:func:`dnet_jax.from_torch.resolve_imagenet_weights`). Called before
     the networks are built, so that an offline machine fails at start-up with one line."""
     if cfg.resolved_weights_init != "pretrained":
         return None
-    from . import convert
+    from . import from_torch  # jax and the models: imported after jax.distributed is initialised
 
-    return convert.resolve_imagenet_weights(
+    return from_torch.resolve_imagenet_weights(
         cfg.imagenet_weights or None, cfg.num_layers, progress=not cfg.no_progress
     )
 
@@ -135,15 +135,15 @@ def initial_variables(cfg: Config, nets, key, imagenet_path: Path | None = None)
         load_parts(cfg, jax.tree_util.tree_map(lambda a: a, ref), loaded, ref=ref, quiet=True)
     variables = nets.init(key)
     if cfg.resolved_weights_init == "pretrained":
-        from . import convert, torch_pickle
+        from . import from_torch, torch_pickle  # as above: after jax.distributed
 
         path = str(imagenet_path)
         state = torch_pickle.load_state_dict(path)
-        enc = convert.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
+        enc = from_torch.imagenet_encoder_variables(state, cfg.num_layers, 1, source=path)
         variables["params"]["depth"]["encoder"] = enc["params"]
         variables["batch_stats"]["depth"]["encoder"] = enc["batch_stats"]
         if nets.pose is not None and cfg.pose_model_type == "separate_resnet":
-            penc = convert.imagenet_encoder_variables(
+            penc = from_torch.imagenet_encoder_variables(
                 state, cfg.num_layers, cfg.num_pose_frames, source=path
             )
             variables["params"]["pose"]["encoder"] = penc["params"]

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .from_torch import load_pth_folder
 from .integrity import verify_readable
 
 __all__ = ["load_weights", "save_weights", "infer_meta", "META_FILE", "FORMAT_VERSION"]
@@ -280,8 +281,6 @@ def load_weights(
     if not path.exists():
         raise FileNotFoundError(f"--load_weights_folder {path} does not exist")
     if (path / "encoder.pth").is_file():
-        from .convert import load_pth_folder
-
         return load_pth_folder(path, num_layers, dcp)
     if (path / META_FILE).is_file():
         weights = _load_orbax(path.resolve())

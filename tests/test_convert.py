@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dnet_jax import convert, torch_pickle
+from dnet_jax import convert, from_torch, torch_pickle
 from dnet_jax.models import DepthNet, PoseNet, ResnetEncoder
 from dnet_jax.weights import load_weights, save_weights
 
@@ -323,7 +323,7 @@ def test_missing_and_non_checkpoint_files(tmp_path):
 @pytest.fixture(scope="module")
 def reference(fixtures_dir):
     folder = fixtures_dir / "dnet_reference"
-    weights = convert.load_pth_folder(folder)
+    weights = from_torch.load_pth_folder(folder)
     expected = dict(np.load(folder / "expected.npz"))
     net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"])
     disps, feats = jax.jit(lambda v, x: net.apply(v, x, False))(
@@ -387,7 +387,7 @@ def test_converted_structure_equals_init(reference):
 def test_wrong_decoder_flag_is_named(reference):
     folder = reference["folder"]
     with pytest.raises(ValueError, match=r"decoder\.10\.conv\.bias.*\(8,\).*\(1,\)"):
-        convert.load_pth_folder(folder, dcp=False)
+        from_torch.load_pth_folder(folder, dcp=False)
 
 
 # ------------------------------------------------------------------------------ ImageNet mapping
@@ -396,7 +396,7 @@ def test_wrong_decoder_flag_is_named(reference):
 def test_imagenet_state_dict_loads_into_encoder():
     rng = np.random.default_rng(1)
     sd = torchvision_resnet_state(18, rng)
-    v1 = convert.imagenet_encoder_variables(sd, 18, 1)
+    v1 = from_torch.imagenet_encoder_variables(sd, 18, 1)
     np.testing.assert_array_equal(
         v1["params"]["conv1"]["kernel"], sd["conv1.weight"].transpose(2, 3, 1, 0)
     )
@@ -407,7 +407,7 @@ def test_imagenet_state_dict_loads_into_encoder():
         v1["batch_stats"]["layer1_1"]["bn1"]["mean"], sd["layer1.1.bn1.running_mean"]
     )
 
-    v2 = convert.imagenet_encoder_variables(sd, 18, 2)
+    v2 = from_torch.imagenet_encoder_variables(sd, 18, 2)
     k = np.asarray(v2["params"]["conv1"]["kernel"])
     assert k.shape == (7, 7, 6, 64)
     np.testing.assert_allclose(k[:, :, :3], sd["conv1.weight"].transpose(2, 3, 1, 0) / 2, rtol=1e-6)
@@ -424,10 +424,10 @@ def test_imagenet_state_dict_loads_into_encoder():
 def test_mismatched_architecture_names_key_and_shapes():
     rng = np.random.default_rng(2)
     with pytest.raises(ValueError, match=r"key '[^']+' has shape \(\d+.*expects \(\d+"):
-        convert.imagenet_encoder_variables(torchvision_resnet_state(50, rng), 18)
+        from_torch.imagenet_encoder_variables(torchvision_resnet_state(50, rng), 18)
     with pytest.raises(ValueError, match=r"unexpected key.*layer1\.2\."):
-        convert.imagenet_encoder_variables(torchvision_resnet_state(34, rng), 18)
-    assert convert.infer_num_layers(torchvision_resnet_state(50, rng), prefix="") == 50
+        from_torch.imagenet_encoder_variables(torchvision_resnet_state(34, rng), 18)
+    assert from_torch.infer_num_layers(torchvision_resnet_state(50, rng), prefix="") == 50
 
 
 # ------------------------------------------------------------------------------ CLI and weights
@@ -496,7 +496,7 @@ def test_pose_files_convert_and_round_trip(reference, tmp_path):
 
 def test_shared_pose_decoder_converts():
     sd = pose_decoder_state(np.random.default_rng(4), n_features=2, frames=1)
-    v, cfg = convert.pose_variables(sd, None)
+    v, cfg = from_torch.pose_variables(sd, None)
     assert cfg["pose_model_type"] == "shared" and cfg["num_input_frames"] == 2
     assert cfg["num_frames_to_predict_for"] == 1
     f = [jnp.zeros((1, 2, 6, 512))] * 2

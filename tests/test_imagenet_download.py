@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from dnet_jax import convert, download, train
+from dnet_jax import download, from_torch, train
 from dnet_jax.config import IMAGENET_CACHE_ENV, IMAGENET_ENV, IMAGENET_URL_ENV, Config
 
 PAYLOAD = hashlib.sha512(b"not really a resnet").digest() * 300  # 19 200 bytes
@@ -97,7 +97,7 @@ def refused_url():
 def serve_as_resnet18(monkeypatch, server: Server, prefix: str) -> str:
     """Serve PAYLOAD as ``resnet18-<prefix>.pth`` and make it the file convert asks for."""
     name = f"resnet18-{prefix}.pth"
-    monkeypatch.setitem(convert.IMAGENET_FILES, 18, name)
+    monkeypatch.setitem(from_torch.IMAGENET_FILES, 18, name)
     server.files["/models/" + name] = PAYLOAD
     return name
 
@@ -110,8 +110,8 @@ def one_error_line(exc: BaseException) -> str:
 
 
 def test_torchvision_file_names_carry_their_hash_prefix():
-    assert convert.IMAGENET_BASE_URL == "https://download.pytorch.org/models/"
-    assert convert.IMAGENET_FILES == {
+    assert from_torch.IMAGENET_BASE_URL == "https://download.pytorch.org/models/"
+    assert from_torch.IMAGENET_FILES == {
         18: "resnet18-f37072fd.pth",
         34: "resnet34-b627a593.pth",
         50: "resnet50-0676ba61.pth",
@@ -127,7 +127,7 @@ def test_torchvision_file_names_carry_their_hash_prefix():
 def test_download_caches_and_is_not_repeated(server, monkeypatch, tmp_path, capsys):
     name = serve_as_resnet18(monkeypatch, server, GOOD8)
     cache = tmp_path / "cache"
-    got = convert.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=True)
+    got = from_torch.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=True)
     assert got == cache / name
     assert hashlib.sha256(got.read_bytes()).hexdigest() == hashlib.sha256(PAYLOAD).hexdigest()
     assert server.requests == {"/models/" + name: 1}
@@ -135,16 +135,16 @@ def test_download_caches_and_is_not_repeated(server, monkeypatch, tmp_path, caps
     # second call, through the environment variables and resolve_imagenet_weights: from the cache
     monkeypatch.setenv(IMAGENET_CACHE_ENV, str(cache))
     monkeypatch.setenv(IMAGENET_URL_ENV, server.url)
-    assert convert.resolve_imagenet_weights(None, 18, progress=False) == cache / name
+    assert from_torch.resolve_imagenet_weights(None, 18, progress=False) == cache / name
     assert server.requests == {"/models/" + name: 1}
     # a cached file that no longer matches its prefix is downloaded again
     got.write_bytes(b"bit rot")
-    assert convert.resolve_imagenet_weights(None, 18, progress=False).read_bytes() == PAYLOAD
+    assert from_torch.resolve_imagenet_weights(None, 18, progress=False).read_bytes() == PAYLOAD
     assert server.requests == {"/models/" + name: 2}
     # a local file still wins, and is not fetched
     local = tmp_path / "mine.pth"
     local.write_bytes(b"x")
-    assert convert.resolve_imagenet_weights(str(local), 18) == local
+    assert from_torch.resolve_imagenet_weights(str(local), 18) == local
     assert server.requests == {"/models/" + name: 2}
 
 
@@ -152,7 +152,7 @@ def test_hash_mismatch_one_line_and_no_file(server, monkeypatch, tmp_path):
     name = serve_as_resnet18(monkeypatch, server, BAD8)
     cache = tmp_path / "cache"
     with pytest.raises(FileNotFoundError) as e:
-        convert.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=False)
+        from_torch.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=False)
     msg = one_error_line(e.value)
     assert f"does not match the pinned prefix {BAD8}" in msg
     assert hashlib.sha256(PAYLOAD).hexdigest() in msg  # the digest actually received
@@ -164,7 +164,7 @@ def test_refused_connection_one_line_and_no_file(refused_url, tmp_path):
     cache = tmp_path / "cache"
     t0 = time.monotonic()
     with pytest.raises(FileNotFoundError) as e:
-        convert.fetch_imagenet_weights(18, cache_dir=cache, base_url=refused_url, progress=False)
+        from_torch.fetch_imagenet_weights(18, cache_dir=cache, base_url=refused_url, progress=False)
     assert time.monotonic() - t0 < 10
     msg = one_error_line(e.value)
     assert refused_url + "resnet18-f37072fd.pth" in msg and "refused" in msg.lower(), msg
@@ -174,7 +174,7 @@ def test_refused_connection_one_line_and_no_file(refused_url, tmp_path):
 def test_http_404_one_line_and_no_file(server, tmp_path):
     cache = tmp_path / "cache"
     with pytest.raises(FileNotFoundError) as e:
-        convert.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=False)
+        from_torch.fetch_imagenet_weights(18, cache_dir=cache, base_url=server.url, progress=False)
     msg = one_error_line(e.value)
     assert "404" in msg
     assert server.requests == {"/models/resnet18-f37072fd.pth": 1}
@@ -187,7 +187,7 @@ def test_timeout_one_line_and_no_file(server, monkeypatch, tmp_path):
     cache = tmp_path / "cache"
     t0 = time.monotonic()
     with pytest.raises(FileNotFoundError) as e:
-        convert.fetch_imagenet_weights(
+        from_torch.fetch_imagenet_weights(
             18, cache_dir=cache, base_url=server.url, progress=False, timeout=0.3
         )
     assert time.monotonic() - t0 < 1.9  # gave up before the server answered

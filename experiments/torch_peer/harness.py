@@ -145,15 +145,15 @@ def _strip(state: dict, prefix: str, new_prefix: str = "") -> dict:
 def check_round_trip(variables: dict, torch_state: dict) -> dict:
     """Convert ``torch_state`` back with dnet_jax.convert and compare with ``variables`` exactly."""
     import jax
-    from dnet_jax import convert
+    from dnet_jax import from_torch
 
-    depth = convert.depth_variables(
+    depth = from_torch.depth_variables(
         _strip(torch_state, "depth_encoder.", ""),
         _strip(torch_state, "depth_decoder.", ""),
         18,
         True,
     )
-    pose, pose_cfg = convert.pose_variables(
+    pose, pose_cfg = from_torch.pose_variables(
         _strip(torch_state, "pose_decoder.", ""), _strip(torch_state, "pose_encoder.", "")
     )
     want = {
