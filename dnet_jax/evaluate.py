@@ -902,9 +902,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
     if cfg.eval_split == "synthetic" and not cfg.data_path:
         from .data import synthetic
 
-        if synthetic.read_marker(root) is None:  # never regenerate a set someone else made
-            log(f"-> Generating the synthetic dataset in {root}")
-            synthetic.ensure_dataset(root)
+        synthetic.prepare(root, default=True, log=log)
     splits = _splits_dir(cfg, root)
     split_name = "eigen_benchmark" if cfg.eval_eigen_to_benchmark else cfg.eval_split
     lines = _readlines(_split_files(cfg.replace(eval_split=split_name), splits))

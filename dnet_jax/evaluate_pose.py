@@ -506,9 +506,7 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
         from .data import synthetic
 
-        if synthetic.read_marker(root) is None:
-            log(f"-> Generating the synthetic dataset in {root}")
-            synthetic.ensure_dataset(root)
+        synthetic.prepare(root, default=True, log=log)
     lines = _read_lines(_split_file(cfg, root))
 
     from .checkpoint import load_weights_checked

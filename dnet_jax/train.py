@@ -55,11 +55,7 @@ def build_datasets(cfg: Config):
     if cfg.dataset == "synthetic":
         from .data import synthetic
 
-        if (
-            synthetic.read_marker(root) is None
-        ):  # absent or interrupted: (re)generate the default set
-            print(f"generating the synthetic dataset under {root} ...", file=sys.stderr)
-            synthetic.generate(root)
+        synthetic.prepare(root, default=not cfg.data_path)
     if not root.exists():
         raise TrainError(f"--data_path {root} does not exist")
     train_files = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")

@@ -208,6 +208,27 @@ def test_ensure_dataset_regenerates_only_when_needed(tmp_path):
     assert json.loads(marker.read_text())["seed"] == 9
 
 
+def test_prepare_replaces_an_outdated_set_only_at_the_default_location(tmp_path, monkeypatch):
+    small = dict(S.DEFAULTS, drives=1, frames=3, height=24, width=72)
+    monkeypatch.setattr(S, "DEFAULTS", small)
+    root, said = tmp_path / "set", []
+    S.generate(root, **dict(small, drives=2), workers=1)  # made with an older default
+    sentinel = root / _drive(0) / "image_02/data/0000000000.jpg"
+    sentinel.write_bytes(b"sentinel")
+    S.prepare(root, default=False, log=said.append)  # a user's --data_path: kept as it is
+    assert json.loads((root / S.MARKER).read_text())["drives"] == 2 and said == []
+    S.prepare(root, default=True, log=said.append)  # dnet_jax's own cache: brought up to date
+    assert json.loads((root / S.MARKER).read_text())["drives"] == 1
+    assert sentinel.read_bytes() != b"sentinel"
+    assert len(said) == 1 and "1 drives (found 2)" in said[0] and str(root) in said[0]
+    sentinel.write_bytes(b"sentinel")
+    S.prepare(root, default=True, log=said.append)  # up to date: not rewritten
+    assert sentinel.read_bytes() == b"sentinel" and len(said) == 1
+    fresh = tmp_path / "fresh"
+    S.prepare(fresh, default=False, log=said.append)  # nothing there: the default set
+    assert json.loads((fresh / S.MARKER).read_text())["drives"] == 1 and len(said) == 2
+
+
 def test_cli(tmp_path):
     ok = subprocess.run(
         [

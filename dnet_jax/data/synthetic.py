@@ -1229,10 +1229,34 @@ def ensure_dataset(
 ) -> Path:
     """Generate the dataset under ``root`` unless a complete one with these parameters is there."""
     params = _params(drives, frames, height, width, seed, camera_height, png)
-    marker = read_marker(root)
-    if marker is not None and all(marker.get(k) == v for k, v in params.items()):
+    if _matches(read_marker(root), params):
         return Path(root)
     return generate(root, drives, frames, height, width, seed, camera_height, png, workers=workers)
+
+
+def _matches(marker: dict | None, params: dict) -> bool:
+    return marker is not None and all(marker.get(k) == v for k, v in params.items())
+
+
+def prepare(root: str | os.PathLike, default: bool, log=None) -> Path:
+    """Make the set under ``root`` ready for training or evaluation.
+
+    The default set is generated where no complete set is. At the default location
+    (``default``: dnet_jax's own cache, no ``--data_path``) a set made with other parameters than
+    today's :data:`DEFAULTS` is replaced; a set at a user's ``--data_path`` never is.
+    """
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    marker = read_marker(root)
+    if marker is None:
+        log(f"generating the synthetic dataset under {root} ...")
+        return generate(root, **DEFAULTS)
+    if default and not _matches(marker, _params(**DEFAULTS)):
+        log(
+            f"the default synthetic set is now {DEFAULTS['drives']} drives (found "
+            f"{marker.get('drives')}): regenerating {root} ..."
+        )
+        return generate(root, **DEFAULTS)
+    return Path(root)
 
 
 # --------------------------------------------------------------------------------------------
