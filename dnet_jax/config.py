@@ -28,6 +28,14 @@ class ConfigError(ValueError):
     """A bad flag value; the message is one line naming the flag."""
 
 
+# Named sets of flag values (``--preset NAME``); flags given on the command line win.
+PRESETS = {
+    "quickstart": dict(
+        height=64, width=192, batch_size=4, steps=600, log_dir="runs", model_name="quickstart"
+    ),
+}
+
+
 def _f(default, help: str, **kw) -> Any:
     meta = {"help": help, **kw}
     if isinstance(default, (list, tuple)):
@@ -42,6 +50,12 @@ class Config:
         "",
         "dataset root (default: the synthetic set under $DNET_JAX_DATA or "
         "~/.cache/dnet_jax/synthetic, generated when absent)",
+    )
+    preset: str = _f(
+        "",
+        "quickstart: a short monocular run on the synthetic set, then its scores and images "
+        "(dnet_jax.quickstart); flags given with it override its values",
+        choices=["", *PRESETS],
     )
     log_dir: str = _f(str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>")
     model_name: str = _f("mdp", "the name of the folder to save the model in")
@@ -240,6 +254,11 @@ class Config:
 
     def validate(self) -> "Config":
         """Raise ``ConfigError`` with one line naming the flag, or return self."""
+        if self.preset == "quickstart" and self.dataset != "synthetic":
+            raise ConfigError(
+                f"--preset quickstart trains and scores on the synthetic set, not --dataset "
+                f"{self.dataset} (leave out --preset)"
+            )
         for name in ("height", "width"):
             v = getattr(self, name)
             if v <= 0 or v % 32:
@@ -346,7 +365,11 @@ class Config:
 
     @classmethod
     def from_args(cls, argv=None) -> "Config":
-        ns = cls.parser().parse_args(argv)
+        parser = cls.parser()
+        preset = parser.parse_known_args(argv)[0].preset
+        if preset:
+            parser.set_defaults(**PRESETS[preset])
+        ns = parser.parse_args(argv)
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(ns).items()}
         return cls(**values).validate()
 

@@ -490,6 +490,10 @@ def main(argv=None) -> int:
     try:
         cfg = Config.from_args(argv)
         summary = run(cfg)
+        if cfg.preset == "quickstart":
+            from . import quickstart  # evaluation and matplotlib: only for this preset
+
+            summary["quickstart"] = quickstart.report(cfg)
     except (ConfigError, TrainError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
