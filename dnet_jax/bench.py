@@ -270,12 +270,6 @@ def depth_inference(
     return out
 
 
-def reflect_pad1(x):
-    import jax.numpy as jnp
-
-    return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-
-
 def up2(x):
     """Nearest ×2 of (B, H, W, C) by repeat (materialised)."""
     import jax.numpy as jnp
@@ -292,6 +286,8 @@ def naive_decoder(dec_params: dict, feats, dcp: bool = True):
     import jax
     import jax.numpy as jnp
     from jax import lax
+
+    from .layers import reflect_pad1  # imports jax: after main has set the XLA flags
 
     def conv(name, x):
         p = dec_params[name]

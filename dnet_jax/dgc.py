@@ -28,6 +28,8 @@ import numpy as np
 import jax.numpy as jnp
 from jax import lax
 
+from .layers import reflect_pad1
+
 NORMAL_EPS = 1e-12  # F.normalize's eps: n / max(‖n‖, eps)
 DEFAULT_MIN_GROUND_RATIO = 0.0103  # the paper: DGC is reliable above 1.03 % ground points
 INVALID_SCALE = 1.0  # the scale reported for an invalid frame (never NaN)
@@ -145,17 +147,12 @@ def _normalise(S, eps=4.0 * NORMAL_EPS):
     return tuple(c * inv for c in S)
 
 
-def _reflect_pad(a):
-    """ReflectionPad2d(1) on the last two axes."""
-    return jnp.pad(a, [(0, 0)] * (a.ndim - 2) + [(1, 1), (1, 1)], mode="reflect")
-
-
 def _normals_planes(X, Y, Z, eps=NORMAL_EPS):
     """Surface normals from point planes (…, H, W) -> (Nx, Ny, Nz), each (…, H, W).
 
     ``N = normalise(Σ_g n_g / ‖n_g‖)`` on the interior (H−2, W−2), reflect-padded by one pixel.
     """
-    return tuple(_reflect_pad(c) for c in _normalise(_normal_sums(X, Y, Z, eps)))
+    return tuple(reflect_pad1(c, axes=(-2, -1)) for c in _normalise(_normal_sums(X, Y, Z, eps)))
 
 
 def _check_points(points, name="points"):
@@ -484,7 +481,11 @@ def _ground_heights(depth, inv_K, cos_thr, return_normals):
     for (nx, ny, nz), (px, py, pz) in _border_strips(N_int, X, Y, Z):
         ground = (jnp.abs(ny) > cos_thr) & (py > 0)
         strips.append(jnp.where(ground, jnp.abs(nx * px + ny * py + nz * pz), jnp.inf))
-    normals = jnp.stack([_reflect_pad(c) for c in N_int], axis=-1) if return_normals else None
+    normals = (
+        jnp.stack([reflect_pad1(c, axes=(-2, -1)) for c in N_int], axis=-1)
+        if return_normals
+        else None
+    )
     return h_int, strips, normals
 
 

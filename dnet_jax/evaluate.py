@@ -58,6 +58,7 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
+from .results import json_safe
 from .camera import intrinsics
 from .cli import parser_from_dataclass
 
@@ -521,22 +522,6 @@ def evaluate_predictions(
 # Writing results
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def write_results(
     result: dict, out_dir: str | Path, settings: dict | None = None
 ) -> tuple[Path, Path]:
@@ -546,7 +531,7 @@ def write_results(
     summary = {k: v for k, v in result.items() if k not in ("per_frame", "mean_errors")}
     summary["settings"] = settings or {}
     json_path = out / "metrics.json"
-    json_path.write_text(json.dumps(_json_safe(summary), indent=1))
+    json_path.write_text(json.dumps(json_safe(summary), indent=1))
     csv_path = out / "per_frame.csv"
     with open(csv_path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)

@@ -42,6 +42,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .results import json_safe
 from .cli import parser_from_dataclass
 
 TRACK_LENGTH = 5
@@ -482,20 +483,6 @@ def predict_local_poses(
 # The command
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the command for ``cfg``; returns the result dict (also written to ``pose_metrics.json``)."""
     from .data import kitti
@@ -579,7 +566,7 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     np.save(out_dir / "poses.npy", pred_local.astype(np.float32))
-    (out_dir / "pose_metrics.json").write_text(json.dumps(_json_safe(result), indent=1))
+    (out_dir / "pose_metrics.json").write_text(json.dumps(json_safe(result), indent=1))
     a = result["ate_aligned"]
     print("\n   Trajectory error: {:0.3f}, std: {:0.3f}\n".format(a["mean"], a["std"]))
     if result["ate_metric"] is not None:

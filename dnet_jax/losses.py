@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from dnet_jax.geometry import as_4x4, disp_to_depth, inverse_warp, scale_intrinsics
+from dnet_jax.layers import reflect_pad1
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
@@ -28,11 +29,6 @@ _MEAN_DISP_EPS = 1e-7  # d* = d / (mean(d) + eps)
 # ----------------------------------------------------------------------------------------------
 # Per-pixel terms
 # ----------------------------------------------------------------------------------------------
-def _reflect_pad1(x):
-    """Reflection-pad H and W of (B, H, W, C) by one pixel (edge not repeated, as ReflectionPad2d)."""
-    return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-
-
 def _mean_pool3(xp):
     """3×3 mean pooling, stride 1, of an already 1-padded (B, H+2, W+2, C) array -> (B, H, W, C).
 
@@ -81,7 +77,7 @@ def box3_reflect(x):
     differentiating the pad/slice form lets XLA:CPU recompute the whole SSIM derivative inside
     each of the nine shifted terms.
     """
-    return _mean_pool3(_reflect_pad1(x))
+    return _mean_pool3(reflect_pad1(x))
 
 
 def _box3_reflect_fwd(x):

@@ -9,7 +9,7 @@ test drive abs_rel, sq_rel, rmse, rmse_log and δ<1.25 with median (gt) scaling 
 scaling, next to a constant-depth predictor scaled by the median. With ``--dgc_loss_weight > 0``
 it also reports the median of gt/pred of the raw, unscaled depth (1.0 = metric). With
 ``--drives N --data_seed S`` (S != 0) the model trains on a generated N-drive set and is also
-evaluated on the default set's test drive and on all eight of the default set's drives, with a
+evaluated on the default set's test drive and on every one of the default set's drives, with a
 per-drive breakdown and means over the drives with and without a traffic jam
 (``default_test_all_drives``), also with one scale per drive (``--scale_scope drive``: the drive's
 median of the per-frame gt or DGC scales). ``--eval_only --load_weights_folder W`` evaluates W. The trained

@@ -31,6 +31,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from dnet_jax.results import json_safe
+
 EXPERIMENTS = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights"
 DEFAULT_BASELINE_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights_baseline"
@@ -375,25 +377,6 @@ def read_per_frame(path: str | Path) -> list[dict[str, Any]]:
                     row[k] = float(v) if v not in ("", None) else float("nan")
             rows.append(row)
     return rows
-
-
-def json_safe(x):
-    """NaN/inf -> None, numpy scalars and arrays -> Python, paths -> str."""
-    if isinstance(x, dict):
-        return {str(k): json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return json_safe(x.tolist())
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    return x
 
 
 def write_json(path: Path, obj: dict) -> Path:

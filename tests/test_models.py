@@ -16,7 +16,8 @@ from dnet_jax.models import (
     num_ch_enc,
     num_pose_frames,
 )
-from dnet_jax.models.depth_decoder import reflect_pad1, upsample_nearest2x
+from dnet_jax.layers import reflect_pad1
+from dnet_jax.models.depth_decoder import upsample_nearest2x
 
 H, W = 64, 192
 
@@ -166,6 +167,11 @@ def test_upsample_and_reflect_pad_match_numpy():
     np.testing.assert_array_equal(
         reflect_pad1(jnp.asarray(x)), np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
     )
+    # (…, H, W): the mirror leaves the edge out, so a 3-row map pads as rows 1 0 1 2 1
+    y = np.arange(12.0).reshape(1, 3, 4)
+    rows, cols = [1, 0, 1, 2, 1], [1, 0, 1, 2, 3, 2]
+    got = np.asarray(reflect_pad1(jnp.asarray(y), axes=(-2, -1)))
+    np.testing.assert_array_equal(got[0], y[0][rows][:, cols])
 
 
 # ------------------------------------------------------------------------------ pose

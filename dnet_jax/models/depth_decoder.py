@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..cotangent import materialize_cotangent
+from ..layers import reflect_pad1
 from .torch_init import torch_conv_bias, torch_conv_kernel
 
 __all__ = [
@@ -41,7 +42,6 @@ __all__ = [
     "NUM_CH_DEC",
     "DCP_CHANNELS",
     "upsample_nearest2x",
-    "reflect_pad1",
     "reflect_conv3x3",
     "upsampled_reflect_conv3x3",
     "conv3x3_by_taps",
@@ -50,11 +50,6 @@ __all__ = [
 NUM_CH_DEC = (16, 32, 64, 128, 256)
 DCP_CHANNELS = 8
 SCALES = (0, 1, 2, 3)
-
-
-def reflect_pad1(x: jnp.ndarray) -> jnp.ndarray:
-    """Reflection padding of one pixel on H and W of (B, H, W, C) (torch ``ReflectionPad2d(1)``)."""
-    return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
 
 
 def upsample_nearest2x(x: jnp.ndarray) -> jnp.ndarray:
