@@ -13,6 +13,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from .data.splits import resolve_splits_dir
+
 DEFAULT_DATA_ROOT = Path(
     os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic")
 )
@@ -26,6 +28,11 @@ AUTOMASK_WARMUP_STEPS = 200  # the default auto-mask warm-up of monocular traini
 
 class ConfigError(ValueError):
     """A bad flag value; the message is one line naming the flag."""
+
+
+def resolve_data_path(data_path: str) -> Path:
+    """``--data_path``, else the synthetic set's default location (``$DNET_JAX_DATA``)."""
+    return Path(data_path).expanduser() if data_path else DEFAULT_DATA_ROOT
 
 
 # Named sets of flag values (``--preset NAME``); flags given on the command line win.
@@ -233,15 +240,13 @@ class Config:
 
     @property
     def resolved_data_path(self) -> Path:
-        return Path(self.data_path).expanduser() if self.data_path else DEFAULT_DATA_ROOT
+        return resolve_data_path(self.data_path)
 
     @property
     def resolved_splits_dir(self) -> Path:
-        if self.splits_dir:
-            return Path(self.splits_dir).expanduser()
-        if self.dataset == "synthetic":
-            return self.resolved_data_path / "splits"
-        return Path("splits")
+        return resolve_splits_dir(
+            self.splits_dir, self.dataset == "synthetic", self.resolved_data_path
+        )
 
     @property
     def num_pose_frames(self) -> int:

@@ -58,6 +58,9 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
+from .config import resolve_data_path
+from .data.pipeline import pad_batch
+from .data.splits import eval_split_file, resolve_splits_dir
 from .results import json_safe
 from .camera import intrinsics
 from .cli import parser_from_dataclass
@@ -311,10 +314,8 @@ def _dgc_pass(
             DGC_MAX_DEPTH,
         )
         K = np.stack([intrinsics[k] for k in range(i, j)]).astype(np.float32)
-        pad = batch_size - (j - i) if n > batch_size else 0  # one compiled batch size per shape
-        if pad:
-            depth = np.concatenate([depth, np.repeat(depth[-1:], pad, 0)])
-            K = np.concatenate([K, np.repeat(K[-1:], pad, 0)])
+        if n > batch_size:  # one compiled batch size per shape
+            depth, K = pad_batch(batch_size, depth, K)
         res = dgc.dgc_scale(
             depth, K, cam_height, s_max_deg=s_max_deg, min_ground_ratio=min_ground_ratio
         )
@@ -593,26 +594,6 @@ def _readlines(path: Path) -> list[str]:
     return lines
 
 
-def _data_root(cfg: EvalConfig) -> Path:
-    if cfg.data_path:
-        return Path(cfg.data_path).expanduser()
-    from .config import DEFAULT_DATA_ROOT
-
-    return Path(DEFAULT_DATA_ROOT)
-
-
-def _splits_dir(cfg: EvalConfig, root: Path) -> Path:
-    if cfg.splits_dir:
-        return Path(cfg.splits_dir).expanduser()
-    return root / "splits" if cfg.eval_split == "synthetic" else Path("splits")
-
-
-def _split_files(cfg: EvalConfig, splits: Path) -> Path:
-    if cfg.eval_split in ("odom_9", "odom_10"):
-        return splits / "odom" / f"test_files_{int(cfg.eval_split.split('_')[1]):02d}.txt"
-    return splits / cfg.eval_split / "test_files.txt"
-
-
 def _load_gt(path: Path) -> list[np.ndarray]:
     if not path.is_file():
         raise EvalError(
@@ -796,8 +777,8 @@ def predict_disparities(
         if imgs.shape[1:3] != (height, width):
             raise EvalError(f"dataset returned {imgs.shape[1:3]} images, expected {height}x{width}")
         m = len(idx)
-        if m < batch_size and n > batch_size:
-            imgs = np.concatenate([imgs, np.repeat(imgs[-1:], batch_size - m, 0)])
+        if n > batch_size:
+            (imgs,) = pad_batch(batch_size, imgs)
         if post_process:
             imgs = np.concatenate([imgs, imgs[:, :, ::-1]])
         depth = np.asarray(predictor(imgs)["depth"])[..., 0]
@@ -883,14 +864,14 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
     cfg = _check(cfg)
     if cfg.eval_stereo:
         log(f"   Stereo evaluation - disabling median scaling, scaling by {STEREO_SCALE_FACTOR}")
-    root = _data_root(cfg)
+    root = resolve_data_path(cfg.data_path)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
         from .data import synthetic
 
         synthetic.prepare(root, default=True, log=log)
-    splits = _splits_dir(cfg, root)
+    splits = resolve_splits_dir(cfg.splits_dir, cfg.eval_split == "synthetic", root)
     split_name = "eigen_benchmark" if cfg.eval_eigen_to_benchmark else cfg.eval_split
-    lines = _readlines(_split_files(cfg.replace(eval_split=split_name), splits))
+    lines = _readlines(eval_split_file(splits, split_name))
 
     if cfg.ext_disp_to_eval:
         ext = Path(cfg.ext_disp_to_eval).expanduser()

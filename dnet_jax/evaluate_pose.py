@@ -42,6 +42,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .config import resolve_data_path
+from .data.pipeline import pad_batch
+from .data.splits import eval_split_file, resolve_splits_dir
 from .results import json_safe
 from .cli import parser_from_dataclass
 
@@ -289,22 +292,6 @@ def _check(cfg: PoseEvalConfig) -> None:
 # Data
 
 
-def _data_root(cfg: PoseEvalConfig) -> Path:
-    if cfg.data_path:
-        return Path(cfg.data_path).expanduser()
-    from .config import DEFAULT_DATA_ROOT
-
-    return Path(DEFAULT_DATA_ROOT)
-
-
-def _split_file(cfg: PoseEvalConfig, root: Path) -> Path:
-    if cfg.eval_split == "synthetic":
-        splits = Path(cfg.splits_dir).expanduser() if cfg.splits_dir else root / "splits"
-        return splits / "synthetic" / "test_files.txt"
-    splits = Path(cfg.splits_dir).expanduser() if cfg.splits_dir else Path("splits")
-    return splits / "odom" / f"test_files_{int(cfg.eval_split.split('_')[1]):02d}.txt"
-
-
 def _read_lines(path: Path) -> list[str]:
     if not path.is_file():
         raise PoseEvalError(
@@ -453,9 +440,8 @@ def predict_local_poses(
         x = np.stack([s["color_0"] for s in samples]).astype(np.float32)  # (b, 2, H, W, 3)
         K = np.stack([s["K_0"] for s in samples]).astype(np.float32)
         m = len(idx)
-        if m < batch_size and n > batch_size:  # one compiled batch size
-            x = np.concatenate([x, np.repeat(x[-1:], batch_size - m, 0)])
-            K = np.concatenate([K, np.repeat(K[-1:], batch_size - m, 0)])
+        if n > batch_size:  # one compiled batch size
+            x, K = pad_batch(batch_size, x, K)
         T, depth = forward(variables, jnp.asarray(x[:, 0]), jnp.asarray(x[:, 1]))
         poses.append(np.asarray(T, np.float64)[:m])
         if dgc_cfg is not None:
@@ -489,12 +475,13 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
 
     log = log or ((lambda s: None) if cfg.quiet else print)
     _check(cfg)
-    root = _data_root(cfg)
+    root = resolve_data_path(cfg.data_path)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
         from .data import synthetic
 
         synthetic.prepare(root, default=True, log=log)
-    lines = _read_lines(_split_file(cfg, root))
+    splits = resolve_splits_dir(cfg.splits_dir, cfg.eval_split == "synthetic", root)
+    lines = _read_lines(eval_split_file(splits, cfg.eval_split))
 
     from .checkpoint import load_weights_checked
 

@@ -283,3 +283,15 @@ def test_data_side_never_imports_jax():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr
+
+
+def test_pad_batch_repeats_the_last_item_up_to_the_compiled_size():
+    from dnet_jax.data.pipeline import pad_batch
+
+    x = np.arange(6.0).reshape(3, 2)
+    k = np.arange(3)
+    px, pk = pad_batch(5, x, k)
+    np.testing.assert_array_equal(px, [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
+    np.testing.assert_array_equal(pk, [0, 1, 2, 2, 2])
+    (full,) = pad_batch(3, x)  # already the size: the same array back
+    assert full is x

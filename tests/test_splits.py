@@ -4,6 +4,7 @@ import hashlib
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -105,3 +106,14 @@ def test_cli(splits_dir, tmp_path):
         text=True,
     )
     assert missing.returncode == 1 and "missing:" in missing.stdout
+
+
+def test_eval_split_file_and_splits_dir_rules(tmp_path):
+    from dnet_jax.data.splits import eval_split_file, resolve_splits_dir
+
+    assert eval_split_file("S", "odom_9") == Path("S/odom/test_files_09.txt")
+    assert eval_split_file("S", "odom_10") == Path("S/odom/test_files_10.txt")
+    assert eval_split_file("S", "eigen") == Path("S/eigen/test_files.txt")
+    assert resolve_splits_dir("", True, tmp_path) == tmp_path / "splits"  # the set's own
+    assert resolve_splits_dir("", False, tmp_path) == Path("splits")  # KITTI: ./splits
+    assert resolve_splits_dir("~/x", False, tmp_path) == Path.home() / "x"

@@ -305,6 +305,15 @@ def collate(samples: list[dict]) -> dict[str, np.ndarray]:
     return out
 
 
+def pad_batch(size: int, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Each (m, …) array, m ≤ size, padded to (size, …) with copies of its last item, so that one
+    compiled batch size serves every batch of a pass; the caller keeps the first m results."""
+    return tuple(
+        np.concatenate([a, np.repeat(a[-1:], size - len(a), 0)]) if len(a) < size else a
+        for a in arrays
+    )
+
+
 class _BatchBuilder:
     """Batch arrays filled in place by the workers (each copies its own sample into its slot)."""
 

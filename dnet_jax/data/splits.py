@@ -65,6 +65,22 @@ def split_file(splits_dir: str | os.PathLike, split: str, name: str = "test") ->
     return next((c for c in candidates if c.is_file()), candidates[0])
 
 
+def resolve_splits_dir(splits_dir: str, synthetic: bool, data_root: Path) -> Path:
+    """``--splits_dir``, else ``<data root>/splits`` for the synthetic set (it carries its own)
+    and ``./splits`` for KITTI (where ``python -m dnet_jax.data.splits --download`` puts them)."""
+    if splits_dir:
+        return Path(splits_dir).expanduser()
+    return Path(data_root) / "splits" if synthetic else Path("splits")
+
+
+def eval_split_file(splits_dir: str | os.PathLike, eval_split: str) -> Path:
+    """The test list of an evaluation split: ``odom_9`` / ``odom_10`` →
+    ``odom/test_files_09.txt`` / ``_10.txt``, any other split → ``<split>/test_files.txt``."""
+    if eval_split in ("odom_9", "odom_10"):
+        return Path(splits_dir) / "odom" / f"test_files_{int(eval_split.split('_')[1]):02d}.txt"
+    return Path(splits_dir) / eval_split / "test_files.txt"
+
+
 def read_split(splits_dir: str | os.PathLike, split: str, name: str = "test") -> list[str]:
     """Lines of ``<splits_dir>/<split>/<name>_files.txt``; the error names the missing file
     and the splits available in the folder."""
