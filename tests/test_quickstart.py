@@ -4,7 +4,9 @@ report it promises. The constant's abs_rel is recomputed here from the ground tr
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -31,7 +33,10 @@ def run(tmp_path_factory):
 
 def test_preset_values_and_overrides():
     cfg = Config.from_args(["--preset", "quickstart"])
-    assert all(getattr(cfg, k) == v for k, v in PRESETS["quickstart"].items())
+    # what the README promises for command 1, written out here rather than read from PRESETS
+    assert (cfg.height, cfg.width, cfg.batch_size, cfg.steps) == (64, 192, 4, 600)
+    assert cfg.log_path == Path("runs") / "quickstart"
+    assert set(PRESETS["quickstart"]) <= {f.name for f in dataclasses.fields(Config)}
     assert cfg.dataset == "synthetic" and cfg.frame_ids == (0, -1, 1) and not cfg.use_stereo
     assert Config.from_args(["--preset", "quickstart", "--steps", "7"]).steps == 7
     assert Config.from_args([]).steps == Config().steps  # no preset, no change
