@@ -28,6 +28,7 @@ import numpy as np
 import jax.numpy as jnp
 from jax import lax
 
+from .ground_plane import DEFAULT_MAX_TILT_DEG, check_max_tilt, fit_ground_plane
 from .layers import reflect_pad1
 
 NORMAL_EPS = 1e-12  # F.normalize's eps: n / max(‖n‖, eps)
@@ -39,12 +40,15 @@ REASON_FEW_GROUND = 1  # ground ratio under min_ground_ratio (including no groun
 REASON_BAD_DEPTH = 2  # some depth is NaN, ±inf or <= 0
 REASON_BAD_CAM_HEIGHT = 4  # h_R is not finite or <= 0 (only reachable under jit: see dgc_scale)
 REASON_BAD_K = 8  # K is singular or not finite
+REASON_IMPLAUSIBLE_PLANE = 16  # robust method: fitted ground normal beyond max_tilt_deg
 REASONS = {
     REASON_FEW_GROUND: "ground-point ratio under min_ground_ratio (or no ground points)",
     REASON_BAD_DEPTH: "depth has NaN, inf or non-positive values",
     REASON_BAD_CAM_HEIGHT: "camera height is not finite or not positive",
     REASON_BAD_K: "intrinsics K are singular or not finite",
+    REASON_IMPLAUSIBLE_PLANE: "fitted ground plane tilted beyond max_tilt_deg",
 }
+METHODS = ("paper", "robust")
 
 
 class DGCResult(NamedTuple):
@@ -57,6 +61,9 @@ class DGCResult(NamedTuple):
     valid:          (B,) bool: reason == 0.
     reason:         (B,) int32 bit mask of ``REASON_*`` (see ``REASONS``, ``describe_reason``).
     normals:        (B, H, W, 3) surface normals, or None unless ``return_normals=True``.
+    ground_normal:  (B, 3) fitted ground normal N_g (``method="robust"`` only, else None).
+    pitch_deg:      (B,) camera pitch implied by N_g, ``atan2(N_z, N_y)`` (robust only).
+    roll_deg:       (B,) camera roll implied by N_g, ``asin(−N_x)`` (robust only).
     """
 
     scale: jax.Array
@@ -66,6 +73,9 @@ class DGCResult(NamedTuple):
     valid: jax.Array
     reason: jax.Array
     normals: Optional[jax.Array] = None
+    ground_normal: Optional[jax.Array] = None
+    pitch_deg: Optional[jax.Array] = None
+    roll_deg: Optional[jax.Array] = None
 
 
 class DGCLossAux(NamedTuple):
@@ -536,6 +546,43 @@ def _dgc_batch(depth, K3, h_real, cos_thr, min_ratio, return_normals=False):
     return DGCResult(scale, h_m, ratio, mask, valid, reason, normals)
 
 
+def _usable_points(depth, inv_K):
+    """Back-projected planes X, Y, Z (B, H, W) and the usable points (finite, Z > 0)."""
+    X, Y, Z = _backproject_planes(depth, inv_K)
+    ok = jnp.isfinite(X) & jnp.isfinite(Y) & jnp.isfinite(Z) & (Z > 0)
+    return X, Y, Z, ok
+
+
+@jax.jit(static_argnames=("max_tilt_deg", "return_normals"))
+def _dgc_robust_batch(depth, K3, h_real, min_ratio, max_tilt_deg, return_normals=False):
+    depth = _squeeze_depth(depth)
+    inv_K, h_real, reason = _check_frames(depth, K3, h_real)
+    X, Y, Z, ok = _usable_points(depth, inv_K)
+    fit = fit_ground_plane(X, Y, Z, ok, max_tilt_deg)
+    ratio = jnp.mean(fit.inliers.astype(jnp.float32), axis=(1, 2))
+    few = (fit.height <= 0) | (ratio < min_ratio)
+    reason = (
+        reason
+        | jnp.where(few, REASON_FEW_GROUND, 0)
+        | jnp.where(fit.tilt_deg > max_tilt_deg, REASON_IMPLAUSIBLE_PLANE, 0)
+    ).astype(jnp.int32)
+    valid = reason == 0
+    scale = jnp.where(valid, h_real / jnp.where(valid, fit.height, 1.0), INVALID_SCALE)
+    normals = jnp.stack(_normals_planes(X, Y, Z), axis=-1) if return_normals else None
+    return DGCResult(
+        scale,
+        fit.height,
+        ratio,
+        fit.inliers,
+        valid,
+        reason,
+        normals,
+        fit.normal,
+        fit.pitch_deg,
+        fit.roll_deg,
+    )
+
+
 def dgc_scale(
     depth,
     K,
@@ -544,6 +591,8 @@ def dgc_scale(
     s_max_deg: float = 5.0,
     min_ground_ratio: float = DEFAULT_MIN_GROUND_RATIO,
     return_normals: bool = False,
+    method: str = "paper",
+    max_tilt_deg: float = DEFAULT_MAX_TILT_DEG,
 ) -> DGCResult:
     """DGC scale recovery ``f_t = h_R / Median{|N·P| : P ∈ GP}`` for a batch of frames (jitted).
 
@@ -557,6 +606,13 @@ def dgc_scale(
       s_max_deg: S_max, the ground-normal tolerance in degrees.
       min_ground_ratio: frames with fewer ground points (fraction of H·W) are invalid.
       return_normals: also return the (B, H, W, 3) normals.
+      method: ``"paper"`` (the default, the reference's selection above) or ``"robust"``: the
+        ground plane ``N_g · P = h_M`` fitted to the points themselves
+        (:mod:`dnet_jax.ground_plane`: plane hypotheses over camera pitch and roll, then a
+        trimmed least-squares fit), robust to pitch, roll, noisy depth and walls. ``s_max_deg``
+        is unused there; the result also carries ``ground_normal``, ``pitch_deg``, ``roll_deg``.
+      max_tilt_deg: robust only: the pitch / roll searched, and the plausibility limit on the
+        fitted normal's angle with (0, 1, 0) (``REASON_IMPLAUSIBLE_PLANE`` beyond it).
 
     Errors and flags:
       * a bad shape (depth, K, cam_height) raises ValueError naming it;
@@ -573,6 +629,13 @@ def dgc_scale(
       ``DGCResult``.
     """
     depth, K3, h_r = _canonical_inputs(depth, K, cam_height, "dgc_scale")
+    if method not in METHODS:
+        raise ValueError(f"dgc_scale: method must be one of {METHODS}, got {method!r}")
+    if method == "robust":
+        tilt = check_max_tilt(max_tilt_deg, "dgc_scale")
+        return _dgc_robust_batch(
+            depth, K3, h_r, min_ground_ratio, tilt, return_normals=return_normals
+        )
     if not isinstance(s_max_deg, jax.core.Tracer) and not 0.0 < float(s_max_deg) < 90.0:
         raise ValueError(f"dgc_scale: s_max_deg must be in (0, 90) degrees, got {s_max_deg}")
     cos_thr = _cos_threshold(s_max_deg)
@@ -600,10 +663,7 @@ def _loss_batch(
 ):
     depth = _squeeze_depth(depth)
     inv_K, h_real, reason = _check_frames(depth, K3, h_real)
-    depth = jnp.where(jnp.isfinite(depth) & (depth > 0), depth, 1.0)  # finite gradients
-    if scale_only:  # D = c · sg(D / c), log c = mean log D: the same values, gradient along c only
-        log_c = jnp.mean(jnp.log(depth), axis=(1, 2), keepdims=True)
-        depth = jnp.exp(log_c) * lax.stop_gradient(depth * jnp.exp(-log_c))
+    depth = _loss_depth(depth, scale_only)
     X, Y, Z = _backproject_planes(depth, inv_K)
     Nx, Ny, Nz = _normals_planes(X, Y, Z)
     if not normal_grad:
@@ -623,6 +683,21 @@ def _loss_batch(
     h_est = jnp.sum(ww * heights, axis=(1, 2)) / jnp.maximum(w_sum, 1e-20)
     ratio = jnp.mean(w, axis=(1, 2))
     valid = lax.stop_gradient((reason == 0) & (ratio >= min_ratio) & (w_sum > 1e-6) & (h_est > 0))
+    return _height_loss(h_est, h_real, ratio, valid, kind)
+
+
+def _loss_depth(depth, scale_only):
+    """Bad pixels replaced by 1 (finite gradients); with ``scale_only``, ``D = c · sg(D / c)``,
+    ``log c = mean log D``: the same values, the gradient along each frame's c only."""
+    depth = jnp.where(jnp.isfinite(depth) & (depth > 0), depth, 1.0)
+    if scale_only:
+        log_c = jnp.mean(jnp.log(depth), axis=(1, 2), keepdims=True)
+        depth = jnp.exp(log_c) * lax.stop_gradient(depth * jnp.exp(-log_c))
+    return depth
+
+
+def _height_loss(h_est, h_real, ratio, valid, kind):
+    """Mean over the valid frames of ``|log(h_est / h_R)|`` or ``(h_est − h_R)² / h_R²``."""
     h_safe = jnp.where(valid, h_est, 1.0)  # invalid frames: 1 vs 1, zero loss and gradient
     h_ref = jnp.where(valid, h_real, 1.0)
     if kind == "log_l1":
@@ -633,6 +708,26 @@ def _loss_batch(
     n_valid = jnp.sum(valid.astype(per.dtype))
     aux = DGCLossAux(jnp.where(valid, h_est, 0.0), ratio, valid)
     return jnp.sum(per) / jnp.maximum(n_valid, 1.0), aux
+
+
+@jax.jit(static_argnames=("kind", "scale_only", "max_tilt_deg"))
+def _robust_loss_batch(depth, K3, h_real, min_ratio, kind, scale_only, max_tilt_deg):
+    """The robust plane (no gradient) with ``h_est = mean over its inliers of N_g · P``."""
+    depth = _squeeze_depth(depth)
+    inv_K, h_real, reason = _check_frames(depth, K3, h_real)
+    depth = _loss_depth(depth, scale_only)
+    X, Y, Z, ok = _usable_points(depth, inv_K)
+    fit = fit_ground_plane(*(lax.stop_gradient(c) for c in (X, Y, Z)), ok, max_tilt_deg)
+    inl = fit.inliers.astype(depth.dtype)
+    n = fit.normal[:, :, None, None]
+    heights = n[:, 0] * X + n[:, 1] * Y + n[:, 2] * Z
+    cnt = jnp.sum(inl, axis=(1, 2))
+    h_est = jnp.sum(inl * heights, axis=(1, 2)) / jnp.maximum(cnt, 1.0)
+    ratio = jnp.mean(inl, axis=(1, 2))
+    valid = lax.stop_gradient(
+        (reason == 0) & (ratio >= min_ratio) & (h_est > 0) & (fit.tilt_deg <= max_tilt_deg)
+    )
+    return _height_loss(h_est, h_real, ratio, valid, kind)
 
 
 def dgc_scale_loss(
@@ -649,8 +744,17 @@ def dgc_scale_loss(
     normal_grad: bool = False,
     kind: str = "log_l1",
     scale_only: bool = False,
+    method: str = "paper",
+    max_tilt_deg: float = DEFAULT_MAX_TILT_DEG,
 ):
     """Differentiable DGC loss pinning the predicted depth to metric scale.
+
+    ``method="robust"`` takes h_est from the robust ground plane instead
+    (:mod:`dnet_jax.ground_plane`, fitted without gradient): ``h_est = mean over its inlier
+    pixels of N_g · P``, differentiable through P; ``ratio`` is the inlier ratio, and a frame
+    whose plane is tilted beyond ``max_tilt_deg`` is invalid. The soft-weight options
+    (``s_max_deg``, temperatures, ``trim``, ``weight_grad``, ``normal_grad``) are the paper
+    method's only.
 
     Soft ground weight ``w = σ((|N_y| − cos S_max)/τ) · σ((Y/‖P‖)/τ_y)`` (τ = ``temperature``,
     τ_y = ``y_temperature``: ``Y/‖P‖`` is the sine of the ray's angle below the horizon, so the
@@ -684,6 +788,11 @@ def dgc_scale_loss(
     depth, K3, h_r = _canonical_inputs(depth, K, h_real, "dgc_scale_loss")
     if kind not in ("log_l1", "rel_l2"):
         raise ValueError(f"dgc_scale_loss: kind must be 'log_l1' or 'rel_l2', got {kind!r}")
+    if method not in METHODS:
+        raise ValueError(f"dgc_scale_loss: method must be one of {METHODS}, got {method!r}")
+    if method == "robust":
+        tilt = check_max_tilt(max_tilt_deg, "dgc_scale_loss")
+        return _robust_loss_batch(depth, K3, h_r, min_ground_ratio, kind, scale_only, tilt)
     trim = tuple(float(t) for t in trim)
     if len(trim) != 2 or not 0.0 <= trim[0] < trim[1] < 1.0:
         raise ValueError(f"dgc_scale_loss: trim must be (lo, hi) with 0 <= lo < hi < 1, got {trim}")

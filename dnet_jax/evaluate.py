@@ -119,6 +119,7 @@ class EvalConfig:
     dgc_intrinsics: str = "average"
     s_max_deg: float = 5.0
     dgc_min_ground_ratio: float = 0.0
+    dgc_method: str = "paper"
     scale_scope: str = "frame"
     no_dgc_report: bool = False
     post_process: bool = False
@@ -160,6 +161,8 @@ HELP = {
     "(the drive's P_rect), both at ground-truth resolution",
     "s_max_deg": "new: DGC ground-normal tolerance S_max (degrees)",
     "dgc_min_ground_ratio": "new: DGC frames under this ground-point ratio count as invalid (default 0)",
+    "dgc_method": "new: DGC's ground: 'paper' (normals within S_max, as DNet) or 'robust' (a fitted "
+    "ground plane, robust to camera pitch and roll, noise and walls)",
     "scale_scope": "new: 'frame' (one scale per frame, the protocol) or 'drive' (each frame takes the "
     "median of its drive's per-frame scales)",
     "no_dgc_report": "new: skip DGC when --scaling is not dgc (CSV dgc columns empty)",
@@ -183,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
         "scaling": ("gt", "dgc", "disable"),
         "scale_scope": SCALE_SCOPES,
         "dgc_intrinsics": ("average", "calib"),
+        "dgc_method": ("paper", "robust"),
         "decoder": ("", "dcp", "baseline"),
         "num_layers": (0, 18, 34, 50, 101, 152),
     }
@@ -286,6 +290,7 @@ def _dgc_pass(
     s_max_deg,
     min_ground_ratio,
     batch_size,
+    method="paper",
 ):
     """DGC on ``D = scale_factor / resize(disp)`` at each ground-truth size, frames batched by shape.
 
@@ -317,7 +322,12 @@ def _dgc_pass(
         if n > batch_size:  # one compiled batch size per shape
             depth, K = pad_batch(batch_size, depth, K)
         res = dgc.dgc_scale(
-            depth, K, cam_height, s_max_deg=s_max_deg, min_ground_ratio=min_ground_ratio
+            depth,
+            K,
+            cam_height,
+            s_max_deg=s_max_deg,
+            min_ground_ratio=min_ground_ratio,
+            method=method,
         )
         m = j - i
         scale[i:j] = np.asarray(res.scale)[:m]
@@ -340,6 +350,7 @@ def evaluate_predictions(
     report_dgc: bool | None = None,
     s_max_deg: float = 5.0,
     dgc_min_ground_ratio: float = 0.0,
+    dgc_method: str = "paper",
     batch_size: int = 16,
     frame_names: Sequence[str] | None = None,
     scale_scope: str = "frame",
@@ -434,6 +445,7 @@ def evaluate_predictions(
             s_max_deg,
             dgc_min_ground_ratio,
             batch_size,
+            dgc_method,
         )
         dgc_scale = np.where(dgc_valid, dgc_scale, np.nan)
         fallback = float(np.median(dgc_scale[dgc_valid])) if dgc_valid.any() else 1.0
@@ -966,6 +978,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
                 cfg.s_max_deg,
                 cfg.dgc_min_ground_ratio,
                 cfg.batch_size,
+                cfg.dgc_method,
             )
             scale = np.where(
                 ok, s, np.median(s[ok]) if ok.any() else 1.0
@@ -1019,6 +1032,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         report_dgc=run_dgc,
         s_max_deg=cfg.s_max_deg,
         dgc_min_ground_ratio=cfg.dgc_min_ground_ratio,
+        dgc_method=cfg.dgc_method,
         batch_size=cfg.batch_size,
         frame_names=lines,
         scale_scope=cfg.scale_scope,

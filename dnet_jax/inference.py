@@ -73,10 +73,15 @@ class Predictor:
         min_depth: float = 0.1,
         max_depth: float = 100.0,
         s_max_deg: float = 5.0,
+        dgc_method: str = "paper",
+        min_ground_ratio: float = dgc.DEFAULT_MIN_GROUND_RATIO,
     ):
+        if dgc_method not in dgc.METHODS:
+            raise ValueError(f"dgc_method must be one of {dgc.METHODS}, got {dgc_method!r}")
         self.variables = jax.tree_util.tree_map(jnp.asarray, depth_variables)
         self.net = DepthNet(num_layers, dcp)
         self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
+        self.dgc_method, self.min_ground_ratio = dgc_method, min_ground_ratio
         self.traces = 0  # number of times the functions were traced (for the no-recompile check)
         self._relative = jax.jit(self._relative_impl)
         self._metric = jax.jit(self._metric_impl)
@@ -89,7 +94,15 @@ class Predictor:
 
     def _metric_impl(self, variables, images, K, cam_height):
         disp, depth = self._relative_impl(variables, images)
-        res = dgc.dgc_scale(depth, K, cam_height, s_max_deg=self.s_max_deg, return_normals=True)
+        res = dgc.dgc_scale(
+            depth,
+            K,
+            cam_height,
+            s_max_deg=self.s_max_deg,
+            min_ground_ratio=self.min_ground_ratio,
+            return_normals=True,
+            method=self.dgc_method,
+        )
         metric = dgc.apply_scale(depth, res.scale)
         return disp, depth, metric, res
 

@@ -1,20 +1,27 @@
 """``python -m dnet_jax.predict``: depth for an image, a folder of images or a video.
 
-For every frame it writes, into ``--out_dir`` (default: beside the input):
+Frames go through the network in batches of ``--batch_size``; DGC (``--dgc_method paper`` or
+``robust``) gives each frame its scale f_t, and for a sequence ``--temporal median`` smooths it
+over time (:mod:`dnet_jax.video` has the whole pipeline). Into ``--out_dir`` (default: beside
+the input) it writes, per frame:
 
 * ``<name>_disp.png``: the disparity in magma, normalised to its 95th percentile (as
   Monodepth2's ``test_simple.py``), at the input's size;
-* ``<name>_depth.npy``: float32 (H, W) depth at the input's size, in metres when DGC is valid,
-  relative (Monodepth2's D_rel) otherwise — the summary line says which;
+* ``<name>_depth.npy``: float32 (H, W) depth in metres at the input's size, when the frame has a
+  scale (its own, or carried over by the temporal filter); otherwise ``<name>_depth_rel.npy``,
+  Monodepth2's relative depth: units never share a file name;
 
-and prints one summary line per frame::
+plus ``scales.csv`` (frame, raw_scale, smoothed_scale, valid, carried, ground_ratio,
+pitch_deg, roll_deg, units) and, for a video or a folder, ``<input>_metric.mp4``: the input
+beside its colour-mapped depth with a colour bar in metres. One summary line per frame::
 
     frame=<name> scale=<f_t> ground_ratio=<r> valid=<True|False> units=<m|relative>
 
-Intrinsics: ``--intrinsics fx fy cx cy`` in pixels of the input image, or by default Monodepth2's
-average KITTI K scaled to the input size. DGC runs at the network resolution with K rescaled.
-Frames are resized to the network input with ``--resize_filter`` (default PIL's Lanczos, as the
-reference's ``test_simple.py``).
+Intrinsics: ``--intrinsics`` (four numbers, ``fx,fy,cx,cy``, a KITTI calibration file, a 3×3
+text or JSON file) in pixels of the input image, or by default Monodepth2's average KITTI K at
+the input's size. DGC runs at the network resolution with K rescaled. Frames are resized to the
+network input with ``--resize_filter`` (default PIL's Lanczos, as the reference's
+``test_simple.py``).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import intrinsics
+from .data.intrinsics_file import parse_intrinsics
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv"}
@@ -59,11 +67,42 @@ def _parser():
     p.add_argument("--cam_height", type=float, default=1.65, help="camera height h_R in metres")
     p.add_argument(
         "--intrinsics",
-        type=float,
-        nargs=4,
-        metavar=("FX", "FY", "CX", "CY"),
+        nargs="+",
         default=None,
-        help="pinhole intrinsics in pixels of the input image",
+        help="K in pixels of the input image: FX FY CX CY, fx,fy,cx,cy, a KITTI calibration "
+        "file (P_rect_02 / P2), a 3x3 text file or a JSON file (3x3 list or fx, fy, cx, cy); "
+        "default Monodepth2's average KITTI K at the input's size",
+    )
+    p.add_argument(
+        "--dgc_method",
+        default="paper",
+        choices=["paper", "robust"],
+        help="DGC's ground: the paper's normals within --s_max_deg, or a fitted ground plane "
+        "(robust to camera pitch and roll, noisy depth and walls; reports pitch and roll)",
+    )
+    p.add_argument("--s_max_deg", type=float, default=5.0, help="the paper method's S_max")
+    p.add_argument(
+        "--dgc_min_ground_ratio",
+        type=float,
+        default=0.0103,
+        help="frames with fewer ground points (fraction of the image) have no DGC scale",
+    )
+    p.add_argument(
+        "--temporal",
+        default="median",
+        choices=["median", "none"],
+        help="scale over time: a causal running median of log f_t with outlier rejection "
+        "(frames without a scale carry the filtered one, flagged in scales.csv), or none",
+    )
+    p.add_argument(
+        "--temporal_window",
+        type=int,
+        default=9,
+        help="frames in the running median (its delay: about half of this)",
+    )
+    p.add_argument("--batch_size", type=int, default=8, help="frames per network batch")
+    p.add_argument(
+        "--no_video", action="store_true", help="no side-by-side video for a video or a folder"
     )
     p.add_argument("--min_depth", type=float, default=0.1)
     p.add_argument("--max_depth", type=float, default=100.0)
@@ -143,26 +182,34 @@ def count_frames(path: Path) -> int | None:
     return 1
 
 
-def save_disp_png(disp: np.ndarray, path: Path) -> None:
-    import cv2
-    from .run_log import colormap_disparity
+def video_fps(path: Path) -> float:
+    """The input video's frame rate (10, KITTI's, for a folder or when the file has none)."""
+    if path.suffix.lower() in VIDEO_EXTS:
+        import cv2
 
-    rgb = (colormap_disparity(disp) * 255).astype(np.uint8)
-    if not cv2.imwrite(str(path), rgb[..., ::-1]):
-        raise PredictError(f"cannot write {path}")
+        cap = cv2.VideoCapture(str(path))
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        cap.release()
+        if fps and fps > 0:
+            return float(fps)
+    return 10.0
 
 
 def run(args) -> int:
-    import cv2
     import jax
     from tqdm import tqdm
 
-    from .data.pipeline import resize_pyramid
     from .inference import check_size, make_predictor
     from .models import DepthNet
+    from .video import SequenceError, predict_sequence
 
     if args.cam_height <= 0:
         raise PredictError(f"--cam_height {args.cam_height} must be > 0 (metres)")
+    if args.batch_size < 1:
+        raise PredictError(f"--batch_size {args.batch_size} must be >= 1")
+    if args.temporal_window < 1:
+        raise PredictError(f"--temporal_window {args.temporal_window} must be >= 1")
+    K_user = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     if args.load_weights_folder:
         from .checkpoint import load_weights_checked
 
@@ -190,38 +237,54 @@ def run(args) -> int:
         Path(args.out_dir).expanduser() if args.out_dir else (src if src.is_dir() else src.parent)
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    counter = {"skipped": 0, "done": 0}
+    sequence = src.is_dir() or src.suffix.lower() in VIDEO_EXTS
+    video_path = out_dir / f"{src.stem}_metric.mp4" if sequence and not args.no_video else None
+    counter = {"skipped": 0}
     bar = tqdm(
         total=count_frames(src) if src.exists() else None,
         disable=args.no_progress,
         desc="predict",
         file=sys.stderr,
     )
-    for name, rgb in iter_frames(src, args.skip_bad, counter):
-        h0, w0 = rgb.shape[:2]
-        if args.intrinsics:
-            fx, fy, cx, cy = args.intrinsics
-            K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float32)
-        else:
-            K0 = intrinsics(h0, w0)
-        K = K0 * np.array([[width / w0], [height / h0], [1]], np.float32)
-        x = resize_pyramid(rgb, height, width, 1, resize_filter=args.resize_filter)[0]
-        out = predictor(x, K=K, cam_height=args.cam_height)
-        res = out["dgc"]
-        valid = bool(res.valid[0])
-        depth = np.asarray(out["depth_metric"] if valid else out["depth"])[0, ..., 0]
-        disp = np.asarray(out["disp"])[0, ..., 0]
-        disp_full = cv2.resize(disp, (w0, h0), interpolation=cv2.INTER_LINEAR)
-        depth_full = cv2.resize(depth, (w0, h0), interpolation=cv2.INTER_LINEAR)
-        save_disp_png(disp_full, out_dir / f"{name}_disp.png")
-        np.save(out_dir / f"{name}_depth.npy", depth_full.astype(np.float32))
-        counter["done"] += 1
+
+    def depth_fn(x):
+        out = predictor(x)
+        return out["disp"], out["depth"]
+
+    def K_of(h0, w0):
+        return K_user if K_user is not None else intrinsics(h0, w0)
+
+    def on_frame(row):
         bar.update(1)
         tqdm.write(
-            f"frame={name} scale={float(res.scale[0]):.4f} ground_ratio={float(res.ground_ratio[0]):.4f} "
-            f"valid={valid} units={'m' if valid else 'relative'}",
+            f"frame={row['frame']} scale={row['raw_scale']:.4f} "
+            f"ground_ratio={row['ground_ratio']:.4f} valid={bool(row['valid'])} "
+            f"units={row['units']}",
             file=sys.stdout,
         )
+
+    try:
+        predict_sequence(
+            iter_frames(src, args.skip_bad, counter),
+            depth_fn,
+            K_of,
+            out_dir,
+            height=height,
+            width=width,
+            batch_size=args.batch_size,
+            resize_filter=args.resize_filter,
+            cam_height=args.cam_height,
+            dgc_method=args.dgc_method,
+            s_max_deg=args.s_max_deg,
+            min_ground_ratio=args.dgc_min_ground_ratio,
+            temporal=args.temporal,
+            window=args.temporal_window,
+            video_path=video_path,
+            fps=video_fps(src),
+            on_frame=on_frame,
+        )
+    except SequenceError as e:
+        raise PredictError(str(e)) from None
     bar.close()
     if counter["skipped"]:
         print(f"skipped {counter['skipped']} unreadable image(s)", file=sys.stderr)

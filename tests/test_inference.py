@@ -120,9 +120,11 @@ def test_predict_cli_on_synthetic_image(tmp_path, capsys):
     h0, w0 = cv2.imread(str(img)).shape[:2]
     png = cv2.imread(str(out_dir / f"{img.stem}_disp.png"))
     assert png.shape == (h0, w0, 3)
-    depth = np.load(out_dir / f"{img.stem}_depth.npy")
-    assert depth.shape == (h0, w0) and depth.dtype == np.float32 and np.isfinite(depth).all()
     line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("frame=")][0]
+    suffix = "_depth.npy" if line.endswith("units=m") else "_depth_rel.npy"  # units by name
+    depth = np.load(out_dir / f"{img.stem}{suffix}")
+    assert depth.shape == (h0, w0) and depth.dtype == np.float32 and np.isfinite(depth).all()
+    assert len(list(out_dir.glob("*_depth*.npy"))) == 1
     m = re.fullmatch(
         r"frame=(\S+) scale=([0-9.eE+-]+) ground_ratio=([0-9.eE+-]+) valid=(True|False) "
         r"units=(m|relative)",

@@ -510,7 +510,7 @@ def eigen_split_of(w: World, root: Path) -> Path:
 
 def predict_outputs_finite(w: World, argv, out: str, err: str):
     out_dir = Path(argv[argv.index("--out_dir") + 1])
-    npys = list(out_dir.glob("*_depth.npy"))
+    npys = list(out_dir.glob("*_depth*.npy"))
     assert npys and all(np.isfinite(np.load(p)).all() for p in npys)
     frame_lines = [ln for ln in out.splitlines() if ln.startswith("frame=")]
     assert len(frame_lines) == len(npys)
