@@ -376,22 +376,33 @@ def road_depth(height: int, width: int, seed: int = 0, batch: int = 1):
     return (depth[None] * noise).astype(np.float32), K
 
 
-def dgc_latency(sizes, repeats: int) -> dict:
-    """``dgc.dgc_scale`` latency (batch 1) per size; the recovered scale should be ≈ 1."""
+def dgc_latency(sizes, repeats: int, method: str = "paper") -> dict:
+    """``dgc.dgc_scale(method=…)`` latency (batch 1) per size on ``road_depth`` (the recovered
+    scale should be ≈ 1), and the scale each method recovers on a harder closed-form scene
+    (``data.planar_scene``: pitch 2°, roll 1.5°, walls 3 m either side, 1 % depth noise)."""
     import jax
     from . import dgc
+    from .data import planar_scene
 
     out = {}
     for h, w in sizes:
         d, K = road_depth(h, w)
         d = jax.device_put(d)
         t0 = time.perf_counter()
-        r = jax.block_until_ready(dgc.dgc_scale(d, K, 1.65))
+        r = jax.block_until_ready(dgc.dgc_scale(d, K, 1.65, method=method))
+        hard = planar_scene.render(K.astype(np.float64), (h, w), 1.65, 2.0, 1.5, (3.0, 3.0))
+        hard_d = planar_scene.noisy(hard.depth, 0.01, 0).astype(np.float32)[None]
+        rh = dgc.dgc_scale(hard_d, K, 1.65, method=method)
         rec = {
             "compile_s": round(time.perf_counter() - t0, 2),
-            **timed(lambda: dgc.dgc_scale(d, K, 1.65), repeats),
+            **timed(lambda: dgc.dgc_scale(d, K, 1.65, method=method), repeats),
             "scale": round(float(r.scale[0]), 5),
             "ground_ratio": round(float(r.ground_ratio[0]), 4),
+            "tilted_walls_noise": {
+                "scale": round(float(rh.scale[0]), 5),
+                "valid": bool(rh.valid[0]),
+                "true_ground_ratio": round(hard.ground_ratio, 4),
+            },
         }
         out[f"{h}x{w}"] = rec
     return out
@@ -688,6 +699,7 @@ def run(args) -> dict:
         res["layout"]["hlo_loss_and_warp_grad"] = loss_path_census(*p["loss_census_hw"], 2)
     if "dgc" in sections:
         res["dgc"] = dgc_latency(p["dgc_sizes"], p["dgc_repeats"])
+        res["dgc_robust"] = dgc_latency(p["dgc_sizes"], p["dgc_repeats"], method="robust")
     tb = None
     if "train" in sections:
         res["train_step"], tb = train_step_bench(
@@ -726,6 +738,9 @@ def summary(res: dict) -> dict:
     d = res.get("dgc", {})
     if "375x1242" in d:
         s["dgc_375x1242_ms"] = d["375x1242"]["median_ms"]
+    d = res.get("dgc_robust", {})
+    if "375x1242" in d:
+        s["dgc_robust_375x1242_ms"] = d["375x1242"]["median_ms"]
     tr = res.get("train_step", {}).get("runs", {})
     for k, v in tr.items():
         s[f"train_samples_per_s[{k}]"] = v["samples_per_s"]

@@ -90,10 +90,15 @@ def test_cli_quick_dgc_prints_one_json_object(tmp_path):
     assert res["machine"]["jax"] == jax.__version__ and res["machine"]["device_kind"]
     assert res["config"]["quick"] is True
     for size in ("375x1242", "192x640"):
-        rec = res["dgc"][size]
-        assert rec["median_ms"] > 0 and rec["runs"] == res["config"]["dgc_repeats"]
-        assert abs(rec["scale"] - 1.0) < 0.05  # the scene's camera is 1.65 m up: f_t ≈ 1
+        for key in ("dgc", "dgc_robust"):
+            rec = res[key][size]
+            assert rec["median_ms"] > 0 and rec["runs"] == res["config"]["dgc_repeats"]
+            assert abs(rec["scale"] - 1.0) < 0.05  # the scene's camera is 1.65 m up: f_t ≈ 1
+        # Pitched, rolled, walled and noisy: the robust method within 1 %, the paper's not.
+        hard = res["dgc_robust"][size]["tilted_walls_noise"]
+        assert hard["valid"] and abs(hard["scale"] - 1.0) < 0.01
     assert res["summary"]["dgc_375x1242_ms"] == res["dgc"]["375x1242"]["median_ms"]
+    assert res["summary"]["dgc_robust_375x1242_ms"] == res["dgc_robust"]["375x1242"]["median_ms"]
 
 
 def test_cli_bad_flag_is_one_line(tmp_path):
