@@ -4,7 +4,8 @@ Public API (imported lazily, so ``dnet_jax.data`` stays free of JAX):
 
 * ``make_predictor(weights) -> Predictor``: jitted images -> disparity, relative depth and, given
   K and the camera height, DGC metric depth (:mod:`dnet_jax.inference`);
-* ``export_predictor`` / ``load_exported``: the same function as serialised StableHLO;
+* ``export_predictor`` / ``load_exported``: the same function, DGC and metric depth included,
+  as serialised StableHLO (:mod:`dnet_jax.exported`);
 * ``dgc_scale``, ``dgc_scale_loss``, ``DGCResult``: DGC scale recovery (:mod:`dnet_jax.dgc`);
 * ``load_weights`` / ``save_weights``: DNet checkpoints or reference ``.pth`` folders.
 """
@@ -18,8 +19,8 @@ __version__ = "0.1.0"
 _LAZY = {
     "make_predictor": "inference",
     "Predictor": "inference",
-    "export_predictor": "inference",
-    "load_exported": "inference",
+    "export_predictor": "exported",
+    "load_exported": "exported",
     "dgc_scale": "dgc",
     "dgc_scale_loss": "dgc",
     "DGCResult": "dgc",

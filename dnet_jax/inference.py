@@ -8,8 +8,8 @@
 ``D_rel`` is Monodepth2's ``1 / (1/max + (1/min − 1/max)·σ)``; with ``K`` (3×3 or 4×4 in pixels of
 the input size) DGC gives ``f_t = h_R / h_M`` and ``D_abs = f_t · D_rel`` where ``dgc.valid``.
 Compilation happens once per input shape; later calls of the same shape reuse it.
-``export_predictor`` serialises the function with ``jax.export`` (StableHLO, weights embedded)
-and ``load_exported`` reads it back.
+:mod:`dnet_jax.exported` serialises it with ``jax.export`` (StableHLO, weights embedded, DGC
+and metric depth included) and reads it back.
 """
 
 from __future__ import annotations
@@ -137,19 +137,3 @@ def make_predictor(weights, **kw) -> Predictor:
         kw.setdefault("dcp", meta.get("dcp", True))
         weights = weights["depth"]
     return Predictor(weights, **kw)
-
-
-def export_predictor(predictor: Predictor, batch: int, height: int, width: int) -> bytes:
-    """Serialise ``images (batch,H,W,3) float32 -> (disp, depth)`` with ``jax.export`` (weights
-    embedded as constants). Returns the bytes of the StableHLO artifact."""
-    check_size(height, width)
-    variables = predictor.variables
-    fn = jax.jit(lambda images: predictor._relative_impl(variables, images))
-    exp = jax.export.export(fn)(jax.ShapeDtypeStruct((batch, height, width, 3), jnp.float32))
-    return bytes(exp.serialize())
-
-
-def load_exported(blob: bytes):
-    """Deserialise ``export_predictor`` output; returns ``f(images) -> (disp, depth)``."""
-    exp = jax.export.deserialize(bytearray(blob))
-    return exp.call
