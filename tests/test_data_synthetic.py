@@ -272,3 +272,47 @@ def test_cli(tmp_path):
         and "frames >= 3" in bad.stderr
         and "Traceback" not in bad.stderr
     )
+
+
+def test_attitude_pitches_and_rolls_the_rig(root, tmp_path):
+    """``attitude_deg``: the road's normal in the camera frame is R_x(p) R_z(r) (0, 1, 0) for the
+    drive's (p, r) (the trajectory adds its own small pitch, never roll); the same scene is
+    rendered otherwise, and a level set records no attitude in its marker."""
+    assert "attitude_deg" not in S.read_marker(root)
+    tilted = S.generate(
+        tmp_path / "att",
+        drives=2,
+        frames=FRAMES,
+        height=H,
+        width=W,
+        seed=3,
+        workers=1,
+        attitude_deg=4.0,
+    )
+    marker = S.read_marker(tilted)
+    assert marker["attitude_deg"] == 4.0
+    checked = 0
+    for d, info in enumerate(marker["drives_info"]):
+        p, r = info["camera_pitch_deg"], info["camera_roll_deg"]
+        assert (p, r) == S.attitude(3, d, 4.0) and abs(p) <= 4 and abs(r) <= 4 and (p or r)
+        for f in range(FRAMES):
+            t = S.load_truth(tilted, _drive(d), f)
+            K = t["K"][:3, :3]
+            v, u = np.nonzero(t["ground"])
+            if len(v) < 50:  # a car can hide the road
+                continue
+            checked += 1
+            z = t["depth"][v, u].astype(np.float64)
+            P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+            # least-squares plane n·P = h through the ground pixels (numpy, closed form)
+            c = P.mean(0)
+            n = np.linalg.svd(P - c, full_matrices=False)[2][-1]
+            n = n if n[1] > 0 else -n
+            roll = np.degrees(np.arcsin(-n[0]))
+            pitch = np.degrees(np.arctan2(n[2], n[1]))
+            assert abs(roll - r) < 0.05, (d, f, roll, r)
+            assert abs(pitch - p) < 0.8, (d, f, pitch, p)  # the trajectory's own pitch: ±0.7°
+            assert abs(n @ c - float(t["camera_height"])) < 1e-3
+    assert checked >= FRAMES
+    level = S.load_truth(root, _drive(0), 0)
+    assert level["depth"].shape == S.load_truth(tilted, _drive(0), 0)["depth"].shape

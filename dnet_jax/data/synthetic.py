@@ -100,6 +100,21 @@ def _rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def attitude(seed: int, drive_index: int, attitude_deg: float) -> tuple[float, float]:
+    """A drive's constant camera (pitch, roll) in degrees, uniform in ±``attitude_deg`` (its own
+    random stream: the rest of the drive is the same as at 0)."""
+    if attitude_deg <= 0:
+        return 0.0, 0.0
+    rng = np.random.default_rng([seed, drive_index, 7])
+    p, r = rng.uniform(-attitude_deg, attitude_deg, 2)
+    return float(p), float(r)
+
+
 def _rodrigues(v: np.ndarray) -> np.ndarray:
     R, _ = cv2.Rodrigues(np.asarray(v, dtype=np.float64).reshape(3, 1))
     return R
@@ -991,14 +1006,27 @@ def save_npz(path: Path, level: int = 1, **arrays) -> None:
 
 
 def render_drive(
-    root: Path, drive: Drive, calib: DateCalib, seed: int, png: bool, jpeg_quality: int
+    root: Path,
+    drive: Drive,
+    calib: DateCalib,
+    seed: int,
+    png: bool,
+    jpeg_quality: int,
+    attitude_deg: float = 0.0,
 ) -> dict:
-    """Write one drive; returns its summary (ground ratios etc)."""
+    """Write one drive; returns its summary (ground ratios etc). With ``attitude_deg`` the
+    whole rig (cameras and lidar) is pitched by p about its X axis and rolled by r about its Z
+    axis (``attitude``): the road's normal in the camera frame is ``R_x(p) R_z(r) (0, 1, 0)``,
+    the convention of ``dnet_jax.ground_plane``."""
     rng = np.random.default_rng([seed, drive.index])
     h, w = calib.height, calib.width
     road_half = rng.uniform(5.5, 7.5)
     lane_x = road_half * rng.uniform(0.3, 0.4)
     poses = _trajectory(rng, drive.frames, lane_x, drive.camera_height)
+    pitch, roll = attitude(seed, drive.index, attitude_deg)
+    if pitch or roll:
+        A = _rot_x(np.deg2rad(pitch)) @ _rot_z(np.deg2rad(roll))
+        poses = [(p, R @ A.T) for p, R in poses]
     z_end = poses[-1][0][2]
     scene = make_scene(rng, -40.0, z_end + 160.0, drive.jam, lane_x, road_half)
     if scene.jam is not None:
@@ -1080,6 +1108,8 @@ def render_drive(
     info = dict(
         folder=drive.folder,
         camera_height=drive.camera_height,
+        camera_pitch_deg=pitch,
+        camera_roll_deg=roll,
         frames=drive.frames,
         jam=drive.jam,
         instances=scene.instances,
@@ -1145,6 +1175,7 @@ def generate(
     png: bool = DEFAULTS["png"],
     jpeg_quality: int = 95,
     workers: int | None = None,
+    attitude_deg: float = 0.0,
 ) -> Path:
     """Write the dataset under ``out_dir`` (see the module docstring) and return its path.
 
@@ -1153,6 +1184,10 @@ def generate(
     """
     root = Path(out_dir)
     params = _params(drives, frames, height, width, seed, camera_height, png)
+    if not 0.0 <= attitude_deg <= 10.0:
+        raise ValueError(f"attitude_deg must be in [0, 10] degrees, got {attitude_deg}")
+    if attitude_deg > 0:  # only then: a level set keeps the marker (and cache) it always had
+        params["attitude_deg"] = float(attitude_deg)
     root.mkdir(parents=True, exist_ok=True)
     (root / MARKER).unlink(missing_ok=True)
     jam = _jam_drives(drives, seed)
@@ -1168,11 +1203,23 @@ def generate(
         shutil.rmtree(root / j.folder, ignore_errors=True)
     workers = min(drives, os.cpu_count() or 1) if workers is None else max(1, int(workers))
     if workers == 1:
-        infos = [render_drive(root, j, calibs[j.index % 2], seed, png, jpeg_quality) for j in jobs]
+        infos = [
+            render_drive(root, j, calibs[j.index % 2], seed, png, jpeg_quality, attitude_deg)
+            for j in jobs
+        ]
     else:
         with cf.ThreadPoolExecutor(workers) as pool:
             futs = [
-                pool.submit(render_drive, root, j, calibs[j.index % 2], seed, png, jpeg_quality)
+                pool.submit(
+                    render_drive,
+                    root,
+                    j,
+                    calibs[j.index % 2],
+                    seed,
+                    png,
+                    jpeg_quality,
+                    attitude_deg,
+                )
                 for j in jobs
             ]
             infos = [f.result() for f in futs]
@@ -1195,6 +1242,8 @@ def generate(
                 folder=i["folder"],
                 jam=i["jam"],
                 camera_height=i["camera_height"],
+                camera_pitch_deg=i["camera_pitch_deg"],
+                camera_roll_deg=i["camera_roll_deg"],
                 ground_ratio_min=min(i["ground_ratio"]),
                 ground_ratio_max=max(i["ground_ratio"]),
             )
@@ -1311,11 +1360,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--png", action="store_true", help="write PNG instead of JPEG")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument(
+        "--attitude_deg",
+        type=float,
+        default=0.0,
+        help="each drive's camera rig pitched and rolled by a constant drawn in ± this (degrees)",
+    )
     a = ap.parse_args(argv)
     ch = a.camera_height[0] if len(a.camera_height) == 1 else a.camera_height
     try:
         root = generate(
-            a.out, a.drives, a.frames, a.height, a.width, a.seed, ch, a.png, workers=a.workers
+            a.out,
+            a.drives,
+            a.frames,
+            a.height,
+            a.width,
+            a.seed,
+            ch,
+            a.png,
+            workers=a.workers,
+            attitude_deg=a.attitude_deg,
         )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
