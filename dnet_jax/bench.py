@@ -408,6 +408,89 @@ def dgc_latency(sizes, repeats: int, method: str = "paper") -> dict:
     return out
 
 
+def predict_throughput(height: int, width: int, batch: int, frames: int, repeats: int) -> dict:
+    """``predict`` on a video: frames/s of ``video.predict_sequence`` (network, robust DGC, the
+    scale filter, resizing and every output written) on a ``frames``-frame 375×1242 mp4, and
+    the per-batch split of encoder, decoder (network − encoder) and DGC."""
+    import tempfile
+
+    import cv2
+    import jax
+
+    from . import dgc, video
+    from .camera import intrinsics
+    from .inference import make_predictor
+    from .models.resnet import ResnetEncoder
+
+    _, variables = depth_model()
+    depth_vars = {k: variables[k]["depth"] for k in ("params", "batch_stats")}
+    pred = make_predictor({"depth": depth_vars, "meta": {"num_layers": 18, "dcp": True}})
+    rng = np.random.default_rng(0)
+    h0, w0 = 375, 1242
+    base = cv2.resize(rng.integers(0, 255, (24, 80, 3), dtype=np.uint8), (w0, h0))
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "in.mp4"
+        vw = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w0, h0))
+        for i in range(frames):
+            vw.write(np.roll(base, 4 * i, axis=1))
+        vw.release()
+        cap = cv2.VideoCapture(str(src))
+        rgb = []
+        while True:
+            ok, fr = cap.read()
+            if not ok:
+                break
+            rgb.append(fr[..., ::-1].copy())
+        items = [(f"f{i:04d}", im) for i, im in enumerate(rgb)]
+
+        def depth_fn(x):
+            o = pred(x)
+            return o["disp"], o["depth"]
+
+        def run(out):
+            out.mkdir()
+            return video.predict_sequence(
+                items,
+                depth_fn,
+                intrinsics,
+                out,
+                height=height,
+                width=width,
+                batch_size=batch,
+                dgc_method="robust",
+                video_path=out / "out.mp4",
+            )
+
+        run(Path(tmp) / "warm")  # compiles
+        t0 = time.perf_counter()
+        run(Path(tmp) / "timed")
+        wall = time.perf_counter() - t0
+    x = jax.device_put(rng.uniform(size=(batch, height, width, 3)).astype(np.float32))
+    v = pred.variables
+    enc_vars = {"params": v["params"]["encoder"], "batch_stats": v["batch_stats"]["encoder"]}
+    enc = jax.jit(lambda e, x: ResnetEncoder(18, 1).apply(e, x, False))
+    net = jax.jit(lambda x: pred._relative_impl(v, x))
+    K = np.stack([intrinsics(height, width)] * batch)
+    depth = jax.block_until_ready(net(x)[1])
+    t_enc = timed(lambda: enc(enc_vars, x), repeats)["median_ms"]
+    t_net = timed(lambda: net(x), repeats)["median_ms"]
+    t_dgc = timed(lambda: dgc.dgc_scale(depth, K, 1.65, method="robust"), repeats)["median_ms"]
+    return {
+        "input": f"{len(items)} frames of {h0}x{w0} mp4",
+        "network": f"{height}x{width}, batch {batch}",
+        "dgc_method": "robust",
+        "frames_per_s": round(len(items) / wall, 2),
+        "per_batch_ms": {
+            "encoder": t_enc,
+            "decoder": round(t_net - t_enc, 3),
+            "dgc": t_dgc,
+            "rest (resize, scale filter, writing)": round(
+                wall * 1e3 * batch / len(items) - t_net - t_dgc, 1
+            ),
+        },
+    }
+
+
 # ----------------------------------------------------------------------------------------------
 # Train step
 
@@ -669,6 +752,7 @@ def plan(args) -> dict:
         "layout_repeats": 5 if q else 20,
         "dgc_sizes": [(375, 1242), (192, 640)],
         "dgc_repeats": 10 if q else 30,
+        "predict_frames": 16 if q else 48,
         "train_hw": (96, 320) if q else (192, 640),
         "train_batch": args.train_batch or (12 if gpu else (2 if q else 4)),
         "train_repeats": 3 if q else 8,
@@ -685,7 +769,9 @@ def run(args) -> dict:
     p = plan(args)
     res = {"benchmark": "dnet_jax", "machine": machine_info(), "config": p, "targets": TARGETS}
     t_all = time.perf_counter()
-    sections = set(args.only or ["matmul", "inference", "layout", "dgc", "train", "pipeline"])
+    sections = set(
+        args.only or ["matmul", "inference", "layout", "dgc", "predict", "train", "pipeline"]
+    )
     peak = None
     if sections & {"matmul", "inference"}:
         res["matmul_peak"] = matmul_peak(p["matmul_n"], p["matmul_repeats"])
@@ -700,6 +786,10 @@ def run(args) -> dict:
     if "dgc" in sections:
         res["dgc"] = dgc_latency(p["dgc_sizes"], p["dgc_repeats"])
         res["dgc_robust"] = dgc_latency(p["dgc_sizes"], p["dgc_repeats"], method="robust")
+    if "predict" in sections:
+        res["predict_video"] = predict_throughput(
+            *p["inference_hw"], 8, p["predict_frames"], p["dgc_repeats"]
+        )
     tb = None
     if "train" in sections:
         res["train_step"], tb = train_step_bench(
@@ -738,6 +828,8 @@ def summary(res: dict) -> dict:
     d = res.get("dgc", {})
     if "375x1242" in d:
         s["dgc_375x1242_ms"] = d["375x1242"]["median_ms"]
+    if "predict_video" in res:
+        s["predict_video_frames_per_s"] = res["predict_video"]["frames_per_s"]
     d = res.get("dgc_robust", {})
     if "375x1242" in d:
         s["dgc_robust_375x1242_ms"] = d["375x1242"]["median_ms"]
@@ -775,7 +867,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--only",
         nargs="+",
-        choices=["matmul", "inference", "layout", "dgc", "train", "pipeline"],
+        choices=["matmul", "inference", "layout", "dgc", "predict", "train", "pipeline"],
         help="run only these sections",
     )
     ap.add_argument(

@@ -112,3 +112,20 @@ def test_cli_bad_flag_is_one_line(tmp_path):
     )
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--workers -1" in r.stderr
+
+
+def test_cli_quick_predict_reports_video_throughput(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "predict"],
+        cwd=REPO,
+        env=env_with_cache(tmp_path / "xla"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    rec = json.loads(r.stdout)["predict_video"]
+    assert rec["input"].startswith(f"{json.loads(r.stdout)['config']['predict_frames']} frames")
+    assert rec["frames_per_s"] > 0
+    split = rec["per_batch_ms"]
+    assert split["encoder"] > 0 and split["dgc"] > 0
