@@ -162,6 +162,13 @@ class Config:
         f"0; -1, the default: {AUTOMASK_WARMUP_STEPS} for monocular training, 0 with "
         "--use_stereo, whose stereo source already learns from step 0)",
     )
+    pose_translation_gain: float = _f(
+        1.0,
+        "new: the pose network's translation is multiplied by this (Monodepth2: 1, its "
+        "decoder's 0.01 output factor included); a larger gain lets a monocular model's "
+        "translation, and so its depth, reach metric size with small weights, e.g. with "
+        "--dgc_loss_weight",
+    )
     pose_warmup_steps: int = _f(
         0,
         "new: for the first N steps only the pose network learns (depth "
@@ -317,6 +324,8 @@ class Config:
             raise ConfigError(
                 f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} must be in [0, 1)"
             )
+        if not self.pose_translation_gain > 0:
+            raise ConfigError(f"--pose_translation_gain {self.pose_translation_gain} must be > 0")
         if self.dgc_loss_weight < 0:
             raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
         if self.steps < 0 or self.num_epochs <= 0:

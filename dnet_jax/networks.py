@@ -90,11 +90,12 @@ class Networks:
         v = {"params": self._cast(params["pose"])}
         if stats["pose"]:
             v["batch_stats"] = stats["pose"]
+        gain = self.cfg.pose_translation_gain  # --pose_translation_gain (1: Monodepth2)
         if train and stats["pose"]:
             (aa, t), upd = self.pose.apply(v, inputs, train=True, mutable=["batch_stats"])
-            return aa, t, upd["batch_stats"]
+            return aa, t * gain if gain != 1 else t, upd["batch_stats"]
         aa, t = self.pose.apply(v, inputs, train=train)
-        return aa, t, stats["pose"]
+        return aa, t * gain if gain != 1 else t, stats["pose"]
 
     def depth(self, variables, image, train: bool = False):
         """Disparities only: image (B,H,W,3) in [0,1] -> tuple of 4 (B,H/2^s,W/2^s,1) float32."""

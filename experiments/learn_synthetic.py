@@ -120,6 +120,7 @@ def _train_stage(
         pose_warmup_steps=pose_warmup_steps,
         dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
         dgc_loss_scale_only=args.dgc_loss_scale_only,
+        pose_translation_gain=args.pose_translation_gain,
         dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
         scheduler_step_size=_lr_drop_epoch(args, steps),
     ).validate()
@@ -315,6 +316,12 @@ def main(argv=None) -> int:
         "--dgc_loss_min_ground_ratio",
         type=float,
         default=0.0103,
+        help="see python -m dnet_jax.train --help",
+    )
+    p.add_argument(
+        "--pose_translation_gain",
+        type=float,
+        default=1.0,
         help="see python -m dnet_jax.train --help",
     )
     p.add_argument(
