@@ -734,6 +734,79 @@ def input_pipeline(
 # ----------------------------------------------------------------------------------------------
 
 
+PEER_SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "torch_peer" / "bench_peer.py"
+
+
+class PeerError(RuntimeError):
+    """``--peer``: the peer could not be run (one line)."""
+
+
+def run_peer(python: str, p: dict, sections: set, timeout_s: float = 3600.0) -> dict:
+    """The PyTorch peer's figures on this run's sizes: ``python experiments/torch_peer/
+    bench_peer.py`` in a subprocess with the given interpreter (torch installed there)."""
+    import subprocess
+
+    if not PEER_SCRIPT.is_file():
+        raise PeerError(f"--peer needs the repository's {PEER_SCRIPT} (not in an installed wheel)")
+    th, tw = p["train_hw"]
+    cmd = [
+        python,
+        str(PEER_SCRIPT),
+        "--height",
+        str(p["inference_hw"][0]),
+        "--width",
+        str(p["inference_hw"][1]),
+        "--batches",
+        *[str(b) for b in p["inference_batches"]],
+        "--repeats",
+        str(p["inference_repeats"]),
+        "--dgc_sizes",
+        *[f"{h}x{w}" for h, w in p["dgc_sizes"]],
+        "--train_hw",
+        f"{th}x{tw}",
+        "--train_batch",
+        str(p["train_batch"]),
+        "--train_repeats",
+        str(p["train_repeats"]),
+        "--sections",
+        *[
+            peer
+            for ours, peer in (("inference", "depth"), ("dgc", "dgc"), ("train", "train"))
+            if ours in sections
+        ],
+    ]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        raise PeerError(f"--peer {python}: cannot run the peer ({e})") from None
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        raise PeerError(f"--peer {python}: the peer failed (exit {r.returncode}): {last}")
+    try:
+        return json.loads(r.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        raise PeerError(f"--peer {python}: the peer printed no JSON") from None
+
+
+def peer_ratios(res: dict) -> dict:
+    """dnet_jax against the peer, measured in this run: > 1 means dnet_jax is faster."""
+    peer, out = res["peer"], {}
+    prec = res["config"]["precision"]
+    for b, rec in res.get("depth_inference", {}).get("batches", {}).items():
+        pr = peer.get("depth_inference", {}).get(f"{prec}/{b}")
+        if pr:
+            out[f"depth_{prec}_b{b}_speedup"] = round(pr["median_ms"] / rec["median_ms"], 3)
+    for size, rec in res.get("dgc", {}).items():
+        if size in peer.get("dgc", {}):
+            out[f"dgc_{size}_speedup"] = round(peer["dgc"][size]["median_ms"] / rec["median_ms"], 2)
+    runs = res.get("train_step", {}).get("runs", {})
+    if "dgc_loss_weight=0" in runs and "train_step" in peer:
+        out["train_step_speedup"] = round(
+            runs["dgc_loss_weight=0"]["samples_per_s"] / peer["train_step"]["samples_per_s"], 3
+        )
+    return out
+
+
 def plan(args) -> dict:
     """Sizes, batches and repeats of this run (``--quick`` shrinks them)."""
     import jax
@@ -772,6 +845,10 @@ def run(args) -> dict:
     sections = set(
         args.only or ["matmul", "inference", "layout", "dgc", "predict", "train", "pipeline"]
     )
+    if args.peer:  # first, on an otherwise idle machine, and on the sizes of this run
+        if not sections & {"inference", "dgc", "train"}:
+            raise PeerError("--peer measures inference, dgc and train: --only names none of them")
+        res["peer"] = run_peer(args.peer, p, sections)
     peak = None
     if sections & {"matmul", "inference"}:
         res["matmul_peak"] = matmul_peak(p["matmul_n"], p["matmul_repeats"])
@@ -810,6 +887,8 @@ def run(args) -> dict:
             tb,
             p["pipeline_train_steps"],
         )
+    if args.peer:
+        res["peer_ratios"] = peer_ratios(res)
     res["summary"] = summary(res)
     res["machine"]["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
     res["wall_s"] = round(time.perf_counter() - t_all, 1)
@@ -875,6 +954,13 @@ def main(argv=None) -> int:
         default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "dnet_jax_bench_data"),
         help="folder of the cached synthetic 375x1242 drive for the pipeline section",
     )
+    ap.add_argument(
+        "--peer",
+        default="",
+        metavar="PYTHON",
+        help="also measure the PyTorch peer (experiments/torch_peer) with this interpreter, "
+        "first, on the same sizes, and give the ratios (without it no peer figure is printed)",
+    )
     args = ap.parse_args(argv)
     for flag, ok in (
         ("train_batch", args.train_batch >= 0),
@@ -885,7 +971,12 @@ def main(argv=None) -> int:
             need = "> 0" if flag == "dgc_loss_weight" else ">= 0 (0 = default)"
             print(f"error: --{flag} {getattr(args, flag)} must be {need}", file=sys.stderr)
             return 2
-    print(json.dumps(run(args), indent=1, default=str))
+    try:
+        res = run(args)
+    except PeerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(res, indent=1, default=str))
     return 0
 
 

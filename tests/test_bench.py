@@ -129,3 +129,43 @@ def test_cli_quick_predict_reports_video_throughput(tmp_path):
     assert rec["frames_per_s"] > 0
     split = rec["per_batch_ms"]
     assert split["encoder"] > 0 and split["dgc"] > 0
+
+
+def test_peer_ratios_are_measured_against_the_peer():
+    from dnet_jax.bench import peer_ratios
+
+    res = {
+        "config": {"precision": "f32"},
+        "depth_inference": {"batches": {"1": {"median_ms": 50.0}, "8": {"median_ms": 400.0}}},
+        "dgc": {"375x1242": {"median_ms": 5.0}},
+        "train_step": {"runs": {"dgc_loss_weight=0": {"samples_per_s": 0.9}}},
+        "peer": {
+            "depth_inference": {"f32/1": {"median_ms": 100.0}, "bf16/1": {"median_ms": 1.0}},
+            "dgc": {"375x1242": {"median_ms": 700.0}},
+            "train_step": {"samples_per_s": 1.2},
+        },
+    }
+    assert peer_ratios(res) == {
+        "depth_f32_b1_speedup": 2.0,  # 100 ms against 50: dnet_jax twice as fast
+        "dgc_375x1242_speedup": 140.0,
+        "train_step_speedup": 0.75,  # 0.9 against 1.2 samples/s: slower
+    }
+
+
+@pytest.mark.parametrize("python", ["/nonexistent/python", sys.executable])
+def test_peer_that_cannot_run_is_one_line(python, tmp_path):
+    """A missing interpreter, or one without torch (this venv has none), fails in one line."""
+    import importlib.util
+
+    if python == sys.executable and importlib.util.find_spec("torch") is not None:
+        pytest.skip("this interpreter has torch")
+    r = subprocess.run(
+        [sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "dgc", "--peer", python],
+        cwd=REPO,
+        env=env_with_cache(tmp_path / "xla"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.startswith("error: --peer") and r.stderr.count("\n") == 1, r.stderr
