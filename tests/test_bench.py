@@ -76,15 +76,20 @@ def test_road_depth_puts_the_ground_165m_below():
     assert y.size and np.allclose(y, 1.65, rtol=0.03)
 
 
-def test_cli_quick_dgc_prints_one_json_object(tmp_path):
-    r = subprocess.run(
-        [sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "dgc"],
+def run_bench(tmp_path, *args):
+    """``python -m dnet_jax.bench ARGS`` in a subprocess with its own compile cache."""
+    return subprocess.run(
+        [sys.executable, "-m", "dnet_jax.bench", *args],
         cwd=REPO,
         env=env_with_cache(tmp_path / "xla"),
         capture_output=True,
         text=True,
         timeout=600,
     )
+
+
+def test_cli_quick_dgc_prints_one_json_object(tmp_path):
+    r = run_bench(tmp_path, "--quick", "--only", "dgc")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
     assert res["machine"]["jax"] == jax.__version__ and res["machine"]["device_kind"]
@@ -115,14 +120,7 @@ def test_cli_bad_flag_is_one_line(tmp_path):
 
 
 def test_cli_quick_predict_reports_video_throughput(tmp_path):
-    r = subprocess.run(
-        [sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "predict"],
-        cwd=REPO,
-        env=env_with_cache(tmp_path / "xla"),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    r = run_bench(tmp_path, "--quick", "--only", "predict")
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(r.stdout)["predict_video"]
     assert rec["input"].startswith(f"{json.loads(r.stdout)['config']['predict_frames']} frames")
@@ -159,13 +157,6 @@ def test_peer_that_cannot_run_is_one_line(python, tmp_path):
 
     if python == sys.executable and importlib.util.find_spec("torch") is not None:
         pytest.skip("this interpreter has torch")
-    r = subprocess.run(
-        [sys.executable, "-m", "dnet_jax.bench", "--quick", "--only", "dgc", "--peer", python],
-        cwd=REPO,
-        env=env_with_cache(tmp_path / "xla"),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    r = run_bench(tmp_path, "--quick", "--only", "dgc", "--peer", python)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.startswith("error: --peer") and r.stderr.count("\n") == 1, r.stderr
