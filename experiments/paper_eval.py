@@ -65,6 +65,7 @@ class Split:
     batch_size: int = 8
     cam_height: float = 1.65
     dgc_intrinsics: str = "average"
+    dgc_method: str = "paper"
     post_process: bool = False
     object_mask_dir: str = ""
     save_pred_disps: bool = False
@@ -98,7 +99,11 @@ class Split:
             from dnet_jax.config import DEFAULT_DATA_ROOT
 
             data = f"{DEFAULT_DATA_ROOT} (the default synthetic set)"
-        return f"{self.eval_split} split of {data}" + (" (SYNTHETIC)" if self.is_synthetic else "")
+        return (
+            f"{self.eval_split} split of {data}"
+            + (" (SYNTHETIC)" if self.is_synthetic else "")
+            + (f", {self.dgc_method} DGC" if self.dgc_method != "paper" else "")
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +159,13 @@ def add_split_args(p: argparse.ArgumentParser, out_default: Path) -> None:
         default="average",
         choices=("average", "calib"),
         help="K given to DGC (see python -m dnet_jax.evaluate --help)",
+    )
+    p.add_argument(
+        "--dgc_method",
+        default="paper",
+        choices=("paper", "robust"),
+        help="DGC's ground: the paper's normals within 5 degrees, or the robust fitted plane; "
+        "run a script once with each to set them side by side",
     )
     p.add_argument("--post_process", action="store_true", help="flip post-processing")
     p.add_argument(
@@ -256,6 +268,7 @@ def _eval_config(split: Split, **kw):
         batch_size=split.batch_size,
         cam_height=split.cam_height,
         dgc_intrinsics=split.dgc_intrinsics,
+        dgc_method=split.dgc_method,
         post_process=split.post_process,
         object_mask_dir=split.object_mask_dir,
         **kw,

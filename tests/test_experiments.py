@@ -45,6 +45,23 @@ def _rows(csv_path):
         return list(csv.DictReader(f))
 
 
+def test_dgc_method_robust_reaches_the_scripts(syn, tmp_path):
+    """``--dgc_method robust`` goes through the scripts' shared flags to ``evaluate``: on the
+    untilted frames (exact depth × c) with road in view its scale is the prediction's 1/c."""
+    p = paper_eval.argparse.ArgumentParser()
+    paper_eval.add_split_args(p, tmp_path)
+    args = p.parse_args(["--data_path", str(syn["root"]), "--dgc_method", "robust", "--quiet"])
+    split = paper_eval.Split.from_args(args)
+    assert split.dgc_method == "robust" and "robust DGC" in split.describe()
+    res = paper_eval.score(split, syn["disps"], "dgc", tmp_path / "robust")
+    rows = _rows(res["csv"])
+    ratio = np.array([float(r["ground_ratio"]) for r in rows])
+    scale = np.array([float(r["dgc_scale"]) if r["dgc_scale"] else np.nan for r in rows])
+    good = (np.arange(len(rows)) % 2 == 0) & (ratio > 0.05)
+    assert good.sum() >= 2
+    np.testing.assert_allclose(scale[good], 1.0 / syn["scale"][good], rtol=0.01)
+
+
 def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path, capsys):
     out = tmp_path / "fig"
     rc = fig_ground_ratio.main(
