@@ -390,11 +390,12 @@ def dgc_latency(sizes, repeats: int, method: str = "paper") -> dict:
         d = jax.device_put(d)
         t0 = time.perf_counter()
         r = jax.block_until_ready(dgc.dgc_scale(d, K, 1.65, method=method))
+        compile_s = time.perf_counter() - t0
         hard = planar_scene.render(K.astype(np.float64), (h, w), 1.65, 2.0, 1.5, (3.0, 3.0))
         hard_d = planar_scene.noisy(hard.depth, 0.01, 0).astype(np.float32)[None]
         rh = dgc.dgc_scale(hard_d, K, 1.65, method=method)
         rec = {
-            "compile_s": round(time.perf_counter() - t0, 2),
+            "compile_s": round(compile_s, 2),
             **timed(lambda: dgc.dgc_scale(d, K, 1.65, method=method), repeats),
             "scale": round(float(r.scale[0]), 5),
             "ground_ratio": round(float(r.ground_ratio[0]), 4),

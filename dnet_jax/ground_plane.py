@@ -98,11 +98,9 @@ def _vote(P, cand, ref, centre, spacing, n_grid, bin_w):
     best_k = jnp.argmax(jnp.max(peak, axis=-1), axis=-1)  # (B,)
     pr = jnp.take_along_axis(hyp, best_k[:, None, None], axis=1)[:, 0]
     bin_k = jnp.take_along_axis(best_bin, best_k[:, None], axis=1)[:, 0]
-    # The peak's height: the mean log h of the three bins' points.
-    N_best = tilt_normal(pr[:, 0], pr[:, 1])
-    hb = jnp.einsum("bc,bcm->bm", N_best, P)
-    okb = cand & (hb > 0)
-    tb = (jnp.log(jnp.where(okb, hb, 1.0)) - ref[:, None] - lo) / bin_w
+    # The peak's height: the mean log h of the three bins' points (the winner's own t and ok).
+    okb = jnp.take_along_axis(ok, best_k[:, None, None], axis=1)[:, 0]
+    tb = jnp.take_along_axis(t, best_k[:, None, None], axis=1)[:, 0]
     near = okb & (jnp.abs(tb - (bin_k[:, None] + 0.5)) <= 1.5)
     cnt = jnp.sum(near, axis=1)
     log_h = jnp.sum(jnp.where(near, tb, 0.0), axis=1) / jnp.maximum(cnt, 1)
