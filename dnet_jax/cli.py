@@ -8,6 +8,11 @@ import dataclasses
 import sys
 
 
+def help_text(text: str) -> str:
+    """``text`` for argparse's ``help=``, which %-formats it: a literal % is written %%."""
+    return text.replace("%", "%%")
+
+
 class OneLineParser(argparse.ArgumentParser):
     """``argparse`` whose usage errors print one line and exit 2 (no usage block)."""
 
@@ -26,13 +31,13 @@ def parser_from_dataclass(
     for f in dataclasses.fields(cls):
         flag = "--" + f.name
         if isinstance(f.default, bool):
-            p.add_argument(flag, action="store_true", help=help[f.name])
+            p.add_argument(flag, action="store_true", help=help_text(help[f.name]))
         else:
             p.add_argument(
                 flag,
                 type=type(f.default),
                 default=f.default,
-                help=help[f.name],
+                help=help_text(help[f.name]),
                 choices=choices.get(f.name),
             )
     return p

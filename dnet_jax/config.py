@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 from pathlib import Path
 from typing import Any
 
+from .cli import help_text
 from .data.splits import resolve_splits_dir
 
 DEFAULT_DATA_ROOT = Path(
@@ -154,6 +156,20 @@ class Config:
         "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
         "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)",
     )
+    dgc_loss_target: str = _f(
+        "scale",
+        "new: what the DGC loss trains: 'scale', a learned metric scale s of the model (metric "
+        "depth = s · D; the photometric loss is invariant to s, so the depth and pose nets "
+        "train exactly as without the loss and s converges to the training frames' median DGC "
+        "scale), or 'depth', the depth network itself (its outputs must then grow ~40x under "
+        "Adam's small steps, which costs the relative depth)",
+        choices=["scale", "depth"],
+    )
+    metric_scale_lr: float = _f(
+        1e-2,
+        "new: learning rate of the learned metric scale's log (--dgc_loss_target scale), "
+        "following --learning_rate's schedule; Adam moves log s by about this much per step",
+    )
     automask_warmup_steps: int = _f(
         -1,
         "new: the first N steps train without auto-masking's identity candidates, then "
@@ -237,6 +253,12 @@ class Config:
         if self.resize_filter:
             return self.resize_filter
         return "area" if self.dataset == "synthetic" else "lanczos"
+
+    @property
+    def learns_metric_scale(self) -> bool:
+        """True when the model carries a learned metric scale s (``--dgc_loss_target scale`` with
+        ``--dgc_loss_weight > 0``)."""
+        return self.dgc_loss_weight > 0 and self.dgc_loss_target == "scale"
 
     @property
     def resolved_automask_warmup_steps(self) -> int:
@@ -326,6 +348,8 @@ class Config:
             )
         if not self.pose_translation_gain > 0:
             raise ConfigError(f"--pose_translation_gain {self.pose_translation_gain} must be > 0")
+        if not (math.isfinite(self.metric_scale_lr) and self.metric_scale_lr > 0):
+            raise ConfigError(f"--metric_scale_lr {self.metric_scale_lr} must be positive")
         if self.dgc_loss_weight < 0:
             raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
         if self.steps < 0 or self.num_epochs <= 0:
@@ -364,9 +388,9 @@ class Config:
             meta = dict(f.metadata)
             flag = "--" + f.name
             if isinstance(f.default, bool):
-                p.add_argument(flag, action="store_true", help=meta["help"])
+                p.add_argument(flag, action="store_true", help=help_text(meta["help"]))
                 continue
-            kw = {"help": meta["help"], "default": f.default}
+            kw = {"help": help_text(meta["help"]), "default": f.default}
             if "choices" in meta:
                 kw["choices"] = meta["choices"]
             if "nargs" in meta:

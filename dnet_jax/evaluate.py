@@ -130,6 +130,7 @@ class EvalConfig:
     eval_object: bool = False
     object_mask_dir: str = ""
     pred_depth_scale_factor: float = 1.0
+    no_metric_scale: bool = False
     out_dir: str = ""
     quiet: bool = False
 
@@ -173,7 +174,9 @@ HELP = {
     "eval_eigen_to_benchmark": "evaluate eigen-split predictions from --ext_disp_to_eval on eigen_benchmark",
     "eval_object": "evaluate on object pixels only (--object_mask_dir)",
     "object_mask_dir": "masks <dir>/<folder>/<frame:010d>.npy (default for synthetic: the dataset's)",
-    "pred_depth_scale_factor": "multiply predictions by this (stereo: 5.4)",
+    "pred_depth_scale_factor": "multiply predictions by this (stereo: 5.4; default: the "
+    "model's learned metric scale, 1 for a model without one)",
+    "no_metric_scale": "new: ignore the model's learned metric scale (relative depth)",
     "out_dir": "new: folder for metrics.json, per_frame.csv and benchmark PNGs",
     "quiet": "new: print only the table",
 }
@@ -917,6 +920,10 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         except (FileNotFoundError, ValueError) as exc:
             raise EvalError(str(exc)) from None
         meta = weights["meta"]
+        learned = meta.get("metric_scale")
+        if learned and cfg.pred_depth_scale_factor == 1.0 and not cfg.no_metric_scale:
+            log(f"   Scaling by the model's learned metric scale {learned:.4g}")
+            cfg = cfg.replace(pred_depth_scale_factor=float(learned))
         height = cfg.height or meta.get("height") or 192
         width = cfg.width or meta.get("width") or 640
         from .inference import check_size

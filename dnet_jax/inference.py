@@ -4,9 +4,12 @@
     out = predict(images, K=K, cam_height=1.65)            # uint8 or float, (H,W,3) or (B,H,W,3)
     out["disp"], out["depth"]                              # (B,H,W,1): σ disparity, D_rel
     out["depth_metric"], out["dgc"]                        # D_abs = f_t·D_rel, DGCResult
+    out["depth_learned_metric"]                            # s·D_rel: a learned metric scale s
 
 ``D_rel`` is Monodepth2's ``1 / (1/max + (1/min − 1/max)·σ)``; with ``K`` (3×3 or 4×4 in pixels of
 the input size) DGC gives ``f_t = h_R / h_M`` and ``D_abs = f_t · D_rel`` where ``dgc.valid``.
+A model trained with the DGC loss on its metric scale (``--dgc_loss_target scale``) carries s in
+its ``dnet_weights.json`` (``metric_scale``): ``depth_learned_metric`` is then metric without K.
 Compilation happens once per input shape; later calls of the same shape reuse it.
 :mod:`dnet_jax.exported` serialises it with ``jax.export`` (StableHLO, weights embedded, DGC
 and metric depth included) and reads it back.
@@ -75,6 +78,7 @@ class Predictor:
         s_max_deg: float = 5.0,
         dgc_method: str = "paper",
         min_ground_ratio: float = dgc.DEFAULT_MIN_GROUND_RATIO,
+        metric_scale: float | None = None,
     ):
         if dgc_method not in dgc.METHODS:
             raise ValueError(f"dgc_method must be one of {dgc.METHODS}, got {dgc_method!r}")
@@ -82,6 +86,9 @@ class Predictor:
         self.net = DepthNet(num_layers, dcp)
         self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
         self.dgc_method, self.min_ground_ratio = dgc_method, min_ground_ratio
+        if metric_scale is not None and not (np.isfinite(metric_scale) and metric_scale > 0):
+            raise ValueError(f"metric_scale must be a positive number, got {metric_scale}")
+        self.metric_scale = metric_scale  # learned in training (--dgc_loss_target scale) or None
         self.traces = 0  # number of times the functions were traced (for the no-recompile check)
         self._relative = jax.jit(self._relative_impl)
         self._metric = jax.jit(self._metric_impl)
@@ -111,7 +118,7 @@ class Predictor:
         check_size(x.shape[1], x.shape[2])
         if K is None:
             disp, depth = self._relative(self.variables, x)
-            return {"disp": disp, "depth": depth}
+            return self._with_learned({"disp": disp, "depth": depth})
         K = np.asarray(K, np.float32)
         if K.shape[-2:] not in ((3, 3), (4, 4)):
             raise ValueError(
@@ -121,7 +128,15 @@ class Predictor:
         if not np.isfinite(cam_height) or cam_height <= 0:
             raise ValueError(f"cam_height must be a positive number of metres, got {cam_height}")
         disp, depth, metric, res = self._metric(self.variables, x, K, jnp.float32(cam_height))
-        return {"disp": disp, "depth": depth, "depth_metric": metric, "dgc": res}
+        return self._with_learned(
+            {"disp": disp, "depth": depth, "depth_metric": metric, "dgc": res}
+        )
+
+    def _with_learned(self, out: dict) -> dict:
+        """``depth_learned_metric`` = s · depth for a model with a learned metric scale s."""
+        if self.metric_scale is not None:
+            out["depth_learned_metric"] = out["depth"] * np.float32(self.metric_scale)
+        return out
 
 
 def make_predictor(weights, **kw) -> Predictor:
@@ -135,5 +150,6 @@ def make_predictor(weights, **kw) -> Predictor:
         meta = weights.get("meta", {})
         kw.setdefault("num_layers", meta.get("num_layers", 18))
         kw.setdefault("dcp", meta.get("dcp", True))
+        kw.setdefault("metric_scale", meta.get("metric_scale"))
         weights = weights["depth"]
     return Predictor(weights, **kw)

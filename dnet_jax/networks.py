@@ -2,8 +2,11 @@
 
 ``Networks(cfg)`` holds the Flax modules; ``init(key)`` gives the variables pytree
 
-    {'params':      {'depth': {'encoder', 'decoder'}, 'pose': {...}},
+    {'params':      {'depth': {'encoder', 'decoder'}, 'pose': {...}[, 'metric': {'log_s'}]},
      'batch_stats': {'depth': {'encoder'},            'pose': {...}}}
+
+(``'metric'``: the learned metric scale s = exp(log_s), () float32, only with
+``Config.learns_metric_scale``; metric depth = s · D, see ``train_step.dgc_loss_term``)
 
 and ``forward`` maps a batch to disparities (scales 0..3) and target->source poses
 ``T_{t→t'}`` (B, F−1, 4, 4) for the source frames in ``cfg.loader_frame_ids[1:]`` order:
@@ -68,6 +71,8 @@ class Networks:
             stats["pose"] = pv.get("batch_stats", {})
         else:
             params["pose"], stats["pose"] = {}, {}
+        if self.cfg.learns_metric_scale:  # log s of the learned metric scale, s = 1 at init
+            params["metric"] = {"log_s": jnp.zeros((), jnp.float32)}
         return {"params": params, "batch_stats": stats}
 
     # ------------------------------------------------------------------------------------------

@@ -182,6 +182,9 @@ def load_parts(
         else:
             continue
         got.append(part)
+    if "metric" in p and "metric_scale" in loaded.get("meta", {}):  # continue from its scale
+        p["metric"]["log_s"] = np.float32(np.log(loaded["meta"]["metric_scale"]))
+        got.append("metric_scale")
     _check_same_shapes(variables, cfg, ref)
     if not quiet:
         print(f"loaded {', '.join(got) or 'nothing'} from {cfg.load_weights_folder}")
@@ -359,8 +362,9 @@ def run(cfg: Config) -> dict:
                     }
                     for i, s in enumerate(cfg.scales):
                         vals[f"loss/scale_{s}"] = float(m["per_scale"][i])
-                    if "dgc_loss" in m:
-                        vals["dgc_loss"] = float(m["dgc_loss"])
+                    for k in ("dgc_loss", "metric_scale"):
+                        if k in m:
+                            vals[k] = float(m[k])
                     log.scalars("train", step, vals)
                     if val_iter is None:
                         val_iter = iter(_cycle(val_set, local_bs, cfg, pid, nproc))
@@ -440,6 +444,8 @@ def export_weights(cfg: Config, state, dest: Path) -> None:
         },
         "source": str(cfg.log_path),
     }
+    if "metric" in params:  # the learned metric scale s: metric depth = s · D
+        meta["metric_scale"] = float(np.exp(params["metric"]["log_s"]))
     tmp = dest.with_name(dest.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)

@@ -40,17 +40,34 @@ def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransform
     With ``--pose_warmup_steps`` the depth and pose networks keep separate Adam states, each with its
     own k (:func:`hold_depth_optimizer`), so the depth's first update after the warm-up is a fresh
     Adam's (k = 1); with one shared k its bias correction would be off and its first hundreds of steps
-    2–3× too large. The learning rate lr(t) follows the global step either way.
+    2–3× too large. The learning rate lr(t) follows the global step either way. A learned metric
+    scale (``params['metric']``) takes Adam's step times ``--metric_scale_lr / --learning_rate``.
     """
     lr = learning_rate_schedule(cfg, steps_per_epoch)
+    metric = (scale_subtree("metric", cfg.metric_scale_lr / cfg.learning_rate),)
+    metric = metric if cfg.learns_metric_scale else ()
     if cfg.pose_warmup_steps <= 0:
-        return optax.adam(lr, b1=0.9, b2=0.999, eps=1e-8)
+        adam = optax.adam(lr, b1=0.9, b2=0.999, eps=1e-8)
+        return optax.chain(adam, *metric) if metric else adam
 
     def labels(params):
         return {net: jax.tree_util.tree_map(lambda _: net, sub) for net, sub in params.items()}
 
-    per_net = {net: optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8) for net in ("depth", "pose")}
-    return optax.chain(optax.partition(per_net, labels), optax.scale_by_learning_rate(lr))
+    nets = ("depth", "pose", "metric") if cfg.learns_metric_scale else ("depth", "pose")
+    per_net = {net: optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8) for net in nets}
+    return optax.chain(optax.partition(per_net, labels), optax.scale_by_learning_rate(lr), *metric)
+
+
+def scale_subtree(key: str, factor: float) -> optax.GradientTransformation:
+    """Multiply the updates of ``params[key]`` by ``factor`` (the others pass unchanged): the learned
+    metric scale's log takes steps of ``--metric_scale_lr`` · lr(t) / lr₀ under the shared Adam."""
+
+    def update(updates, state, params=None):
+        if key in updates:
+            updates = {**updates, key: jax.tree_util.tree_map(lambda u: u * factor, updates[key])}
+        return updates, state
+
+    return optax.GradientTransformation(lambda _: optax.EmptyState(), update)
 
 
 def hold_depth_optimizer(new: optax.OptState, old: optax.OptState, frozen) -> optax.OptState:

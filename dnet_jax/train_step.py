@@ -70,25 +70,35 @@ def loss_config(cfg: Config) -> "losses.LossConfig":
     )
 
 
-def dgc_loss_term(cfg: Config, disp0, K0):
+def dgc_loss_term(cfg: Config, disp0, K0, log_s=None):
     """The DGC scale-consistency loss L_DGC of the scale-0 disparities (``--dgc_loss_*`` flags).
+
+    With a learned metric scale (``log_s``, ``--dgc_loss_target scale``) the loss is taken on
+    s · sg(D): it trains s = exp(log_s) alone. The photometric and smoothness terms are invariant to
+    a joint rescaling of depth and translation, so s is the free gauge of the monocular objective:
+    the depth and pose networks follow the same path as without the loss, and since ∂L/∂log s =
+    mean over the gated frames of sign(log(s · h_est / h_R)), Adam drives log s to the median of
+    log(h_R / h_est) over the training frames, DGC's scale f_t = h_R / h_M pooled over the data.
 
     Args:
       cfg: the run's Config (min/max depth, cam_height h_R, S_max, ground-ratio gate, scale_only).
       disp0: (B, H, W, 1) sigmoid disparities; depth from ``disp_to_depth``.
       K0: (B, 4, 4) or (B, 3, 3) intrinsics in pixels of scale 0.
+      log_s: () learned log metric scale, or None (the loss then trains the depth network).
     Returns:
       scalar ``mean over frames with soft ground ratio >= --dgc_loss_min_ground_ratio of
       |log(h_est / h_R)|`` (0 when no frame passes).
     """
     _, depth0 = disp_to_depth(disp0, cfg.min_depth, cfg.max_depth)
+    if log_s is not None:
+        depth0 = jnp.exp(log_s) * jax.lax.stop_gradient(depth0)
     l_dgc, _ = dgc_scale_loss(
         depth0,
         K0,
         cfg.cam_height,
         s_max_deg=cfg.dgc_loss_s_max_deg,
         min_ground_ratio=cfg.dgc_loss_min_ground_ratio,
-        scale_only=cfg.dgc_loss_scale_only,
+        scale_only=cfg.dgc_loss_scale_only and log_s is None,
     )
     return l_dgc
 
@@ -112,7 +122,8 @@ def objective(nets: Networks, params, stats, batch, key, train: bool = True, aut
     )
     aux = dict(aux)
     if cfg.dgc_loss_weight > 0:
-        l_dgc = dgc_loss_term(cfg, disps[0], batch["K_0"])
+        log_s = params["metric"]["log_s"] if cfg.learns_metric_scale else None
+        l_dgc = dgc_loss_term(cfg, disps[0], batch["K_0"], log_s)
         aux["dgc_loss"] = l_dgc
         loss = loss + cfg.dgc_loss_weight * l_dgc
     aux["disp_0"] = disps[0]
@@ -172,6 +183,8 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     }
     if "dgc_loss" in aux:
         metrics["dgc_loss"] = aux["dgc_loss"]
+    if "metric" in state.params:
+        metrics["metric_scale"] = jnp.exp(state.params["metric"]["log_s"])
     return new_state, metrics
 
 

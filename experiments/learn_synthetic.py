@@ -120,6 +120,8 @@ def _train_stage(
         pose_warmup_steps=pose_warmup_steps,
         dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
         dgc_loss_scale_only=args.dgc_loss_scale_only,
+        dgc_loss_target=args.dgc_loss_target,
+        metric_scale_lr=args.metric_scale_lr,
         pose_translation_gain=args.pose_translation_gain,
         dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
         scheduler_step_size=_lr_drop_epoch(args, steps),
@@ -329,6 +331,14 @@ def main(argv=None) -> int:
         action="store_true",
         help="the DGC loss rescales each frame's whole depth map",
     )
+    p.add_argument(
+        "--dgc_loss_target",
+        choices=["scale", "depth"],
+        default="scale",
+        help="what the DGC loss trains: the model's learned metric scale, or the depth net "
+        "(see python -m dnet_jax.train --help)",
+    )
+    p.add_argument("--metric_scale_lr", type=float, default=1e-2, help="learned metric scale's lr")
     p.add_argument(
         "--pose_warmup_steps",
         type=int,

@@ -241,6 +241,7 @@ def test_pose_warmup_freezes_depth_then_releases_it():
         ("dgc_loss_s_max_deg", 90.0),
         ("dgc_loss_min_ground_ratio", -0.1),
         ("dgc_loss_min_ground_ratio", 1.0),
+        ("metric_scale_lr", 0.0),
     ],
 )
 def test_new_step_flags_reject_bad_values_naming_the_flag(flag, value):
