@@ -100,6 +100,14 @@ def _parser():
         default=9,
         help="frames in the running median (its delay: about half of this)",
     )
+    p.add_argument(
+        "--scale_source",
+        default="dgc",
+        choices=["dgc", "learned"],
+        help="each frame's metric scale: DGC's (with --temporal), or the model's learned "
+        "metric scale (a model trained with --dgc_loss_weight; its dnet_weights.json "
+        "metric_scale)",
+    )
     p.add_argument("--batch_size", type=int, default=8, help="frames per network batch")
     p.add_argument(
         "--no_video", action="store_true", help="no side-by-side video for a video or a folder"
@@ -231,6 +239,12 @@ def run(args) -> int:
     except ValueError as e:
         raise PredictError(f"--height/--width: {e}") from e
     predictor = make_predictor(weights, min_depth=args.min_depth, max_depth=args.max_depth)
+    if args.scale_source == "learned" and predictor.metric_scale is None:
+        raise PredictError(
+            f"--scale_source learned: {args.load_weights_folder or 'the random network'} has no "
+            "learned metric scale "
+            "(train with --dgc_loss_weight, or use --scale_source dgc)"
+        )
 
     src = Path(args.image_path).expanduser()
     out_dir = (
@@ -281,6 +295,7 @@ def run(args) -> int:
             window=args.temporal_window,
             video_path=video_path,
             fps=video_fps(src),
+            learned_scale=predictor.metric_scale if args.scale_source == "learned" else None,
             on_frame=on_frame,
         )
     except SequenceError as e:

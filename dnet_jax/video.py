@@ -11,6 +11,9 @@ For frames t = 0, 1, … (a video or a folder of images, in order) :func:`predic
    each frame's own f_t);
 4. writes, per frame, ``<name>_disp.png`` and the depth at the input's size.
 
+With ``learned_scale`` (a model trained with the DGC loss on its metric scale) every frame takes
+that one scale instead of 3.
+
 Units never mix silently. A frame that has a scale (its own, or the filter's carried over a
 frame without one: ``carried=1`` in the CSV) is written in metres as ``<name>_depth.npy``. A
 frame with no scale at all (``temporal="none"`` and DGC invalid, or before the first valid
@@ -138,6 +141,7 @@ def predict_sequence(
     window: int = 9,
     video_path: Optional[Path] = None,
     fps: float = 10.0,
+    learned_scale: Optional[float] = None,
     on_frame: Callable[[dict], None] = lambda row: None,
 ) -> list[dict]:
     """The pipeline of the module docstring; returns the CSV rows (also written to
@@ -148,6 +152,8 @@ def predict_sequence(
       depth_fn: float images (B, height, width, 3) in [0, 1] → ``(disp, depth)`` (B, height,
         width, 1) relative (``Predictor.__call__`` without K).
       K_of: ``(H0, W0) → K (3, 3)`` in pixels of the input frame.
+      learned_scale: the model's learned metric scale s: every frame is then written as s · D
+        (``smoothed_scale`` = s, never carried; DGC's own f_t is still in ``raw_scale``).
       on_frame: called with each row as it is written (the CLI prints it).
     """
     if temporal not in TEMPORAL:
@@ -180,7 +186,9 @@ def predict_sequence(
             res = {k: None if v is None else np.asarray(v) for k, v in res._asdict().items()}
             for i, (name, rgb) in enumerate(batch[:m]):
                 raw, valid = float(res["scale"][i]), bool(res["valid"][i])
-                if temporal == "median":
+                if learned_scale is not None:
+                    smoothed, carried = float(learned_scale), False
+                elif temporal == "median":
                     state, smoothed, carried = scale_filter.step(state, raw, valid, window=window)
                     carried = carried and math.isfinite(smoothed)
                 else:

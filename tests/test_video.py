@@ -150,6 +150,41 @@ def test_units_never_mix(tmp_path):
             assert all(r["carried"] == 0 for r in rows)
 
 
+def test_learned_scale_makes_every_frame_metric(drive, tmp_path):
+    """A model's learned metric scale (here the oracle's exact REL) on every frame, with or without
+    visible road: metres within 5 % of the truth, never carried, DGC's own scale still reported."""
+    frames = [(f"f{i:03d}", im) for i, im in enumerate(drive["rgb"])]
+    rows = video.predict_sequence(
+        frames,
+        Oracle(drive["truth"]),
+        lambda h, w: intrinsics(h, w),
+        tmp_path,
+        height=NET_H,
+        width=NET_W,
+        batch_size=4,
+        dgc_method="robust",
+        learned_scale=REL,
+    )
+    assert [r["smoothed_scale"] for r in rows] == [REL] * FRAMES
+    assert all(r["units"] == "m" and r["carried"] == 0 for r in rows)
+    for i, r in enumerate(rows):
+        got, gt = np.load(tmp_path / f"f{i:03d}_depth.npy"), drive["truth"][i]
+        m = (gt > 1) & (gt < 60)
+        assert np.median(np.abs(got[m] - gt[m]) / gt[m]) < 0.05, i
+        if drive["ground"][i] >= 0.05:
+            assert abs(r["raw_scale"] / REL - 1) < 0.05
+
+
+def test_scale_source_learned_needs_a_learned_scale(drive, tmp_path, capsys):
+    rc = predict.main(
+        ["--image_path", str(drive["path"]), "--height", str(NET_H), "--width", str(NET_W)]
+        + ["--out_dir", str(tmp_path), "--scale_source", "learned", "--no_progress"]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: --scale_source learned:") and "metric scale" in err[-1]
+
+
 def test_predict_cli_on_a_video(drive, tmp_path, capsys):
     out = tmp_path / "out"
     rc = predict.main(
