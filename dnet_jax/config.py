@@ -165,6 +165,13 @@ class Config:
         "Adam's small steps, which costs the relative depth)",
         choices=["scale", "depth"],
     )
+    dgc_loss_method: str = _f(
+        "robust",
+        "new: the DGC loss's camera-height estimator h_est: 'robust' (the fitted ground plane "
+        "of dgc_scale(method='robust'), mean N_g · P over its inliers) or 'paper' (a soft "
+        "trimmed mean over the pixels whose normal is within --dgc_loss_s_max_deg of vertical)",
+        choices=["robust", "paper"],
+    )
     metric_scale_lr: float = _f(
         1e-2,
         "new: learning rate of the learned metric scale's log (--dgc_loss_target scale), "

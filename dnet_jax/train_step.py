@@ -81,7 +81,8 @@ def dgc_loss_term(cfg: Config, disp0, K0, log_s=None):
     log(h_R / h_est) over the training frames, DGC's scale f_t = h_R / h_M pooled over the data.
 
     Args:
-      cfg: the run's Config (min/max depth, cam_height h_R, S_max, ground-ratio gate, scale_only).
+      cfg: the run's Config (min/max depth, cam_height h_R, S_max, ground-ratio gate, scale_only,
+        the estimator ``--dgc_loss_method``).
       disp0: (B, H, W, 1) sigmoid disparities; depth from ``disp_to_depth``.
       K0: (B, 4, 4) or (B, 3, 3) intrinsics in pixels of scale 0.
       log_s: () learned log metric scale, or None (the loss then trains the depth network).
@@ -99,6 +100,7 @@ def dgc_loss_term(cfg: Config, disp0, K0, log_s=None):
         s_max_deg=cfg.dgc_loss_s_max_deg,
         min_ground_ratio=cfg.dgc_loss_min_ground_ratio,
         scale_only=cfg.dgc_loss_scale_only and log_s is None,
+        method=cfg.dgc_loss_method,
     )
     return l_dgc
 

@@ -121,6 +121,7 @@ def _train_stage(
         dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
         dgc_loss_scale_only=args.dgc_loss_scale_only,
         dgc_loss_target=args.dgc_loss_target,
+        dgc_loss_method=args.dgc_loss_method,
         metric_scale_lr=args.metric_scale_lr,
         pose_translation_gain=args.pose_translation_gain,
         dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
@@ -338,6 +339,7 @@ def main(argv=None) -> int:
         help="what the DGC loss trains: the model's learned metric scale, or the depth net "
         "(see python -m dnet_jax.train --help)",
     )
+    p.add_argument("--dgc_loss_method", choices=["robust", "paper"], default="robust")
     p.add_argument("--metric_scale_lr", type=float, default=1e-2, help="learned metric scale's lr")
     p.add_argument(
         "--pose_warmup_steps",

@@ -88,7 +88,9 @@ def test_first_step_moves_log_s_by_the_metric_lr_towards_h_R(two_steps):
     dev = {k: jnp.asarray(a) for k, a in device_batch(batch).items()}
     disps, _, _ = nets.forward(v["params"], v["batch_stats"], dev, True)
     depth = disp_to_depth(disps[0], cfg.min_depth, cfg.max_depth)[1]
-    _, aux = dgc.dgc_scale_loss(depth, batch["K_0"], cfg.cam_height, min_ground_ratio=0.0)
+    _, aux = dgc.dgc_scale_loss(
+        depth, batch["K_0"], cfg.cam_height, min_ground_ratio=0.0, method=cfg.dgc_loss_method
+    )
     valid = np.asarray(aux.valid)
     assert valid.all()
     g = np.mean(np.sign(np.log(np.asarray(aux.cam_height_est)[valid] / cfg.cam_height)))

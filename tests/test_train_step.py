@@ -284,6 +284,7 @@ def test_dgc_loss_min_ground_ratio_gates_the_frames_entering_the_loss():
             dgc_loss_weight=1.0,
             dgc_loss_min_ground_ratio=ratio,
             dgc_loss_scale_only=True,
+            dgc_loss_method="paper",
             min_depth=min_d,
             max_depth=max_d,
         ).validate()
