@@ -56,7 +56,7 @@ def two_steps():
     variables = jax.tree_util.tree_map(np.asarray, Networks(_cfg(0.0)).init(jax.random.PRNGKey(0)))
     out = {}
     for w in (0.0, 1.0):
-        cfg = _cfg(w)
+        cfg = _cfg(w, dgc_loss_method="paper")  # a random net's depth has no ground plane to fit
         nets = Networks(cfg)
         v = variables
         if cfg.learns_metric_scale:
