@@ -3,9 +3,9 @@
 Public API (imported lazily, so ``dnet_jax.data`` stays free of JAX):
 
 * ``make_predictor(weights) -> Predictor``: jitted images -> disparity, relative depth and, given
-  K and the camera height, DGC metric depth (:mod:`dnet_jax.inference`);
+  K and the camera height, DGC metric depth (:mod:`dnet_jax.inference.predictor`);
 * ``export_predictor`` / ``load_exported``: the same function, DGC and metric depth included,
-  as serialised StableHLO (:mod:`dnet_jax.exported`);
+  as serialised StableHLO (:mod:`dnet_jax.inference.exported`);
 * ``dgc_scale``, ``dgc_scale_loss``, ``DGCResult``: DGC scale recovery (:mod:`dnet_jax.dgc`);
 * ``load_weights`` / ``save_weights``: DNet checkpoints or reference ``.pth`` folders.
 """
@@ -17,15 +17,15 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "make_predictor": "inference",
-    "Predictor": "inference",
-    "export_predictor": "exported",
-    "load_exported": "exported",
+    "make_predictor": "inference.predictor",
+    "Predictor": "inference.predictor",
+    "export_predictor": "inference.exported",
+    "load_exported": "inference.exported",
     "dgc_scale": "dgc",
     "dgc_scale_loss": "dgc",
     "DGCResult": "dgc",
-    "load_weights": "weights",
-    "save_weights": "weights",
+    "load_weights": "weights.store",
+    "save_weights": "weights.store",
 }
 
 __all__ = sorted(_LAZY)

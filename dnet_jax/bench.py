@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import intrinsics
+from dnet_jax.camera import intrinsics
 
 # Targets on this project's 2-core CPU. No peer figure is printed: a PyTorch peer is measured
 # only in the same run, by experiments/torch_peer (see the README's speed section).
@@ -223,8 +223,8 @@ def hlo_census(text: str) -> dict:
 def depth_model(num_layers: int = 18, precision: str = "f32"):
     """``(nets, variables)``: random-weight depth network of a scratch config."""
     import jax
-    from .config import Config
-    from .networks import Networks
+    from dnet_jax.config import Config
+    from dnet_jax.models.networks import Networks
 
     cfg = Config(num_layers=num_layers, weights_init="scratch", precision=precision)
     nets = Networks(cfg)
@@ -287,7 +287,7 @@ def naive_decoder(dec_params: dict, feats, dcp: bool = True):
     import jax.numpy as jnp
     from jax import lax
 
-    from .layers import reflect_pad1  # imports jax: after main has set the XLA flags
+    from dnet_jax.layers import reflect_pad1  # imports jax: after main has set the XLA flags
 
     def conv(name, x):
         p = dec_params[name]
@@ -381,8 +381,8 @@ def dgc_latency(sizes, repeats: int, method: str = "paper") -> dict:
     scale should be ≈ 1), and the scale each method recovers on a harder closed-form scene
     (``data.planar_scene``: pitch 2°, roll 1.5°, walls 3 m either side, 1 % depth noise)."""
     import jax
-    from . import dgc
-    from .data import planar_scene
+    from dnet_jax import dgc
+    from dnet_jax.data import planar_scene
 
     out = {}
     for h, w in sizes:
@@ -418,10 +418,12 @@ def predict_throughput(height: int, width: int, batch: int, frames: int, repeats
     import cv2
     import jax
 
-    from . import dgc, video
-    from .camera import intrinsics
-    from .inference import make_predictor
-    from .models.resnet import ResnetEncoder
+    from dnet_jax import dgc
+
+    from dnet_jax.inference import video
+    from dnet_jax.camera import intrinsics
+    from dnet_jax.inference.predictor import make_predictor
+    from dnet_jax.models.resnet import ResnetEncoder
 
     _, variables = depth_model()
     depth_vars = {k: variables[k]["depth"] for k in ("params", "batch_stats")}
@@ -538,10 +540,10 @@ class TrainBench:
         precision: str = "f32",
     ):
         import jax
-        from .config import Config
-        from .networks import Networks
-        from .train_state import create_state, make_optimizer
-        from .train_step import compile_train_step, make_mesh, replicate
+        from dnet_jax.config import Config
+        from dnet_jax.models.networks import Networks
+        from dnet_jax.training.state import create_state, make_optimizer
+        from dnet_jax.training.step import compile_train_step, make_mesh, replicate
 
         self.cfg = Config(
             height=height,
@@ -563,7 +565,7 @@ class TrainBench:
         self.compiled = None
 
     def shard(self, batch: dict) -> dict:
-        from .train_step import shard_batch
+        from dnet_jax.training.step import shard_batch
 
         return shard_batch(batch, self.mesh)
 
@@ -617,9 +619,9 @@ def loss_path_census(height: int, width: int, batch: int) -> dict:
     """HLO census of the photometric loss + warping path alone (value and grad w.r.t. disps, poses)."""
     import jax
     import jax.numpy as jnp
-    from . import losses
-    from .config import Config
-    from .train_step import loss_config
+    from dnet_jax import losses
+    from dnet_jax.config import Config
+    from dnet_jax.training.step import loss_config
 
     host = synthetic_batch(batch, height, width)
     cfg = loss_config(Config(height=height, width=width))
@@ -644,9 +646,9 @@ def loss_path_census(height: int, width: int, batch: int) -> dict:
 def pipeline_dataset(height: int, width: int, cache: str, native=(375, 1242), frames: int = 8):
     """KITTIRAWDataset (training augmentation, frames 0 −1 1, 4 scales) over a cached synthetic drive
     rendered at KITTI's native ``native`` size as jpgs (so decoding and resizing cost what KITTI's do)."""
-    from .data.kitti import KITTIRAWDataset
-    from .data.splits import read_split
-    from .data.synthetic import ensure_dataset
+    from dnet_jax.data.kitti import KITTIRAWDataset
+    from dnet_jax.data.splits import read_split
+    from dnet_jax.data.synthetic import ensure_dataset
 
     root = ensure_dataset(cache, drives=2, frames=frames, height=native[0], width=native[1], seed=0)
     lines = read_split(Path(root) / "splits", "synthetic", "train")
@@ -666,7 +668,7 @@ def pipeline_dataset(height: int, width: int, cache: str, native=(375, 1242), fr
 
 def loader_batches(ds, batch: int, workers: int):
     """Endless batches of a shuffled ``Loader`` over ``ds`` (epochs chained)."""
-    from .data.pipeline import Loader
+    from dnet_jax.data.pipeline import Loader
 
     loader = Loader(
         ds, batch, shuffle=True, seed=0, num_workers=workers, prefetch=max(2, workers // 2)

@@ -14,8 +14,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .cli import help_text
-from .data.splits import resolve_splits_dir
+from dnet_jax.cli import help_text
+from dnet_jax.data.splits import resolve_splits_dir
 
 DEFAULT_DATA_ROOT = Path(
     os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic")
@@ -63,7 +63,7 @@ class Config:
     preset: str = _f(
         "",
         "quickstart: a short monocular run on the synthetic set, then its scores and images "
-        "(dnet_jax.quickstart); flags given with it override its values",
+        "(dnet_jax.training.quickstart); flags given with it override its values",
         choices=["", *PRESETS],
     )
     log_dir: str = _f(str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>")

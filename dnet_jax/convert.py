@@ -3,8 +3,8 @@
     python -m dnet_jax.convert --load_weights_folder DIR --out CKPT [--num_layers N]
         [--decoder dcp|baseline] [--overwrite]
 
-writes the checkpoint :func:`dnet_jax.weights.load_weights` reads; the key mapping is
-:mod:`dnet_jax.from_torch`.
+writes the checkpoint :func:`dnet_jax.weights.store.load_weights` reads; the key mapping is
+:mod:`dnet_jax.weights.from_torch`.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .from_torch import load_pth_folder
-from .models.resnet import BLOCKS
-from .weights import save_weights
+from dnet_jax.weights.from_torch import load_pth_folder
+from dnet_jax.models.resnet import BLOCKS
+from dnet_jax.weights.store import save_weights
 
 
 def _parser() -> argparse.ArgumentParser:

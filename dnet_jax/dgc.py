@@ -28,8 +28,8 @@ import numpy as np
 import jax.numpy as jnp
 from jax import lax
 
-from .ground_plane import DEFAULT_MAX_TILT_DEG, check_max_tilt, fit_ground_plane
-from .layers import reflect_pad1
+from dnet_jax.ground_plane import DEFAULT_MAX_TILT_DEG, check_max_tilt, fit_ground_plane
+from dnet_jax.layers import reflect_pad1
 
 NORMAL_EPS = 1e-12  # F.normalize's eps: n / max(‖n‖, eps)
 DEFAULT_MIN_GROUND_RATIO = 0.0103  # the paper: DGC is reliable above 1.03 % ground points

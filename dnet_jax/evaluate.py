@@ -58,14 +58,14 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
-from .config import resolve_data_path
-from .data.pipeline import pad_batch
-from .data.splits import eval_split_file, resolve_splits_dir
-from .results import json_safe
-from .camera import intrinsics
-from .cli import parser_from_dataclass
+from dnet_jax.config import resolve_data_path
+from dnet_jax.data.pipeline import pad_batch
+from dnet_jax.data.splits import eval_split_file, resolve_splits_dir
+from dnet_jax.evaluation.results import json_safe
+from dnet_jax.camera import intrinsics
+from dnet_jax.cli import parser_from_dataclass
 
-from . import metrics as M
+from dnet_jax import metrics as M
 
 STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stereo training
 # Monodepth2's normalised average KITTI intrinsics: rows 0/1 are multiplied by W/H.
@@ -299,7 +299,7 @@ def _dgc_pass(
 
     Returns (scale, ground_ratio, valid) arrays (N,).
     """
-    from . import dgc
+    from dnet_jax import dgc
 
     n = len(pred_disps)
     scale = np.ones(n)
@@ -656,7 +656,7 @@ def _load_object_masks(mask_dir: Path | None, lines: list[str], root: Path) -> l
     for line in lines:
         folder, frame = line.split()[:2]
         if mask_dir is None:
-            from .data import synthetic
+            from dnet_jax.data import synthetic
 
             try:
                 masks.append(synthetic.load_object_mask(root, folder, int(frame)) > 0)
@@ -675,7 +675,7 @@ def _load_object_masks(mask_dir: Path | None, lines: list[str], root: Path) -> l
 
 def _synthetic_truth_gt(root: Path, lines: list[str]) -> list[np.ndarray]:
     """Ground truth of synthetic lines from the dataset's exact dense truth (0 = sky)."""
-    from .data import synthetic
+    from dnet_jax.data import synthetic
 
     gt = []
     for line in lines:
@@ -699,7 +699,7 @@ def _calib_intrinsics(
     (camera 2 for side l, 3 for r), in pixels of ``S_rect_0c``; odometry: ``P{2,3}`` of
     ``sequences/XX/calib.txt`` in pixels of the native image. Rows 0/1 are rescaled to the gt size.
     """
-    from .data import kitti
+    from dnet_jax.data import kitti
 
     cache: dict = {}
     Ks = []
@@ -751,7 +751,7 @@ class _BenchmarkImages:
         return len(self.paths)
 
     def __getitem__(self, i):
-        from .data import kitti, pipeline
+        from dnet_jax.data import kitti, pipeline
 
         raw = kitti.read_image(self.paths[i])
         return {
@@ -779,7 +779,7 @@ def predict_disparities(
     One jitted forward per batch (padded to ``batch_size``); with ``post_process`` the flipped
     batch runs alongside and Monodepth's flip averaging combines them.
     """
-    from .inference import Predictor
+    from dnet_jax.inference.predictor import Predictor
 
     predictor = Predictor(
         weights["depth"], num_layers=num_layers, dcp=dcp, min_depth=min_depth, max_depth=max_depth
@@ -817,13 +817,13 @@ def _make_dataset(cfg: EvalConfig, root: Path, lines: list[str], height: int, wi
     resize_filter = cfg.resize_filter or ("area" if cfg.eval_split == "synthetic" else "lanczos")
     if cfg.eval_split == "benchmark":
         return _BenchmarkImages(root, lines, height, width, resize_filter)
-    from .data import kitti
+    from dnet_jax.data import kitti
 
     odom = cfg.eval_split in ("odom_9", "odom_10")
     cls = kitti.KITTIOdomDataset if odom else kitti.KITTIRAWDataset
     png = cfg.png or odom
     if cfg.eval_split == "synthetic" and not png:
-        from .data import synthetic
+        from dnet_jax.data import synthetic
 
         png = bool((synthetic.read_marker(root) or {}).get("png", False))
     ext = ".png" if png else ".jpg"
@@ -881,7 +881,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
         log(f"   Stereo evaluation - disabling median scaling, scaling by {STEREO_SCALE_FACTOR}")
     root = resolve_data_path(cfg.data_path)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
-        from .data import synthetic
+        from dnet_jax.data import synthetic
 
         synthetic.prepare(root, default=True, log=log)
     splits = resolve_splits_dir(cfg.splits_dir, cfg.eval_split == "synthetic", root)
@@ -909,7 +909,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
             raise EvalError(
                 "give --load_weights_folder (a checkpoint) or --ext_disp_to_eval (a .npy)"
             )
-        from .checkpoint import load_weights_checked
+        from dnet_jax.training.checkpoint import load_weights_checked
 
         try:
             weights = load_weights_checked(
@@ -926,7 +926,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
             cfg = cfg.replace(pred_depth_scale_factor=float(learned))
         height = cfg.height or meta.get("height") or 192
         width = cfg.width or meta.get("width") or 640
-        from .inference import check_size
+        from dnet_jax.inference.predictor import check_size
 
         try:
             check_size(height, width)
@@ -998,7 +998,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] | None = None) -> dict[
 
     gt_path = splits / split_name / "gt_depths.npz"
     if split_name == "synthetic" and not gt_path.is_file():
-        from .data import export_gt
+        from dnet_jax.data import export_gt
 
         try:
             gt_path = export_gt.export(root, "synthetic", splits)

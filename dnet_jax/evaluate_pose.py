@@ -42,11 +42,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .config import resolve_data_path
-from .data.pipeline import pad_batch
-from .data.splits import eval_split_file, resolve_splits_dir
-from .results import json_safe
-from .cli import parser_from_dataclass
+from dnet_jax.config import resolve_data_path
+from dnet_jax.data.pipeline import pad_batch
+from dnet_jax.data.splits import eval_split_file, resolve_splits_dir
+from dnet_jax.evaluation.results import json_safe
+from dnet_jax.cli import parser_from_dataclass
 
 TRACK_LENGTH = 5
 SPLITS = ("synthetic", "odom_9", "odom_10")
@@ -304,12 +304,12 @@ def _read_lines(path: Path) -> list[str]:
 def _make_dataset(cfg: PoseEvalConfig, root: Path, lines: list[str], height: int, width: int):
     import warnings
 
-    from .data import kitti
+    from dnet_jax.data import kitti
 
     odom = cfg.eval_split != "synthetic"
     png = cfg.png or odom
     if not odom:
-        from .data import synthetic
+        from dnet_jax.data import synthetic
 
         png = png or bool((synthetic.read_marker(root) or {}).get("png", False))
     cls = kitti.KITTIOdomDataset if odom else kitti.KITTIRAWDataset
@@ -338,7 +338,7 @@ def ground_truth_local_poses(
     """``L`` for each kept (folder, frame) line: from ``poses/XX.txt`` or the synthetic truth."""
     out = []
     if cfg.eval_split == "synthetic":
-        from .data import synthetic
+        from dnet_jax.data import synthetic
 
         cache: dict = {}
 
@@ -390,9 +390,9 @@ def predict_local_poses(
     import jax
     import jax.numpy as jnp
 
-    from . import dgc
-    from .geometry import disp_to_depth, transformation_from_parameters
-    from .models import DepthNet, PoseNet
+    from dnet_jax import dgc
+    from dnet_jax.geometry import disp_to_depth, transformation_from_parameters
+    from dnet_jax.models import DepthNet, PoseNet
 
     meta = weights["meta"]
     pm = meta.get("pose")
@@ -471,19 +471,19 @@ def predict_local_poses(
 
 def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the command for ``cfg``; returns the result dict (also written to ``pose_metrics.json``)."""
-    from .data import kitti
+    from dnet_jax.data import kitti
 
     log = log or ((lambda s: None) if cfg.quiet else print)
     _check(cfg)
     root = resolve_data_path(cfg.data_path)
     if cfg.eval_split == "synthetic" and not cfg.data_path:
-        from .data import synthetic
+        from dnet_jax.data import synthetic
 
         synthetic.prepare(root, default=True, log=log)
     splits = resolve_splits_dir(cfg.splits_dir, cfg.eval_split == "synthetic", root)
     lines = _read_lines(eval_split_file(splits, cfg.eval_split))
 
-    from .checkpoint import load_weights_checked
+    from dnet_jax.training.checkpoint import load_weights_checked
 
     try:
         weights = load_weights_checked(cfg.load_weights_folder)

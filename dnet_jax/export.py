@@ -3,7 +3,7 @@
     python -m dnet_jax.export --load_weights_folder W --out model.stablehlo \\
         [--height 192 --width 640] [--dgc_method robust] [--platforms cpu,cuda] [--batch 0]
 
-The artefact (:mod:`dnet_jax.exported`) holds the network, disp → depth, DGC and the metric
+The artefact (:mod:`dnet_jax.inference.exported`) holds the network, disp → depth, DGC and the metric
 depth: ``load_exported(open(F, "rb").read())(images, K, cam_height)``. ``--batch 0`` (the
 default) exports a symbolic batch dimension; ``--relative_only`` exports images → (disp, D_rel).
 """
@@ -14,9 +14,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from .checkpoint import load_weights_checked
-from .exported import export_predictor
-from .inference import make_predictor
+from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.inference.exported import export_predictor
+from dnet_jax.inference.predictor import make_predictor
 
 
 def _parser():

@@ -2,7 +2,7 @@
 
 Frames go through the network in batches of ``--batch_size``; DGC (``--dgc_method paper`` or
 ``robust``) gives each frame its scale f_t, and for a sequence ``--temporal median`` smooths it
-over time (:mod:`dnet_jax.video` has the whole pipeline). Into ``--out_dir`` (default: beside
+over time (:mod:`dnet_jax.inference.video` has the whole pipeline). Into ``--out_dir`` (default: beside
 the input) it writes, per frame:
 
 * ``<name>_disp.png``: the disparity in magma, normalised to its 95th percentile (as
@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import intrinsics
-from .data.intrinsics_file import parse_intrinsics
+from dnet_jax.camera import intrinsics
+from dnet_jax.data.intrinsics_file import parse_intrinsics
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv"}
@@ -161,8 +161,8 @@ def iter_frames(path: Path, skip_bad: bool, counter: dict):
         return
     else:
         files = [path]
-    from .data.kitti import read_image
-    from .data.pipeline import BadSampleError
+    from dnet_jax.data.kitti import read_image
+    from dnet_jax.data.pipeline import BadSampleError
 
     for f in files:
         try:  # read_image also catches truncated JPEGs, which cv2.imread fills with grey silently
@@ -207,9 +207,9 @@ def run(args) -> int:
     import jax
     from tqdm import tqdm
 
-    from .inference import check_size, make_predictor
-    from .models import DepthNet
-    from .video import SequenceError, predict_sequence
+    from dnet_jax.inference.predictor import check_size, make_predictor
+    from dnet_jax.models import DepthNet
+    from dnet_jax.inference.video import SequenceError, predict_sequence
 
     if args.cam_height <= 0:
         raise PredictError(f"--cam_height {args.cam_height} must be > 0 (metres)")
@@ -219,7 +219,7 @@ def run(args) -> int:
         raise PredictError(f"--temporal_window {args.temporal_window} must be >= 1")
     K_user = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     if args.load_weights_folder:
-        from .checkpoint import load_weights_checked
+        from dnet_jax.training.checkpoint import load_weights_checked
 
         weights = load_weights_checked(args.load_weights_folder)
         meta = weights.get("meta", {})

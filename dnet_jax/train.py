@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, ConfigError
+from dnet_jax.config import Config, ConfigError
 
 
 class TrainError(RuntimeError):
@@ -30,8 +30,8 @@ class TrainError(RuntimeError):
 # ----------------------------------------------------------------------------------------------
 def init_distributed(cfg: Config) -> None:
     """``jax.distributed`` for ``--num_processes > 1`` (gloo collectives on CPU): see
-    :func:`dnet_jax.distributed.initialize`."""
-    from .distributed import initialize
+    :func:`dnet_jax.training.distributed.initialize`."""
+    from dnet_jax.training.distributed import initialize
 
     initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
 
@@ -49,11 +49,11 @@ def check_log_dir(path: Path) -> None:
 
 def build_datasets(cfg: Config):
     """Train and val datasets of ``cfg`` (the synthetic set is generated when absent)."""
-    from .data import kitti, splits
+    from dnet_jax.data import kitti, splits
 
     root = cfg.resolved_data_path
     if cfg.dataset == "synthetic":
-        from .data import synthetic
+        from dnet_jax.data import synthetic
 
         synthetic.prepare(root, default=not cfg.data_path)
     if not root.exists():
@@ -100,11 +100,12 @@ def check_first_samples(*datasets) -> None:
 def imagenet_weights_path(cfg: Config) -> Path | None:
     """The torchvision ImageNet file for ``--weights_init pretrained`` (the default for KITTI),
     None for scratch: ``--imagenet_weights`` / ``$DNET_JAX_IMAGENET_WEIGHTS``, else the cached
-    or newly downloaded file (:func:`dnet_jax.from_torch.resolve_imagenet_weights`). Called before
+    or newly downloaded file (:func:`dnet_jax.weights.from_torch.resolve_imagenet_weights`). Called before
     the networks are built, so that an offline machine fails at start-up with one line."""
     if cfg.resolved_weights_init != "pretrained":
         return None
-    from . import from_torch  # jax and the models: imported after jax.distributed is initialised
+    # jax and the models: imported after jax.distributed is initialised
+    from dnet_jax.weights import from_torch
 
     return from_torch.resolve_imagenet_weights(
         cfg.imagenet_weights or None, cfg.num_layers, progress=not cfg.no_progress
@@ -124,14 +125,15 @@ def initial_variables(cfg: Config, nets, key, imagenet_path: Path | None = None)
         imagenet_path = imagenet_weights_path(cfg)
     loaded = ref = None
     if cfg.load_weights_folder:  # read and check it first: a wrong file fails before the slow init
-        from .checkpoint import load_weights_checked
+        from dnet_jax.training.checkpoint import load_weights_checked
 
         loaded = load_weights_checked(cfg.load_weights_folder)
         ref = jax.eval_shape(lambda: nets.init(key))
         load_parts(cfg, jax.tree_util.tree_map(lambda a: a, ref), loaded, ref=ref, quiet=True)
     variables = nets.init(key)
     if cfg.resolved_weights_init == "pretrained":
-        from . import from_torch, torch_pickle  # as above: after jax.distributed
+        from dnet_jax.weights import torch_pickle  # as above: after jax.distributed
+        from dnet_jax.weights import from_torch
 
         path = str(imagenet_path)
         state = torch_pickle.load_state_dict(path)
@@ -157,7 +159,7 @@ def load_parts(
     ``weights.load_weights`` dict, read when None) over ``variables``; ``ref``: the model's
     abstract variables, for the shape check."""
     if loaded is None:
-        from .checkpoint import load_weights_checked
+        from dnet_jax.training.checkpoint import load_weights_checked
 
         loaded = load_weights_checked(cfg.load_weights_folder)
     depth = loaded.get("depth")
@@ -193,7 +195,7 @@ def load_parts(
 
 def _check_same_shapes(variables, cfg, ref=None):
     import jax
-    from .networks import Networks
+    from dnet_jax.models.networks import Networks
 
     if ref is None:
         ref = jax.eval_shape(lambda: Networks(cfg).init(jax.random.PRNGKey(0)))
@@ -213,8 +215,8 @@ def _check_same_shapes(variables, cfg, ref=None):
 def validation_metrics(disp0: np.ndarray, depth_gt: np.ndarray, cfg: Config) -> dict:
     """Monodepth2's training-time depth metrics: median-scaled, cropped, clamped to [1e-3, 80]."""
     import cv2
-    from . import metrics
-    from .geometry import disp_to_depth
+    from dnet_jax import metrics
+    from dnet_jax.geometry import disp_to_depth
 
     out = []
     for j in range(depth_gt.shape[0]):
@@ -240,13 +242,19 @@ def run(cfg: Config) -> dict:
     import jax
     from tqdm import tqdm
 
-    from .checkpoint import Checkpointer, CheckpointError, abstract_like
-    from .data.pipeline import Loader
-    from .networks import Networks
-    from .run_log import RunLog
-    from .train_state import create_state, make_optimizer
-    from .train_step import compile_eval_step, compile_train_step, make_mesh, replicate, shard_batch
-    from .distributed import process_local
+    from dnet_jax.training.checkpoint import Checkpointer, CheckpointError, abstract_like
+    from dnet_jax.data.pipeline import Loader
+    from dnet_jax.models.networks import Networks
+    from dnet_jax.training.run_log import RunLog
+    from dnet_jax.training.state import create_state, make_optimizer
+    from dnet_jax.training.step import (
+        compile_eval_step,
+        compile_train_step,
+        make_mesh,
+        replicate,
+        shard_batch,
+    )
+    from dnet_jax.training.distributed import process_local
 
     init_distributed(cfg)
     pid, nproc = jax.process_index(), jax.process_count()
@@ -414,7 +422,7 @@ def export_weights(cfg: Config, state, dest: Path) -> None:
     import shutil
 
     import jax
-    from .weights import save_weights
+    from dnet_jax.weights.store import save_weights
 
     params = jax.device_get(state.params)
     stats = jax.device_get(state.batch_stats)
@@ -468,13 +476,13 @@ def _exported_step(dest: Path):
 
 
 def tx_lr(cfg: Config, steps_per_epoch: int, step: int) -> float:
-    from .train_state import learning_rate_schedule
+    from dnet_jax.training.state import learning_rate_schedule
 
     return learning_rate_schedule(cfg, steps_per_epoch)(step)
 
 
 def _cycle(dataset, bs, cfg, pid, nproc):
-    from .data.pipeline import Loader
+    from dnet_jax.data.pipeline import Loader
 
     epoch = 0
     while True:
@@ -497,7 +505,7 @@ def main(argv=None) -> int:
         cfg = Config.from_args(argv)
         summary = run(cfg)
         if cfg.preset == "quickstart":
-            from . import quickstart  # evaluation and matplotlib: only for this preset
+            from dnet_jax.training import quickstart  # evaluation and matplotlib: only for this preset
 
             summary["quickstart"] = quickstart.report(cfg)
     except (ConfigError, TrainError) as e:

@@ -22,7 +22,7 @@ from dnet_jax import losses
 from dnet_jax.config import Config
 from dnet_jax.data import kitti, splits, synthetic
 from dnet_jax.geometry import disp_to_depth, transformation_from_parameters
-from dnet_jax.train_step import loss_config
+from dnet_jax.training.step import loss_config
 
 DIRECTIONS = {"forward": (0, 0, -1), "backward": (0, 0, 1), "sideways": (1, 0, 0), "up": (0, 1, 0)}
 

@@ -47,7 +47,7 @@ def depth_variables(args):
     from dnet_jax.models import DepthNet
 
     if args.load_weights_folder:
-        from dnet_jax.weights import load_weights
+        from dnet_jax.weights.store import load_weights
 
         w = load_weights(args.load_weights_folder)
         return w["depth"], DepthNet(w["meta"]["num_layers"], w["meta"]["dcp"])

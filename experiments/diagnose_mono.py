@@ -36,9 +36,9 @@ from dnet_jax import losses, train
 from dnet_jax.config import Config
 from dnet_jax.data import kitti, splits, synthetic
 from dnet_jax.data.pipeline import Loader
-from dnet_jax.networks import Networks
-from dnet_jax.train_state import create_state, make_optimizer
-from dnet_jax.train_step import (
+from dnet_jax.models.networks import Networks
+from dnet_jax.training.state import create_state, make_optimizer
+from dnet_jax.training.step import (
     compile_train_step,
     device_batch,
     loss_config,

@@ -35,10 +35,10 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from dnet_jax import dgc
-    from dnet_jax.checkpoint import load_weights_checked
+    from dnet_jax.training.checkpoint import load_weights_checked
     from dnet_jax.config import Config
     from dnet_jax.data import kitti, splits
-    from dnet_jax.inference import make_predictor
+    from dnet_jax.inference.predictor import make_predictor
 
     weights = load_weights_checked(args.load_weights_folder)
     meta = weights["meta"]

@@ -31,7 +31,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from dnet_jax.results import json_safe
+from dnet_jax.evaluation.results import json_safe
 
 EXPERIMENTS = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights"
@@ -294,7 +294,7 @@ def predict(split: Split, model: Model, work_dir: Path) -> Path:
     with contextlib.ExitStack() as stack:
         weights = model.weights
         if weights is None:
-            from dnet_jax.weights import save_weights
+            from dnet_jax.weights.store import save_weights
 
             weights = Path(stack.enter_context(tempfile.TemporaryDirectory())) / "random_weights"
             save_weights(weights, random_weights(dcp=model.dcp))

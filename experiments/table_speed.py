@@ -61,7 +61,7 @@ def _network_size(args) -> tuple[int, int, str]:
     )
     h = w = None
     if weights:
-        from dnet_jax.weights import load_weights
+        from dnet_jax.weights.store import load_weights
 
         meta = load_weights(weights)["meta"]
         h, w = meta.get("height"), meta.get("width")

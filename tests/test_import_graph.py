@@ -79,8 +79,8 @@ def test_the_checker_finds_a_cycle():
 
 def test_the_graph_sees_function_level_imports():
     g = import_graph()
-    assert "dnet_jax.from_torch" in g["dnet_jax.weights"]
-    assert "dnet_jax.weights" in g["dnet_jax.convert"]
+    assert "dnet_jax.weights.from_torch" in g["dnet_jax.weights.store"]
+    assert "dnet_jax.weights.store" in g["dnet_jax.convert"]
 
 
 def test_no_import_cycle():

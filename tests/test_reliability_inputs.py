@@ -248,7 +248,7 @@ class World:
     # --- weights --------------------------------------------------------------------------
     @functools.cached_property
     def weights(self) -> Path:
-        from dnet_jax.weights import save_weights
+        from dnet_jax.weights.store import save_weights
 
         p = self.root / "weights18"
         save_weights(
@@ -270,7 +270,7 @@ class World:
 
     @functools.cached_property
     def weights50(self) -> Path:
-        from dnet_jax.weights import save_weights
+        from dnet_jax.weights.store import save_weights
 
         p = self.root / "weights50"
         save_weights(
@@ -621,11 +621,11 @@ def dgc_loss_flagged(res):
 
 def infer_call(image=None, K=KITTI_K, cam_height=1.65, weights=None):
     def call(w):
-        from dnet_jax.inference import make_predictor
+        from dnet_jax.inference.predictor import make_predictor
 
         if weights is not None:
             return make_predictor(weights(w))
-        from dnet_jax.weights import load_weights
+        from dnet_jax.weights.store import load_weights
 
         p = _shared_predictor_from(load_weights(w.weights))
         x = np.zeros((H, W, 3), np.uint8) if image is None else image
@@ -646,7 +646,7 @@ def resume_past_truncated_step(w: World):
     checkpoint is truncated: it walks back to the previous step, saying so."""
     import contextlib
     import jax
-    from dnet_jax.checkpoint import Checkpointer
+    from dnet_jax.training.checkpoint import Checkpointer
 
     d = w.tmp("resume") / "models"
 
@@ -1244,7 +1244,7 @@ def world(tmp_path_factory, request):
 def shared_predict_compile():
     """``predict`` builds a new jitted predictor per call; the rows share one per weights file so
     the network compiles once (the predictor is the real one, only reused)."""
-    import dnet_jax.inference as inference
+    import dnet_jax.inference.predictor as inference
 
     original = inference.make_predictor
 
@@ -1268,7 +1268,7 @@ _PREDICTORS: dict = {}
 
 
 def _shared_predictor_from(weights):
-    from dnet_jax.inference import Predictor
+    from dnet_jax.inference.predictor import Predictor
 
     if "p" not in _PREDICTORS:
         _PREDICTORS["p"] = Predictor(weights["depth"], num_layers=18, dcp=True)

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from ..download import fetch, sha256_file
+from dnet_jax.data.download import fetch, sha256_file
 
 BASE_URL = "https://raw.githubusercontent.com/nianticlabs/monodepth2/master/splits/"
 
@@ -128,9 +128,9 @@ def download(
       The paths written or found valid.
     Raises:
       ValueError: unknown split name, or a file whose sha256 does not match (named, with
-        expected and actual digests; :class:`dnet_jax.download.ChecksumError`); nothing is
+        expected and actual digests; :class:`dnet_jax.data.download.ChecksumError`); nothing is
         left for it.
-      OSError: the URL could not be fetched (named; :class:`dnet_jax.download.DownloadError`).
+      OSError: the URL could not be fetched (named; :class:`dnet_jax.data.download.DownloadError`).
     """
     if splits is None:
         wanted = sorted(SHA256)

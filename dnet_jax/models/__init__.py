@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import flax.linen as nn
 
-from .depth_decoder import DepthDecoder
-from .pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
-from .resnet import ResnetEncoder, num_ch_enc
+from dnet_jax.models.depth_decoder import DepthDecoder
+from dnet_jax.models.pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
+from dnet_jax.models.resnet import ResnetEncoder, num_ch_enc
 
 __all__ = [
     "DepthNet",

@@ -32,9 +32,9 @@ import flax.linen as nn
 import jax.numpy as jnp
 from jax import lax
 
-from ..cotangent import materialize_cotangent
-from ..layers import reflect_pad1
-from .torch_init import torch_conv_bias, torch_conv_kernel
+from dnet_jax.cotangent import materialize_cotangent
+from dnet_jax.layers import reflect_pad1
+from dnet_jax.models.torch_init import torch_conv_bias, torch_conv_kernel
 
 __all__ = [
     "DepthDecoder",

@@ -32,8 +32,8 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from .resnet import ResnetEncoder
-from .torch_init import torch_conv_bias, torch_conv_kernel
+from dnet_jax.models.resnet import ResnetEncoder
+from dnet_jax.models.torch_init import torch_conv_bias, torch_conv_kernel
 
 __all__ = ["PoseDecoder", "PoseCNN", "PoseNet", "num_pose_frames", "POSE_MODEL_TYPES"]
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from .torch_init import resnet_conv_kernel
+from dnet_jax.models.torch_init import resnet_conv_kernel
 
 __all__ = ["ResnetEncoder", "num_ch_enc", "max_pool_3x3_s2", "BLOCKS", "BOTTLENECK"]
 

@@ -145,7 +145,7 @@ def _strip(state: dict, prefix: str, new_prefix: str = "") -> dict:
 def check_round_trip(variables: dict, torch_state: dict) -> dict:
     """Convert ``torch_state`` back with dnet_jax.convert and compare with ``variables`` exactly."""
     import jax
-    from dnet_jax import from_torch
+    from dnet_jax.weights import from_torch
 
     depth = from_torch.depth_variables(
         _strip(torch_state, "depth_encoder.", ""),
@@ -243,7 +243,7 @@ def _load_or_make_batches(cfg, root: Path, n: int, path: Path) -> BatchFile:
     from dnet_jax import train as dtrain
     from dnet_jax.data import synthetic
     from dnet_jax.data.pipeline import Loader
-    from dnet_jax.train_step import device_batch
+    from dnet_jax.training.step import device_batch
 
     meta = {
         "height": cfg.height,
@@ -321,10 +321,11 @@ def jax_steps(args) -> int:
     """The dnet_jax half of ``steps`` (see the module docstring); talks over stdin/stdout."""
     import jax
     import jax.numpy as jnp
-    from dnet_jax import losses, train_step
+    from dnet_jax import losses
+    from dnet_jax.training import step as train_step
     from dnet_jax.data import splits
-    from dnet_jax.networks import Networks
-    from dnet_jax.train_state import create_state, make_optimizer
+    from dnet_jax.models.networks import Networks
+    from dnet_jax.training.state import create_state, make_optimizer
 
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,1 @@
+"""Evaluation: the Eigen depth protocol, pose ATE and result files."""

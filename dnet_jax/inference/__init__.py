@@ -1,0 +1,1 @@
+"""Inference: the jitted predictor, video in metres, the exported artefact."""

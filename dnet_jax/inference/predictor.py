@@ -1,0 +1,155 @@
+"""The importable, jitted inference function: images -> disparity, relative depth, metric depth.
+
+    predict = make_predictor("~/tmp/mdp/weights")          # or a weights dict / .pth folder
+    out = predict(images, K=K, cam_height=1.65)            # uint8 or float, (H,W,3) or (B,H,W,3)
+    out["disp"], out["depth"]                              # (B,H,W,1): σ disparity, D_rel
+    out["depth_metric"], out["dgc"]                        # D_abs = f_t·D_rel, DGCResult
+    out["depth_learned_metric"]                            # s·D_rel: a learned metric scale s
+
+``D_rel`` is Monodepth2's ``1 / (1/max + (1/min − 1/max)·σ)``; with ``K`` (3×3 or 4×4 in pixels of
+the input size) DGC gives ``f_t = h_R / h_M`` and ``D_abs = f_t · D_rel`` where ``dgc.valid``.
+A model trained with the DGC loss on its metric scale (``--dgc_loss_target scale``) carries s in
+its ``dnet_weights.json`` (``metric_scale``): ``depth_learned_metric`` is then metric without K.
+Compilation happens once per input shape; later calls of the same shape reuse it.
+:mod:`dnet_jax.inference.exported` serialises it with ``jax.export`` (StableHLO, weights embedded, DGC
+and metric depth included) and reads it back.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dnet_jax import dgc
+from dnet_jax.geometry import disp_to_depth
+from dnet_jax.models import DepthNet
+
+
+def check_size(height: int, width: int) -> None:
+    """Raise ValueError naming the nearest valid sizes when H or W is not a multiple of 32."""
+    bad = [(n, v) for n, v in (("height", height), ("width", width)) if v % 32 or v <= 0]
+    if bad:
+
+        def near(v):
+            lo = max(32, v // 32 * 32)
+            return f"{lo} or {lo + 32}" if lo < v else f"{lo}"
+
+        msg = "; ".join(f"{n} {v} is not a multiple of 32 (nearest: {near(v)})" for n, v in bad)
+        raise ValueError(f"image size {height}x{width}: {msg}")
+
+
+def to_float_images(images) -> np.ndarray:
+    """uint8 [0, 255] or float [0, 1], (H,W,3) or (B,H,W,3) -> float32 (B,H,W,3)."""
+    x = np.asarray(images)
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"images must be (H, W, 3) or (B, H, W, 3) RGB, got shape {x.shape}")
+    if x.dtype == np.uint8:
+        return x.astype(np.float32) / 255.0
+    if not np.issubdtype(x.dtype, np.floating):
+        raise ValueError(f"images must be uint8 or float in [0, 1], got dtype {x.dtype}")
+    x = x.astype(np.float32)
+    if not np.isfinite(x).all():  # would come out as a silent NaN depth map
+        raise ValueError(f"images hold {int(np.sum(~np.isfinite(x)))} NaN or inf values")
+    lo, hi = float(x.min()), float(x.max())
+    if lo < -1e-3 or hi > 1 + 1e-3:
+        raise ValueError(
+            f"float images must be in [0, 1], got values in [{lo:g}, {hi:g}]"
+            + (" (uint8-range data: pass it as uint8, or divide by 255)" if hi > 2 else "")
+        )
+    return x
+
+
+class Predictor:
+    """Callable holding the depth-net variables and the jitted inference functions."""
+
+    def __init__(
+        self,
+        depth_variables: dict,
+        num_layers: int = 18,
+        dcp: bool = True,
+        min_depth: float = 0.1,
+        max_depth: float = 100.0,
+        s_max_deg: float = 5.0,
+        dgc_method: str = "paper",
+        min_ground_ratio: float = dgc.DEFAULT_MIN_GROUND_RATIO,
+        metric_scale: float | None = None,
+    ):
+        if dgc_method not in dgc.METHODS:
+            raise ValueError(f"dgc_method must be one of {dgc.METHODS}, got {dgc_method!r}")
+        self.variables = jax.tree_util.tree_map(jnp.asarray, depth_variables)
+        self.net = DepthNet(num_layers, dcp)
+        self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
+        self.dgc_method, self.min_ground_ratio = dgc_method, min_ground_ratio
+        if metric_scale is not None and not (np.isfinite(metric_scale) and metric_scale > 0):
+            raise ValueError(f"metric_scale must be a positive number, got {metric_scale}")
+        self.metric_scale = metric_scale  # learned in training (--dgc_loss_target scale) or None
+        self.traces = 0  # number of times the functions were traced (for the no-recompile check)
+        self._relative = jax.jit(self._relative_impl)
+        self._metric = jax.jit(self._metric_impl)
+
+    def _relative_impl(self, variables, images):
+        self.traces += 1
+        disps, _ = self.net.apply(variables, images, train=False)
+        disp = disps[0]
+        return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]
+
+    def _metric_impl(self, variables, images, K, cam_height):
+        disp, depth = self._relative_impl(variables, images)
+        res = dgc.dgc_scale(
+            depth,
+            K,
+            cam_height,
+            s_max_deg=self.s_max_deg,
+            min_ground_ratio=self.min_ground_ratio,
+            return_normals=True,
+            method=self.dgc_method,
+        )
+        metric = dgc.apply_scale(depth, res.scale)
+        return disp, depth, metric, res
+
+    def __call__(self, images, K=None, cam_height: float = 1.65) -> dict[str, Any]:
+        x = to_float_images(images)
+        check_size(x.shape[1], x.shape[2])
+        if K is None:
+            disp, depth = self._relative(self.variables, x)
+            return self._with_learned({"disp": disp, "depth": depth})
+        K = np.asarray(K, np.float32)
+        if K.shape[-2:] not in ((3, 3), (4, 4)):
+            raise ValueError(
+                f"K must be 3x3 or 4x4 (pixels of the {x.shape[1]}x{x.shape[2]} input), "
+                f"got shape {K.shape}"
+            )
+        if not np.isfinite(cam_height) or cam_height <= 0:
+            raise ValueError(f"cam_height must be a positive number of metres, got {cam_height}")
+        disp, depth, metric, res = self._metric(self.variables, x, K, jnp.float32(cam_height))
+        return self._with_learned(
+            {"disp": disp, "depth": depth, "depth_metric": metric, "dgc": res}
+        )
+
+    def _with_learned(self, out: dict) -> dict:
+        """``depth_learned_metric`` = s · depth for a model with a learned metric scale s."""
+        if self.metric_scale is not None:
+            out["depth_learned_metric"] = out["depth"] * np.float32(self.metric_scale)
+        return out
+
+
+def make_predictor(weights, **kw) -> Predictor:
+    """``Predictor`` from a weights dict (``weights.load_weights`` layout), a bare DepthNet
+    variables dict, or a path (DNet checkpoint directory or folder of reference .pth files)."""
+    if isinstance(weights, (str, Path)):
+        from dnet_jax.training.checkpoint import load_weights_checked
+
+        weights = load_weights_checked(weights, flag="weights")
+    if "depth" in weights:
+        meta = weights.get("meta", {})
+        kw.setdefault("num_layers", meta.get("num_layers", 18))
+        kw.setdefault("dcp", meta.get("dcp", True))
+        kw.setdefault("metric_scale", meta.get("metric_scale"))
+        weights = weights["depth"]
+    return Predictor(weights, **kw)

@@ -1,0 +1,1 @@
+"""Training: state and optimiser, the sharded step, the loop, checkpoints, logs."""

@@ -1,0 +1,203 @@
+"""Training checkpoints: an orbax ``CheckpointManager`` under ``<log_dir>/<model_name>/models``.
+
+Each step directory holds the ``TrainState`` (``state``) and a JSON ``meta`` item (the config, the
+epoch, the data position). Orbax writes a step into a temporary directory and renames it only
+when complete, so a process killed mid-save leaves the previous checkpoints readable; restore
+walks back from the newest step until one loads, and says which it skipped.
+
+Crash safety of the bookkeeping around that rename:
+
+* retention (``keep``) never deletes a step in place: orbax first renames it into
+  ``<directory>/_deleted/`` (atomic), which is then emptied; a kill during that cleanup leaves
+  only garbage outside the step list, never a half-deleted step that still looks like one;
+* the temporary directories of saves that a kill interrupted are removed when the next
+  ``Checkpointer`` opens the directory, so repeated kills do not fill the disk.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import sys
+import threading
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from dnet_jax.weights.integrity import verify_readable
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory that cannot be used; the message names it."""
+
+
+class WeightsLoadError(ValueError):
+    """Weights that cannot be loaded (truncated, corrupt, another architecture); one line naming them."""
+
+
+def first_line(exc: BaseException) -> str:
+    """``Type: first line`` of an exception (orbax / tensorstore messages run to pages)."""
+    text = str(exc).strip()
+    text = text.splitlines()[0] if text else ""
+    for tail in (" See full TensorStore details", " [tensorstore_spec="):  # pages of JSON spec
+        text = text.split(tail)[0]
+    return f"{type(exc).__name__}: {text}".rstrip(": ")
+
+
+def _drop_abandoned_read_errors(unraisable) -> None:
+    exc = unraisable.exc_value
+    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return
+    _previous_unraisablehook(unraisable)
+
+
+_previous_unraisablehook = sys.unraisablehook
+
+
+def silence_abandoned_reads() -> None:
+    """After a restore failed, tensorstore still completes the reads orbax abandoned; their
+    callbacks find orbax's event loop closed and print ``RuntimeError: Event loop is closed``
+    tracebacks (through ``sys.unraisablehook``) after the one-line error. Drop exactly those."""
+    if sys.unraisablehook is not _drop_abandoned_read_errors:
+        global _previous_unraisablehook
+        _previous_unraisablehook = sys.unraisablehook
+        sys.unraisablehook = _drop_abandoned_read_errors
+
+
+def load_weights_checked(path, *args, flag: str = "--load_weights_folder", **kwargs) -> dict:
+    """``weights.load_weights`` whose every failure is a one-line ``WeightsLoadError`` naming
+    ``path`` (``FileNotFoundError`` stays itself): what the command lines call."""
+    from dnet_jax.weights.store import load_weights
+
+    try:
+        return load_weights(path, *args, **kwargs)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(first_line(e).split(": ", 1)[-1]) from None
+    except Exception as e:  # noqa: BLE001 - tensorstore raises bare Exception on corrupt data
+        silence_abandoned_reads()
+        msg = first_line(e)
+        p = Path(path).expanduser()
+        names = {str(path), str(p), str(p.absolute()), str(p.resolve())}
+        if isinstance(e, ValueError) and any(n in msg for n in names):
+            msg = msg.split(": ", 1)[-1]  # already names the checkpoint (e.g. another architecture)
+        else:
+            msg = f"{flag} {path}: cannot read the checkpoint (truncated or corrupt?): {msg}"
+        raise WeightsLoadError(msg) from None
+
+
+class _OneLineThreadErrors(logging.Filter):
+    """Orbax logs each failing writer thread as ``_SignalingThread.run() raised an exception: <e>``
+    with a full traceback; the failure reaches the caller as an exception anyway, so keep the one
+    line and drop the traceback."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and "_SignalingThread.run() raised an exception" in str(record.msg):
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
+_THREAD_ERRORS = _OneLineThreadErrors()
+
+
+def _settle_writers(before: set, timeout: float = 120.0) -> None:
+    """Join the writer threads a failed save left running (other items of the step still being
+    written), so that they neither race a retry nor die at interpreter exit with tracebacks."""
+    for t in set(threading.enumerate()) - before:
+        if type(t).__name__ == "_SignalingThread" and t.is_alive() and t.ident is not None:
+            t.join(timeout)
+
+
+TRASH_SUBDIR = "_deleted"  # retention renames old steps here before deleting them
+TMP_MARK = (
+    ".orbax-checkpoint-tmp"  # orbax's temporary step directories: <step>.orbax-checkpoint-tmp-*
+)
+
+
+class Checkpointer:
+    """Opening one removes the temporary directories of interrupted saves under ``directory``
+    (synchronously: orbax's own option does it in a background thread that only a later save
+    waits for), so open it only from the training run that owns the directory."""
+
+    def __init__(self, directory: Path, keep: int = 3):
+        self.directory = Path(directory).expanduser().absolute()
+        if jax.process_index() == 0 and self.directory.is_dir():
+            for p in self.directory.iterdir():
+                if TMP_MARK in p.name:
+                    shutil.rmtree(p, ignore_errors=True)
+        logging.getLogger("absl").addFilter(_THREAD_ERRORS)  # idempotent (same object)
+        # Every process restores (each reads the whole replicated state as host numpy); only
+        # process 0 writes, from a host copy, so orbax neither shards the save nor waits on peers.
+        pid = jax.process_index()
+        self.writer = pid == 0
+        mp = ocp.options.MultiprocessingOptions(primary_host=pid, active_processes={pid})
+        options = ocp.CheckpointManagerOptions(
+            multiprocessing_options=mp,
+            read_only=not self.writer,
+            max_to_keep=keep,
+            create=self.writer,
+            enable_async_checkpointing=False,
+            todelete_subdir=TRASH_SUBDIR,
+        )
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=options, item_names=("state", "meta")
+        )
+
+    def steps(self) -> list[int]:
+        self.manager.reload()
+        return sorted(self.manager.all_steps())
+
+    def save(self, step: int, state, meta: dict) -> None:
+        """Save ``state`` at ``step``; a failed save raises CheckpointError, older steps intact."""
+        if not self.writer:
+            return
+        state = jax.device_get(state)
+        before = set(threading.enumerate())
+        try:
+            self.manager.save(
+                int(step),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+                ),
+                force=True,
+            )
+            self.manager.wait_until_finished()
+        except Exception as e:  # disk full, permissions, ...: keep what is already on disk
+            silence_abandoned_reads()
+            _settle_writers(before)
+            raise CheckpointError(
+                f"saving checkpoint step {step} under {self.directory} failed: {first_line(e)}"
+            ) from e
+        if jax.process_index() == 0:  # steps retired by ``keep`` were renamed here, whole
+            shutil.rmtree(self.directory / TRASH_SUBDIR, ignore_errors=True)
+
+    def restore_latest(self, abstract_state):
+        """``(state, meta, step)`` of the newest readable step, or ``None`` when there is none."""
+        for step in reversed(self.steps()):
+            try:
+                verify_readable(self.directory / str(step) / "state")
+                out = self.manager.restore(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()
+                    ),
+                )
+                return out["state"], dict(out["meta"]), step
+            except Exception as e:
+                silence_abandoned_reads()
+                print(
+                    f"warning: checkpoint step {step} under {self.directory} is unreadable "
+                    f"({first_line(e)[:200]}); trying the previous one",
+                    file=sys.stderr,
+                )
+        return None
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+def abstract_like(tree):
+    """Host (numpy) templates of ``tree`` for restore: every process reads the whole state, which
+    the caller then places with ``train_step.replicate``."""
+    return jax.tree_util.tree_map(lambda a: np.zeros(np.shape(a), a.dtype), tree)

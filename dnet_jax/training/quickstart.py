@@ -1,0 +1,134 @@
+"""What ``python -m dnet_jax.train --preset quickstart`` shows once it has trained.
+
+On the held-out drive of the synthetic set (its test split), for the run's exported weights:
+
+* abs_rel with each frame's depth scaled by the ground-truth median (Monodepth2's monocular
+  protocol), next to a constant depth scaled the same way;
+* abs_rel with DGC's scale f = h_real / median(h_i), which needs no ground truth, and the raw
+  ratio median(D_gt) / median(D_pred) (1 for a model that predicts metres by itself);
+* ``<run>/quickstart/depth.png``: the first test frame above its colour-mapped disparity;
+* ``<run>/quickstart/depth_metric.png``: its DGC-scaled depth in metres, with a colour bar
+  (relative units, said so in the title, when DGC finds too little ground);
+* ``<run>/quickstart/report.json``: the figures above.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dnet_jax import evaluate as ev
+from dnet_jax.camera import intrinsics
+from dnet_jax.config import Config
+from dnet_jax.data import splits, synthetic
+from dnet_jax.data.pipeline import resize_pyramid
+from dnet_jax.inference.predictor import make_predictor
+from dnet_jax.training.run_log import colormap_disparity
+
+
+def _evaluate(cfg: Config, out: Path, scaling: str, weights: Path | None, ext: Path | None):
+    return ev.evaluate(
+        ev.EvalConfig(
+            load_weights_folder=str(weights or ""),
+            ext_disp_to_eval=str(ext or ""),
+            data_path=str(cfg.resolved_data_path),
+            splits_dir=str(cfg.resolved_splits_dir),
+            eval_split="synthetic",
+            scaling=scaling,
+            height=cfg.height,
+            width=cfg.width,
+            quiet=True,
+            batch_size=8,
+            out_dir=str(out),
+        ),
+        log=lambda _: None,
+    )
+
+
+def scores(cfg: Config, weights: Path, out: Path) -> dict:
+    """abs_rel of ``weights`` (median- and DGC-scaled) and of a constant depth (median-scaled)."""
+    n = len(splits.read_split(cfg.resolved_splits_dir, "synthetic", "test"))
+    median = _evaluate(cfg, out / "eval_median", "gt", weights, None)
+    dgc = _evaluate(cfg, out / "eval_dgc", "dgc", weights, None)
+    with tempfile.TemporaryDirectory() as tmp:
+        const = Path(tmp) / "constant.npy"
+        np.save(const, np.full((n, cfg.height, cfg.width), 0.5, np.float32))
+        constant = _evaluate(cfg, out / "eval_constant", "gt", None, const)
+    return {
+        "frames": n,
+        "abs_rel_median_scaled": median["metrics"]["abs_rel"],
+        "abs_rel_constant": constant["metrics"]["abs_rel"],
+        "abs_rel_dgc_scaled": dgc["metrics"]["abs_rel"],
+        "raw_gt_over_pred": median.get("gt_scale_ratios", {}).get("median"),
+    }
+
+
+def _first_test_frame(cfg: Config) -> tuple[np.ndarray, float, str]:
+    root = cfg.resolved_data_path
+    folder, frame, _ = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")[0].split()
+    marker = synthetic.read_marker(root) or {}
+    ext = ".png" if marker.get("png") else ".jpg"
+    path = root / folder / "image_02" / "data" / f"{int(frame):010d}{ext}"
+    bgr = cv2.imread(str(path))
+    if bgr is None:
+        raise FileNotFoundError(f"cannot read the test frame {path}")
+    heights = {d["folder"]: d["camera_height"] for d in marker.get("drives_info", [])}
+    return bgr[..., ::-1], float(heights.get(folder, 1.65)), f"{folder} {frame}"
+
+
+def images(cfg: Config, weights: Path, out: Path) -> dict:
+    """Write ``depth.png`` and ``depth_metric.png`` for the first test frame; returns paths and
+    the frame's DGC result."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rgb, cam_height, name = _first_test_frame(cfg)
+    h0, w0 = rgb.shape[:2]
+    x = resize_pyramid(rgb, cfg.height, cfg.width, 1, resize_filter="area")[0]
+    res = make_predictor(weights)(x, K=intrinsics(cfg.height, cfg.width), cam_height=cam_height)
+    valid = bool(res["dgc"].valid[0])
+    disp = cv2.resize(np.asarray(res["disp"])[0, ..., 0], (w0, h0), interpolation=cv2.INTER_LINEAR)
+    depth = np.asarray(res["depth_metric"] if valid else res["depth"])[0, ..., 0]
+    depth = cv2.resize(depth, (w0, h0), interpolation=cv2.INTER_LINEAR)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"depth_png": out / "depth.png", "depth_metric_png": out / "depth_metric.png"}
+    stacked = np.concatenate([rgb, (colormap_disparity(disp) * 255).astype(np.uint8)], axis=0)
+    if not cv2.imwrite(str(paths["depth_png"]), stacked[..., ::-1]):
+        raise OSError(f"cannot write {paths['depth_png']}")
+    fig, ax = plt.subplots(figsize=(w0 / 80 + 1.5, h0 / 80 + 0.6), dpi=100)
+    shown = ax.imshow(depth, cmap="magma_r", vmin=0, vmax=float(np.percentile(depth, 95)))
+    ax.set_axis_off()
+    scale, ratio = float(res["dgc"].scale[0]), float(res["dgc"].ground_ratio[0])
+    ax.set_title(
+        f"{name}: DGC scale {scale:.2f}, ground {100 * ratio:.1f} %"
+        if valid
+        else f"{name}: relative depth (DGC invalid: ground {100 * ratio:.2f} %)",
+        fontsize=8,
+    )
+    fig.colorbar(shown, ax=ax, fraction=0.03).set_label("depth (m)" if valid else "relative depth")
+    fig.savefig(paths["depth_metric_png"], bbox_inches="tight")
+    plt.close(fig)
+    return {**{k: str(v) for k, v in paths.items()}, "dgc_valid": valid, "dgc_scale": scale}
+
+
+def report(cfg: Config, log=print) -> dict:
+    """Score the run of ``cfg`` and write its images (module docstring); prints a summary."""
+    weights, out = cfg.log_path / "weights", cfg.log_path / "quickstart"
+    result = {**scores(cfg, weights, out), **images(cfg, weights, out)}
+    (out / "report.json").write_text(json.dumps(result, indent=1))
+    ms, c = result["abs_rel_median_scaled"], result["abs_rel_constant"]
+    log(f"held-out drive ({result['frames']} frames), abs_rel:")
+    log(f"  median-scaled   {ms:.3f}   (a constant depth: {c:.3f}; {ms / c:.2f}x)")
+    log(
+        f"  DGC-scaled      {result['abs_rel_dgc_scaled']:.3f}   (no ground truth; "
+        f"raw gt/pred {result['raw_gt_over_pred']:.1f})"
+    )
+    log(f"images: {result['depth_png']}, {result['depth_metric_png']}")
+    log(f"TensorBoard: tensorboard --logdir {cfg.log_path}")
+    return result

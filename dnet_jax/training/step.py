@@ -1,0 +1,246 @@
+"""The pure training step and its data-parallel compilation.
+
+``train_step(state, batch, key) -> (state, metrics)`` computes DNet's objective
+
+    L = Σ_s (v_s · L_p,s + λ · w_s · L_s,s)  [+ β · L_DGC(D_0)]
+
+(``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
+β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
+applies one Adam update. BatchNorm uses batch statistics. With ``--pose_model_type posecnn`` the
+translation warping scale s is the predicted one times mean_{H,W}(1/D_s) per sample
+(:func:`loss_config`), so the depth also learns through the pose.
+
+Auto-mask warm-up: for steps < ``--automask_warmup_steps`` the identity candidates of auto-masking
+are off (``losses.min_reprojection(identity_on=...)``). Near zero motion they make the auto-masked
+minimum fall for a small pose in *any* direction, steepest for a sideways translation, and a pose
+net trained from scratch locks on it; without them only the true direction lowers the loss.
+
+With ``--pose_warmup_steps N`` the depth network's gradients are zeroed and its statistics and
+Adam state (moments and update count) kept for steps < N: only the pose network learns, and the
+depth's Adam starts fresh at step N.
+
+Data parallelism: ``compile_train_step`` jits the step over a 1-D ``jax.sharding.Mesh`` ('data').
+The batch is sharded on its leading axis and the state replicated, so XLA computes the loss over
+the *global* batch: gradients and BatchNorm batch statistics are averaged across devices (and
+hosts after ``jax.distributed.initialize``) exactly as one device would on the whole batch.
+
+NaN guard: when the loss or any gradient is not finite the update is skipped inside the step (the
+state stays the previous, good one) and ``metrics['finite']`` is False; the host loop stops with
+a message naming the step.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from dnet_jax import losses
+from dnet_jax.config import Config
+from dnet_jax.dgc import dgc_scale_loss
+from dnet_jax.geometry import disp_to_depth
+from dnet_jax.models.networks import Networks
+from dnet_jax.training.state import TrainState, hold_depth_optimizer
+
+DEVICE_KEYS_PREFIX = ("color", "K_", "stereo_T")
+
+
+def loss_config(cfg: Config) -> "losses.LossConfig":
+    """The loss configuration of ``cfg``.
+
+    With ``--pose_model_type posecnn`` each scale s warps the temporal sources with the translation
+    times that scale's per-sample mean inverse depth, T_s = T(axisangle, t · mean_{H,W}(1/D_s),
+    invert) (``losses.scale_pose_translations``), as Monodepth2 does; the other pose networks'
+    poses and the stereo pose are used as predicted / given.
+    """
+    return losses.LossConfig(
+        frame_ids=cfg.loader_frame_ids,
+        scales=tuple(cfg.scales),
+        min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth,
+        disparity_smoothness=cfg.disparity_smoothness,
+        no_ssim=cfg.no_ssim,
+        avg_reprojection=cfg.avg_reprojection,
+        disable_automasking=cfg.disable_automasking,
+        full_res_multiscale=cfg.full_res_multiscale,
+        scale_translation_by_inv_depth=cfg.pose_model_type == "posecnn",
+    )
+
+
+def dgc_loss_term(cfg: Config, disp0, K0, log_s=None):
+    """The DGC scale-consistency loss L_DGC of the scale-0 disparities (``--dgc_loss_*`` flags).
+
+    With a learned metric scale (``log_s``, ``--dgc_loss_target scale``) the loss is taken on
+    s · sg(D): it trains s = exp(log_s) alone. The photometric and smoothness terms are invariant to
+    a joint rescaling of depth and translation, so s is the free gauge of the monocular objective:
+    the depth and pose networks follow the same path as without the loss, and since ∂L/∂log s =
+    mean over the gated frames of sign(log(s · h_est / h_R)), Adam drives log s to the median of
+    log(h_R / h_est) over the training frames, DGC's scale f_t = h_R / h_M pooled over the data.
+
+    Args:
+      cfg: the run's Config (min/max depth, cam_height h_R, S_max, ground-ratio gate, scale_only,
+        the estimator ``--dgc_loss_method``).
+      disp0: (B, H, W, 1) sigmoid disparities; depth from ``disp_to_depth``.
+      K0: (B, 4, 4) or (B, 3, 3) intrinsics in pixels of scale 0.
+      log_s: () learned log metric scale, or None (the loss then trains the depth network).
+    Returns:
+      scalar ``mean over frames with soft ground ratio >= --dgc_loss_min_ground_ratio of
+      |log(h_est / h_R)|`` (0 when no frame passes).
+    """
+    _, depth0 = disp_to_depth(disp0, cfg.min_depth, cfg.max_depth)
+    if log_s is not None:
+        depth0 = jnp.exp(log_s) * jax.lax.stop_gradient(depth0)
+    l_dgc, _ = dgc_scale_loss(
+        depth0,
+        K0,
+        cfg.cam_height,
+        s_max_deg=cfg.dgc_loss_s_max_deg,
+        min_ground_ratio=cfg.dgc_loss_min_ground_ratio,
+        scale_only=cfg.dgc_loss_scale_only and log_s is None,
+        method=cfg.dgc_loss_method,
+    )
+    return l_dgc
+
+
+def objective(nets: Networks, params, stats, batch, key, train: bool = True, automask_on=None):
+    """Total loss of one batch; returns ``(loss, (aux, new_stats))``. ``automask_on``: a traced
+    bool that switches auto-masking's identity candidates off when False (the warm-up)."""
+    cfg = nets.cfg
+    disps, poses, new_stats = nets.forward(params, stats, batch, train)
+    scales = tuple(cfg.scales)
+    colors = {s: batch[f"color_{s}"] for s in scales}
+    Ks = {s: batch[f"K_{s}"] for s in scales}
+    loss, aux = losses.total_loss(
+        {s: disps[s] for s in scales},
+        colors,
+        poses,
+        Ks,
+        key,
+        loss_config(cfg),
+        automask_on=automask_on,
+    )
+    aux = dict(aux)
+    if cfg.dgc_loss_weight > 0:
+        log_s = params["metric"]["log_s"] if cfg.learns_metric_scale else None
+        l_dgc = dgc_loss_term(cfg, disps[0], batch["K_0"], log_s)
+        aux["dgc_loss"] = l_dgc
+        loss = loss + cfg.dgc_loss_weight * l_dgc
+    aux["disp_0"] = disps[0]
+    return loss, (aux, new_stats)
+
+
+def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
+    """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
+    grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
+    automask_on = None
+    warmup = nets.cfg.resolved_automask_warmup_steps
+    if warmup > 0 and not nets.cfg.disable_automasking:
+        automask_on = state.step >= warmup
+    (loss, (aux, new_stats)), grads = grad_fn(
+        state.params, state.batch_stats, batch, key, True, automask_on
+    )
+    finite = jnp.isfinite(loss) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
+    )
+    if (
+        nets.cfg.pose_warmup_steps > 0
+    ):  # depth frozen: zero gradients (Adam's moments stay 0), old stats
+        frozen = state.step < nets.cfg.pose_warmup_steps
+        grads = {
+            **grads,
+            "depth": jax.tree_util.tree_map(lambda g: jnp.where(frozen, 0.0, g), grads["depth"]),
+        }
+        new_stats = {
+            **new_stats,
+            "depth": jax.tree_util.tree_map(
+                lambda new, old: jnp.where(frozen, old, new),
+                new_stats["depth"],
+                state.batch_stats["depth"],
+            ),
+        }
+
+    def apply(_):
+        updates, new_opt = tx.update(grads, state.opt_state, state.params)
+        if nets.cfg.pose_warmup_steps > 0:  # the depth's Adam count starts after the warm-up
+            new_opt = hold_depth_optimizer(new_opt, state.opt_state, frozen)
+        return jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates), new_stats, new_opt
+
+    def skip(_):
+        return state.params, state.batch_stats, state.opt_state
+
+    # A branch rather than a select over the whole state: the Adam update only runs when finite.
+    params, stats, opt_state = jax.lax.cond(finite, apply, skip, None)
+    new_state = state.replace(
+        step=state.step + 1, params=params, batch_stats=stats, opt_state=opt_state
+    )
+    metrics = {
+        "loss": loss,
+        "finite": finite,
+        "per_scale": aux["per_scale"],
+        "photometric": aux["photometric"],
+        "smoothness": aux["smoothness"],
+    }
+    if "dgc_loss" in aux:
+        metrics["dgc_loss"] = aux["dgc_loss"]
+    if "metric" in state.params:
+        metrics["metric_scale"] = jnp.exp(state.params["metric"]["log_s"])
+    return new_state, metrics
+
+
+def eval_step(state: TrainState, batch: dict, key, *, nets: Networks):
+    """Validation loss and scale-0 disparity with BatchNorm in inference mode."""
+    loss, (aux, _) = objective(nets, state.params, state.batch_stats, batch, key, train=False)
+    out = {"loss": loss, "disp_0": aux["disp_0"]}
+    if "automask" in aux:
+        out["automask"] = aux["automask"]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+def make_mesh(devices=None) -> Mesh:
+    """1-D data-parallel mesh over ``devices`` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def device_batch(batch: dict) -> dict:
+    """The arrays the step consumes (images, intrinsics, stereo pose), as float32."""
+    return {
+        k: np.asarray(v, np.float32) for k, v in batch.items() if k.startswith(DEVICE_KEYS_PREFIX)
+    }
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Per-process numpy batch -> global arrays sharded over the mesh's 'data' axis."""
+    sharding = NamedSharding(mesh, P("data"))
+    return {
+        k: jax.make_array_from_process_local_data(sharding, v)
+        for k, v in device_batch(batch).items()
+    }
+
+
+def compile_train_step(nets: Networks, tx, mesh: Mesh):
+    """jit of ``train_step`` with the state donated, state replicated and batch sharded."""
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    fn = functools.partial(train_step, nets=nets, tx=tx)
+    return jax.jit(
+        fn, in_shardings=(repl, data, repl), out_shardings=(repl, repl), donate_argnums=0
+    )
+
+
+def compile_eval_step(nets: Networks, mesh: Mesh):
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    fn = functools.partial(eval_step, nets=nets)
+    return jax.jit(fn, in_shardings=(repl, data, repl))
+
+
+def replicate(tree, mesh: Mesh):
+    """Place a host pytree on every device of the mesh (fully replicated)."""
+    repl = NamedSharding(mesh, P())
+    return jax.tree_util.tree_map(
+        lambda a: jax.make_array_from_callback(np.shape(a), repl, lambda idx: np.asarray(a)[idx]),
+        tree,
+    )

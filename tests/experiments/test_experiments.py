@@ -1,0 +1,278 @@
+"""The paper's experiment scripts on a tiny synthetic set, with near-exact depth as the prediction."""
+
+import csv
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+
+import fig_ground_ratio  # noqa: E402
+import paper_eval  # noqa: E402
+import table_dgc_better  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def syn(tmp_path_factory):
+    """2 drives x 8 frames at 64x192; test = the last drive. Prediction = exact depth x c_i, with a
+    vertical tilt on odd frames (so DGC's scale is off there) and sky far away."""
+    from dnet_jax.data import synthetic
+
+    root = tmp_path_factory.mktemp("syn")
+    synthetic.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
+    lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
+    truth = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1]))["depth"] for ln in lines]
+    rng = np.random.default_rng(0)
+    c = rng.uniform(0.2, 5.0, len(truth))
+    v = np.arange(64, dtype=np.float64)[:, None] / 63.0
+    disps = []
+    for i, d in enumerate(truth):
+        tilt = 1.0 + (0.3 * rng.uniform(0.2, 1.0) * (v - 0.5) if i % 2 else 0.0)
+        pred = np.where(d > 0, d * c[i] * tilt, 1e3)
+        disps.append(1.0 / pred)
+    path = root / "disps.npy"
+    np.save(path, np.stack(disps).astype(np.float32))
+    return {"root": root, "disps": path, "n": len(lines), "scale": c}
+
+
+def _rows(csv_path):
+    with open(csv_path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_dgc_method_robust_reaches_the_scripts(syn, tmp_path):
+    """``--dgc_method robust`` goes through the scripts' shared flags to ``evaluate``: on the
+    untilted frames (exact depth × c) with road in view its scale is the prediction's 1/c."""
+    p = paper_eval.argparse.ArgumentParser()
+    paper_eval.add_split_args(p, tmp_path)
+    args = p.parse_args(["--data_path", str(syn["root"]), "--dgc_method", "robust", "--quiet"])
+    split = paper_eval.Split.from_args(args)
+    assert split.dgc_method == "robust" and "robust DGC" in split.describe()
+    res = paper_eval.score(split, syn["disps"], "dgc", tmp_path / "robust")
+    rows = _rows(res["csv"])
+    ratio = np.array([float(r["ground_ratio"]) for r in rows])
+    scale = np.array([float(r["dgc_scale"]) if r["dgc_scale"] else np.nan for r in rows])
+    good = (np.arange(len(rows)) % 2 == 0) & (ratio > 0.05)
+    assert good.sum() >= 2
+    np.testing.assert_allclose(scale[good], 1.0 / syn["scale"][good], rtol=0.01)
+
+
+def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path, capsys):
+    out = tmp_path / "fig"
+    rc = fig_ground_ratio.main(
+        [
+            "--data_path",
+            str(syn["root"]),
+            "--ext_disp_to_eval",
+            str(syn["disps"]),
+            "--out_dir",
+            str(out),
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    assert "Wrote" in capsys.readouterr().out
+    png = out / "fig_ground_ratio.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    summary = json.loads((out / "fig_ground_ratio.json").read_text())
+    rows = _rows(summary["per_frame_csv"])
+    assert len(rows) == syn["n"]
+
+    # recompute the bins from the CSV, independently: bin index by searchsorted, median by statistics
+    ratio = np.array([float(r["ground_ratio"]) for r in rows])
+    err = [
+        abs(float(r["dgc_scale"]) - float(r["gt_scale"])) / float(r["gt_scale"])
+        if r["dgc_scale"]
+        else None
+        for r in rows
+    ]
+    edges = [summary["bins"][0]["lo"]] + [b["hi"] for b in summary["bins"]]
+    assert edges[1] == pytest.approx(0.0103)
+    idx = np.minimum(np.searchsorted(edges, ratio, side="right") - 1, len(edges) - 2)
+    assert sum(b["n"] for b in summary["bins"]) == len(rows)
+    for k, b in enumerate(summary["bins"]):
+        mine = [e for e, i in zip(err, idx) if i == k]
+        valid = [e for e in mine if e is not None]
+        assert b["n"] == len(mine) and b["n_valid"] == len(valid), (k, b)
+        if valid:
+            assert b["median_abs_scale_error"] == pytest.approx(statistics.median(valid), rel=1e-9)
+        else:
+            assert b["median_abs_scale_error"] is None
+    above = [e for e, r in zip(err, ratio) if r > 0.0103 and e is not None]
+    assert summary["above_threshold"]["median_abs_scale_error"] == pytest.approx(
+        statistics.median(above), rel=1e-9
+    )
+
+    # and the numbers mean something: the GT scale is the prediction's 1/c, and DGC is right on
+    # untilted frames with enough ground, wrong on the tilted ones
+    gt_scale = np.array([float(r["gt_scale"]) for r in rows])
+    np.testing.assert_allclose(gt_scale[::2], 1.0 / syn["scale"][::2], rtol=1e-3)
+    e = np.array([np.nan if x is None else x for x in err])
+    good = (np.arange(len(rows)) % 2 == 0) & (ratio > 0.0103)
+    assert good.sum() >= 2 and np.all(e[good] < 0.01), e
+    assert np.nanmax(e[1::2]) > 0.02
+
+
+def test_dgc_better_fractions_match_per_frame_csvs(syn, tmp_path):
+    out = tmp_path / "better"
+    assert (
+        table_dgc_better.main(
+            [
+                "--data_path",
+                str(syn["root"]),
+                "--ext_disp_to_eval",
+                str(syn["disps"]),
+                "--out_dir",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    summary = json.loads((out / "table_dgc_better.json").read_text())
+    gt = _rows(summary["ours"]["GT"]["per_frame_csv"])
+    dgc = _rows(summary["ours"]["DGC"]["per_frame_csv"])
+    for m, lower in (("abs_rel", True), ("rmse", True), ("a1", False)):
+        wins = sum(
+            (float(d[m]) < float(g[m])) if lower else (float(d[m]) > float(g[m]))
+            for g, d in zip(gt, dgc)
+        )
+        got = summary["ours"]["all_frames"][m]
+        assert got["better"] == wins and got["n"] == len(gt)
+        assert got["fraction"] == pytest.approx(wins / len(gt))
+    assert summary["paper"]["fraction"]["abs_rel"] == 0.452
+
+
+def test_fractions_count_ties_apart():
+    g = [{m: 1.0 for m in table_dgc_better.PT.METRICS} for _ in range(4)]
+    d = [dict(r) for r in g]
+    d[0]["abs_rel"], d[1]["abs_rel"], d[2]["abs_rel"] = 0.5, 2.0, float("nan")
+    d[0]["a1"] = 1.5
+    f = table_dgc_better.dgc_better_fractions(g, d)
+    assert f["abs_rel"] == {"fraction": 1 / 3, "better": 1, "ties": 1, "worse": 1, "n": 3}
+    assert f["a1"]["better"] == 1 and f["a1"]["ties"] == 3
+
+
+def test_bad_inputs_one_line_exit_2(syn, tmp_path, capsys):
+    rc = paper_eval.run_script(
+        fig_ground_ratio.main,
+        ["--data_path", str(syn["root"]), "--bins", "0.5,0.1", "--out_dir", str(tmp_path)],
+    )
+    assert rc == 2 and "--bins" in capsys.readouterr().err
+    rc = paper_eval.run_script(
+        fig_ground_ratio.main,
+        ["--load_weights_folder", str(tmp_path / "none"), "--out_dir", str(tmp_path)],
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "none does not exist" in err and len(err.strip().splitlines()) == 1
+
+
+def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
+    import table_absolute
+    import table_object
+    from dnet_jax.data import synthetic
+
+    out = tmp_path / "abs"
+    assert (
+        table_absolute.main(
+            [
+                "--data_path",
+                str(syn["root"]),
+                "--ext_disp_to_eval",
+                str(syn["disps"]),
+                "--out_dir",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    res = json.loads((out / "table_absolute.json").read_text())
+    gt_rows = _rows(res["ours"]["GT"]["per_frame_csv"])
+    assert res["ours"]["GT"]["metrics"]["abs_rel"] == pytest.approx(
+        np.mean([float(r["abs_rel"]) for r in gt_rows])
+    )
+    assert (
+        max(float(r["abs_rel"]) for r in gt_rows[::2]) < 1e-3
+    )  # untilted frames: exact up to scale
+    assert res["paper"]["DNet (DGC)"]["abs_rel"] == 0.118 and res["synthetic"] is True
+    dgc_rows = _rows(res["ours"]["DGC"]["per_frame_csv"])
+    sel = [float(r["abs_rel"]) for r in dgc_rows if float(r["ground_ratio"]) > 0.0103]
+    assert res["ours"]["DGC_ground_over_threshold"]["n"] == len(sel)
+    assert res["ours"]["DGC_ground_over_threshold"]["abs_rel"] == pytest.approx(np.mean(sel))
+
+    # object table: the "baseline" disparities differ from the "dcp" ones only outside the car masks
+    lines = (syn["root"] / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
+    masks = np.stack(
+        [
+            synthetic.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
+            for ln in lines
+        ]
+    )
+    assert masks.any()
+    good = np.load(syn["disps"])
+    bad = np.where(
+        masks, good, good * np.random.default_rng(1).uniform(0.5, 2.0, good.shape)
+    ).astype(np.float32)
+    np.save(tmp_path / "bad.npy", bad)
+    out = tmp_path / "obj"
+    assert (
+        table_object.main(
+            [
+                "--data_path",
+                str(syn["root"]),
+                "--baseline_ext_disp",
+                str(tmp_path / "bad.npy"),
+                "--dcp_ext_disp",
+                str(syn["disps"]),
+                "--out_dir",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    obj = json.loads((out / "table_object.json").read_text())
+    assert obj["object_only"] is True
+    b, d = obj["ours"]["baseline"]["metrics"], obj["ours"]["dcp"]["metrics"]
+    per = _rows(obj["ours"]["dcp"]["per_frame_csv"])
+    assert all(int(r["num_pixels"]) <= int(m.sum()) for r, m in zip(per, masks))
+    scored = [r for r in per[::2] if int(r["num_pixels"]) > 0]  # untilted frames with a car in view
+    assert scored and max(float(r["abs_rel"]) for r in scored) < 1e-3
+    # the baseline's scale is the frame's, which the corruption outside the masks moves
+    assert b["abs_rel"] > 3 * d["abs_rel"]
+    gain = obj["ours"]["dcp_improvement"]["abs_rel"]
+    assert gain == pytest.approx((b["abs_rel"] - d["abs_rel"]) / b["abs_rel"])
+    assert obj["paper"]["dcp_improvement"]["abs_rel"] == pytest.approx((0.227 - 0.202) / 0.227)
+
+
+def test_table_object_on_kitti_needs_masks(tmp_path, capsys):
+    import table_object
+
+    rc = paper_eval.run_script(
+        table_object.main, ["--eval_split", "eigen", "--data_path", str(tmp_path)]
+    )
+    assert rc == 2 and "--object_mask_dir" in capsys.readouterr().err
+
+
+def test_speed_table_reports_absent_or_failing_benchmarks(tmp_path, monkeypatch):
+    import table_speed
+
+    assert "not available" in table_speed.call_benchmark("no_such_benchmark_module", [])["error"]
+    (tmp_path / "fake_bench_ok.py").write_text(
+        "import json\ndef main(argv):\n    print('warming up')\n"
+        "    print(json.dumps({'argv': argv, 'latency_ms': {'1': 3.5}}))\n"
+        "    return 0\n"
+    )
+    (tmp_path / "fake_bench_bad.py").write_text("def main(argv):\n    raise RuntimeError('boom')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert table_speed.call_benchmark("fake_bench_ok", ["--x", "1"]) == {
+        "argv": ["--x", "1"],
+        "latency_ms": {"1": 3.5},
+    }
+    assert "RuntimeError: boom" in table_speed.call_benchmark("fake_bench_bad", [])["error"]
