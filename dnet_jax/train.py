@@ -505,7 +505,9 @@ def main(argv=None) -> int:
         cfg = Config.from_args(argv)
         summary = run(cfg)
         if cfg.preset == "quickstart":
-            from dnet_jax.training import quickstart  # evaluation and matplotlib: only for this preset
+            from dnet_jax.training import (
+                quickstart,
+            )  # evaluation and matplotlib: only for this preset
 
             summary["quickstart"] = quickstart.report(cfg)
     except (ConfigError, TrainError) as e:
