@@ -240,7 +240,7 @@ def depth_inference(
 
     nets, variables = depth_model(precision=precision)
     variables = jax.device_put(variables)
-    fwd = jax.jit(lambda v, x: nets.depth(v, x, train=False))
+    fwd = jax.jit(lambda v, x: nets.depth(v, x))
     rng = np.random.default_rng(0)
     out = {
         "height": height,

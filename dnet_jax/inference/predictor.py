@@ -26,7 +26,7 @@ import numpy as np
 
 from dnet_jax import dgc
 from dnet_jax.geometry import disp_to_depth
-from dnet_jax.models import DepthNet
+from dnet_jax.models import DepthNet, depth_forward
 
 
 def check_size(height: int, width: int) -> None:
@@ -95,7 +95,7 @@ class Predictor:
 
     def _relative_impl(self, variables, images):
         self.traces += 1
-        disps, _ = self.net.apply(variables, images, train=False)
+        disps, _ = depth_forward(self.net, variables, images)
         disp = disps[0]
         return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]
 

@@ -29,7 +29,14 @@ import jax.numpy as jnp
 
 from dnet_jax.config import Config
 from dnet_jax.geometry import transformation_from_parameters
-from dnet_jax.models import DepthDecoder, PoseNet, ResnetEncoder, num_ch_enc
+from dnet_jax.models import (
+    DepthDecoder,
+    DepthNet,
+    PoseNet,
+    ResnetEncoder,
+    depth_forward,
+    num_ch_enc,
+)
 
 
 class Networks:
@@ -39,6 +46,7 @@ class Networks:
         self.cfg = cfg
         self.encoder = ResnetEncoder(cfg.num_layers, 1)
         self.decoder = DepthDecoder(num_ch_enc(cfg.num_layers), cfg.dcp)
+        self.depth_net = DepthNet(cfg.num_layers, cfg.dcp)  # encoder + decoder, for inference
         self.temporal = tuple(f for f in cfg.frame_ids if f != 0)
         self.pose = None
         if self.temporal:
@@ -102,12 +110,13 @@ class Networks:
         aa, t = self.pose.apply(v, inputs, train=train)
         return aa, t * gain if gain != 1 else t, stats["pose"]
 
-    def depth(self, variables, image, train: bool = False):
-        """Disparities only: image (B,H,W,3) in [0,1] -> tuple of 4 (B,H/2^s,W/2^s,1) float32."""
-        params, stats = variables["params"], variables["batch_stats"]
-        feats, _ = self._encode(params, stats, image.astype(self.compute_dtype), train)
-        disps = self.decoder.apply({"params": self._cast(params["depth"]["decoder"])}, feats)
-        return tuple(d.astype(jnp.float32) for d in disps)
+    def depth(self, variables, image):
+        """Disparities only (eval mode): image (B,H,W,3) in [0,1] -> 4 × (B,H/2^s,W/2^s,1) f32."""
+        v = {
+            "params": variables["params"]["depth"],
+            "batch_stats": variables["batch_stats"]["depth"],
+        }
+        return depth_forward(self.depth_net, v, image, self.compute_dtype)[0]
 
     def forward(self, params, stats, batch, train: bool):
         """Whole-model forward pass.
