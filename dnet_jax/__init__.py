@@ -12,26 +12,16 @@ Public API (imported lazily, so ``dnet_jax.data`` stays free of JAX):
 
 from __future__ import annotations
 
-import importlib
+from dnet_jax.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
-_LAZY = {
-    "make_predictor": "inference.predictor",
-    "Predictor": "inference.predictor",
-    "export_predictor": "inference.exported",
-    "load_exported": "inference.exported",
-    "dgc_scale": "dgc",
-    "dgc_scale_loss": "dgc",
-    "DGCResult": "dgc",
-    "load_weights": "weights.store",
-    "save_weights": "weights.store",
-}
-
-__all__ = sorted(_LAZY)
-
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module 'dnet_jax' has no attribute {name!r}")
+__all__, __getattr__ = lazy_exports(
+    __name__,
+    {
+        "inference.predictor": ("make_predictor", "Predictor"),
+        "inference.exported": ("export_predictor", "load_exported"),
+        "dgc": ("dgc_scale", "dgc_scale_loss", "DGCResult"),
+        "weights.store": ("load_weights", "save_weights"),
+    },
+)

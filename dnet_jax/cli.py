@@ -1,11 +1,12 @@
-"""Command-line plumbing shared by the evaluation entry points: a parser whose usage errors are
-one line (exit 2), built from the fields of a config dataclass."""
+"""Command-line plumbing the entry points share: a parser whose usage errors are one line
+(exit 2), built from the fields of a config dataclass, and one-line runtime errors (exit 2)."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import sys
+from collections.abc import Callable
 
 
 def help_text(text: str) -> str:
@@ -41,3 +42,16 @@ def parser_from_dataclass(
                 choices=choices.get(f.name),
             )
     return p
+
+
+def run_or_exit_2(
+    fn: Callable[[], int | None], errors=(ValueError, OSError), prog: str | None = None
+) -> int:
+    """``fn()``'s exit status (None → 0); an exception of ``errors`` is printed as the one line
+    ``[<prog>: ]error: <its first line>`` on stderr, with no traceback, and gives status 2."""
+    try:
+        return fn() or 0
+    except errors as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"{prog}: error: {msg}" if prog else f"error: {msg}", file=sys.stderr)
+        return 2

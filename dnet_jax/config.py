@@ -76,7 +76,7 @@ class Config:
     splits_dir: str = _f(
         "",
         "new: folder of split files (default: <data_path>/splits for synthetic, "
-        "else ./splits as fetched by `python -m dnet_jax.data.splits --download`)",
+        "else ./splits as fetched by `python -m dnet_jax.splits --download`)",
     )
     dataset: str = _f(
         "synthetic", "dataset to train on", choices=["synthetic", "kitti", "kitti_odom"]

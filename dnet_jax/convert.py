@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from dnet_jax.cli import run_or_exit_2
 from dnet_jax.weights.from_torch import load_pth_folder
 from dnet_jax.models.resnet import BLOCKS
 from dnet_jax.weights.store import save_weights
@@ -47,20 +48,19 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    try:
-        dcp = None if args.decoder is None else args.decoder == "dcp"
-        weights = load_pth_folder(args.load_weights_folder, args.num_layers, dcp)
-        save_weights(args.out, weights, overwrite=args.overwrite)
-    except (ValueError, FileNotFoundError, FileExistsError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return run_or_exit_2(lambda: _convert(args))
+
+
+def _convert(args) -> None:
+    dcp = None if args.decoder is None else args.decoder == "dcp"
+    weights = load_pth_folder(args.load_weights_folder, args.num_layers, dcp)
+    save_weights(args.out, weights, overwrite=args.overwrite)
     m = weights["meta"]
     pose = m["pose"]["pose_model_type"] if m["pose"] else "none (no pose.pth in the folder)"
     print(
         f"wrote {args.out}: ResNet-{m['num_layers']} {'DCP' if m['dcp'] else 'baseline'} decoder, "
         f"trained at {m['height']}x{m['width']} (use_stereo={m['use_stereo']}), pose: {pose}"
     )
-    return 0
 
 
 if __name__ == "__main__":

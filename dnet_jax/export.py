@@ -14,6 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from dnet_jax.cli import run_or_exit_2
 from dnet_jax.training.checkpoint import load_weights_checked
 from dnet_jax.inference.exported import export_predictor
 from dnet_jax.inference.predictor import make_predictor
@@ -39,37 +40,36 @@ def _parser():
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    try:
-        if args.batch < 0:
-            raise ValueError(f"--batch {args.batch} must be >= 0 (0: symbolic)")
-        weights = load_weights_checked(args.load_weights_folder)
-        meta = weights.get("meta", {})
-        height = args.height or meta.get("height") or 192
-        width = args.width or meta.get("width") or 640
-        predictor = make_predictor(
-            weights,
-            min_depth=args.min_depth,
-            max_depth=args.max_depth,
-            s_max_deg=args.s_max_deg,
-            dgc_method=args.dgc_method,
-        )
-        blob = export_predictor(
-            predictor,
-            args.batch or None,
-            height,
-            width,
-            metric=not args.relative_only,
-            platforms=[s.strip() for s in args.platforms.split(",") if s.strip()],
-        )
-        out = Path(args.out).expanduser()
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(blob)
-    except (ValueError, FileNotFoundError, FileExistsError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run_or_exit_2(lambda: _export(args))
+
+
+def _export(args) -> None:
+    if args.batch < 0:
+        raise ValueError(f"--batch {args.batch} must be >= 0 (0: symbolic)")
+    weights = load_weights_checked(args.load_weights_folder)
+    meta = weights.get("meta", {})
+    height = args.height or meta.get("height") or 192
+    width = args.width or meta.get("width") or 640
+    predictor = make_predictor(
+        weights,
+        min_depth=args.min_depth,
+        max_depth=args.max_depth,
+        s_max_deg=args.s_max_deg,
+        dgc_method=args.dgc_method,
+    )
+    blob = export_predictor(
+        predictor,
+        args.batch or None,
+        height,
+        width,
+        metric=not args.relative_only,
+        platforms=[s.strip() for s in args.platforms.split(",") if s.strip()],
+    )
+    out = Path(args.out).expanduser()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(blob)
     kind = "relative" if args.relative_only else f"metric ({args.dgc_method} DGC)"
     print(f"wrote {out} ({len(blob)} bytes): {kind}, {height}x{width}, platforms {args.platforms}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ Evaluation runs on the host, so the protocol functions are numpy. ``masked_error
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -131,8 +132,6 @@ def masked_errors(gt, pred, mask):
       (7,) float32 array over all masked pixels pooled (for one frame pass one frame).
       With no masked pixel the result is NaN (callers check the mask count).
     """
-    import jax.numpy as jnp
-
     mask = jnp.asarray(mask, bool)
     m = mask.astype(jnp.float32)
     n = jnp.sum(m)

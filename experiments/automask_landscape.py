@@ -1,6 +1,6 @@
 """DNet's loss near zero motion, with and without auto-masking's identity candidates.
 
-    python experiments/automask_landscape.py [--samples 32] [--disp 0.5]
+    python -m experiments.automask_landscape [--samples 32] [--disp 0.5]
 
 On ``--samples`` training triplets of the default synthetic set, at a uniform disparity (0.5 gives
 depth 0.2, as a fresh depth net does), prints the total loss for a translation of size a along
@@ -20,9 +20,10 @@ import numpy as np
 
 from dnet_jax import losses
 from dnet_jax.config import Config
-from dnet_jax.data import kitti, splits, synthetic
+from dnet_jax.data import synthetic
 from dnet_jax.geometry import disp_to_depth, transformation_from_parameters
 from dnet_jax.training.step import loss_config
+from experiments.datasets import triplets
 
 DIRECTIONS = {"forward": (0, 0, -1), "backward": (0, 0, 1), "sideways": (1, 0, 0), "up": (0, 1, 0)}
 
@@ -60,16 +61,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     cfg = Config(height=64, width=192, weights_init="scratch").validate()
     root = synthetic.ensure_dataset(cfg.resolved_data_path)
-    lines = splits.read_split(root / "splits", "synthetic", "train")
-    ds = kitti.KITTIRAWDataset(
-        str(root),
-        lines,
-        cfg.height,
-        cfg.width,
-        frame_ids=(0, -1, 1),
-        num_scales=4,
-        load_depth=False,
-    )
+    ds = triplets(root, cfg.height, cfg.width, load_depth=False)
     idx = np.random.default_rng(0).choice(len(ds), args.samples, replace=False)
     samples = [ds.get(int(i)) for i in idx]
     batch = {

@@ -1,6 +1,6 @@
 """Latency of DGC scale recovery (``dnet_jax.dgc.dgc_scale``) on the default JAX device (CPU).
 
-    python experiments/bench_dgc.py [--runs 30] [--sizes 375x1242,192x640] [--batch 1]
+    python -m experiments.bench_dgc [--runs 30] [--sizes 375x1242,192x640] [--batch 1]
 
 Prints one JSON object: per size, the median / min / p90 wall time of ``dgc_scale`` over
 ``--runs`` calls after compilation (inputs already on the device, result blocked on), the time
@@ -21,7 +21,8 @@ import sys
 import time
 
 
-from dnet_jax.bench import road_depth, timed
+from dnet_jax.benchmarks.dgc_latency import road_depth
+from dnet_jax.benchmarks.timing import timed
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:

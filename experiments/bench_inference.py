@@ -14,7 +14,7 @@ Prints one JSON object:
   jobs wall time inflates; cpu_ms / cores is then the better estimate of the unloaded latency;
 * the machine (CPU model, cores, load average) and ``XLA_FLAGS``, so numbers can be compared.
 
-Usage: ``python experiments/bench_inference.py [--load_weights_folder DIR] [--batches 1 8]``.
+Usage: ``python -m experiments.bench_inference [--load_weights_folder DIR] [--batches 1 8]``.
 Random weights are used when no folder is given (latency does not depend on the values).
 """
 
@@ -30,7 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dnet_jax.bench import cpu_model, flops_of, matmul_peak, timed
+from dnet_jax.benchmarks.machine import cpu_model, matmul_peak
+from dnet_jax.benchmarks.timing import timed
+from dnet_jax.benchmarks.xla_analysis import flops_of
 
 REFERENCE_PYTORCH_MS = (
     224.0  # reference PyTorch DNet, batch 1, 192x640, this 2-core CPU (measured 2026-12-13)
@@ -39,7 +41,7 @@ TARGET_MS = 93.0
 
 
 def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
-    """Best f32 (n×n)@(n×n) rate over ``repeats`` runs, GFLOP/s (``dnet_jax.bench.matmul_peak``)."""
+    """Best f32 (n×n)@(n×n) rate over ``repeats`` runs, GFLOP/s (``machine.matmul_peak``)."""
     return matmul_peak(n, repeats)["peak_gflops"]
 
 

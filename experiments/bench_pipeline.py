@@ -1,12 +1,12 @@
 """Input-pipeline throughput: samples/s at 192x640, frames (0, -1, 1), 4 scales, training augmentation.
 
-    python experiments/bench_pipeline.py [--workers 2 4 8 16] [--batches 20]
+    python -m experiments.bench_pipeline [--workers 2 4 8 16] [--batches 20]
         [--data_path KITTI --split eigen_zhou --splits_dir DIR] [--load_depth]
 
 Without ``--data_path`` it generates (once, cached) a synthetic drive at KITTI's native
 375x1242 so decoding and resizing cost what they cost on KITTI jpgs. The measuring functions live
-in ``dnet_jax.bench`` (one place); this script keeps its CLI. Prints one JSON object: samples/s per
-worker count (threads) and the single-thread CPU milliseconds per sample
+in ``dnet_jax.benchmarks.input_pipeline`` (one place); this script keeps its CLI. Prints one
+JSON object: samples/s per worker count (threads) and the single-thread CPU milliseconds per sample
 (``1000 / cpu_ms_per_sample`` samples/s per core is the ceiling for perfect thread scaling).
 """
 
@@ -18,10 +18,10 @@ import os
 import sys
 from pathlib import Path
 
-from dnet_jax.bench import cpu_ms_per_sample, loader_samples_per_s
-from dnet_jax.data.kitti import KITTIRAWDataset
+from dnet_jax.benchmarks.input_pipeline import cpu_ms_per_sample, loader_samples_per_s
 from dnet_jax.data.splits import read_split
 from dnet_jax.data.synthetic import ensure_dataset
+from experiments.datasets import triplets
 
 
 def measure(ds, batch_size: int, workers: int, batches: int, warmup: int = 2) -> float:
@@ -49,20 +49,17 @@ def main(argv=None) -> int:
     )
     a = ap.parse_args(argv)
     if a.data_path is None:
-        root = ensure_dataset(a.cache, drives=2, frames=20, height=375, width=1242, seed=0)
-        lines = read_split(root / "splits", "synthetic", "train")
-        data, source = root, "synthetic 375x1242 jpg"
+        data = ensure_dataset(a.cache, drives=2, frames=20, height=375, width=1242, seed=0)
+        lines, source = None, "synthetic 375x1242 jpg"  # its train split
     else:
         data = Path(a.data_path)
         lines = read_split(a.splits_dir or data / "splits", a.split, "train")
         source = f"KITTI {a.split}"
-    ds = KITTIRAWDataset(
+    ds = triplets(
         data,
-        lines,
         a.height,
         a.width,
-        frame_ids=(0, -1, 1),
-        num_scales=4,
+        lines,
         is_train=True,
         img_ext=".png" if a.png else ".jpg",
         load_depth=a.load_depth,

@@ -1,6 +1,6 @@
 """DGC's paper method against the robust ground plane on closed-form road scenes (JSON).
 
-    python experiments/dgc_robust_scenes.py [--random 50] [--out FILE]
+    python -m experiments.dgc_robust_scenes [--random 50] [--out FILE]
 
 Scenes (``dnet_jax.data.planar_scene``) at 375x1242 with KITTI's K, the depth divided by an
 unknown scale: the four of the paper-method study (level road 1 % noise; pitch 2° roll 1.5°

@@ -1,6 +1,6 @@
 """Why does monocular training from scratch collapse? Train and measure the pose, mask and depth.
 
-    python experiments/diagnose_mono.py --steps 456 --every 38 --seed 0 [--drives_exclude_jam]
+    python -m experiments.diagnose_mono --steps 456 --every 38 --seed 0 [--drives_exclude_jam]
         [--out experiments/results/diagnose/seed0.jsonl] [--weights_out DIR] [--no_grad_share]
         [any train flag: --automask_warmup_steps 0 --disable_automasking --batch_size 12 ...]
 
@@ -32,9 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dnet_jax import losses, train
+from dnet_jax import losses
+from dnet_jax.training import loop, start
+from dnet_jax.training.export import export_weights
 from dnet_jax.config import Config
-from dnet_jax.data import kitti, splits, synthetic
+from dnet_jax.data import splits, synthetic
 from dnet_jax.data.pipeline import Loader
 from dnet_jax.models.networks import Networks
 from dnet_jax.training.state import create_state, make_optimizer
@@ -46,6 +48,7 @@ from dnet_jax.training.step import (
     replicate,
     shard_batch,
 )
+from experiments.datasets import depth_frames
 
 PROBE = 32
 
@@ -116,18 +119,9 @@ def main(argv=None) -> int:
     cfg = cfg.replace(
         splits_dir=str(_filtered_splits(root, args.drives_exclude_jam, tmp)), log_dir=str(tmp)
     ).validate()
-    train_set, _ = train.build_datasets(cfg)
+    train_set, _ = start.build_datasets(cfg)
     test_lines = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")
-    test_set = kitti.KITTIRAWDataset(
-        str(root),
-        test_lines,
-        cfg.height,
-        cfg.width,
-        frame_ids=(0,),
-        num_scales=4,
-        is_train=False,
-        load_depth=True,
-    )
+    test_set = depth_frames(root, test_lines, cfg.height, cfg.width, num_scales=4)
     rng = np.random.default_rng(123)
     probe_idx = rng.choice(len(train_set), PROBE, replace=False)
     probe = [train_set.get(int(i)) for i in probe_idx]
@@ -157,7 +151,7 @@ def main(argv=None) -> int:
             ),
         )
     mesh = make_mesh()
-    variables = train.initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed))
+    variables = start.initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed))
     state = replicate(create_state(variables, tx, cfg.seed), mesh)
     step_fn = compile_train_step(nets, tx, mesh)
     lcfg = loss_config(cfg)
@@ -200,7 +194,7 @@ def main(argv=None) -> int:
                 for i in range(0, len(test_imgs), 8)
             ]
         )
-        val = train.validation_metrics(d, test_gt, cfg)
+        val = loop.validation_metrics(d, test_gt, cfg)
         gb = device_batch({k: v[: cfg.batch_size] for k, v in pb.items()})
         gnorm = {s: (0.0, 0.0) for s in cfg.scales}
         for i, s in enumerate(() if args.no_grad_share else cfg.scales):
@@ -274,9 +268,9 @@ def main(argv=None) -> int:
                     break
             epoch += 1
     if args.weights_out is not None:
-        from dnet_jax import evaluate as ev
+        from dnet_jax.evaluation import depth as ev
 
-        train.export_weights(cfg, state, args.weights_out)
+        export_weights(cfg, state, args.weights_out)
         final = {}
         for scaling in ("gt", "dgc"):
             res = ev.evaluate(

@@ -1,6 +1,6 @@
 """Robustness of DGC against visible ground (the paper's figure): ground-point ratio vs (DGC − GT)/GT.
 
-    python experiments/fig_ground_ratio.py [--load_weights_folder W | --ext_disp_to_eval D.npy]
+    python -m experiments.fig_ground_ratio [--load_weights_folder W | --ext_disp_to_eval D.npy]
         [--data_path KITTI --eval_split eigen --splits_dir splits] [--out_dir DIR] [--bins 0,0.0103,…]
 
 Per frame (from ``dnet_jax.evaluate --scaling dgc``'s ``per_frame.csv``): the DGC ground-point
@@ -20,9 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import paper_eval as PE  # noqa: E402
-import paper_tables as PT  # noqa: E402
+from experiments import paper_eval as PE
+from experiments import paper_tables as PT
 
 NAME = "fig_ground_ratio"
 DEFAULT_BINS = (0.0, PT.GROUND_RATIO_THRESHOLD, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
@@ -98,16 +97,8 @@ def plot(ratio: np.ndarray, err: np.ndarray, path: Path, title: str, threshold: 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    PE.add_split_args(p, PE.results_dir(NAME))
-    p.add_argument(
-        "--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})"
-    )
-    p.add_argument(
-        "--ext_disp_to_eval",
-        default="",
-        help="score these (N, h, w) disparities instead of a model",
-    )
+    p = PE.script_parser(NAME, __doc__.splitlines()[0])
+    PE.add_model_args(p)
     p.add_argument(
         "--bins",
         default=",".join(str(b) for b in DEFAULT_BINS),
@@ -119,35 +110,27 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     edges = parse_bins(args.bins)
-    split = PE.Split.from_args(args)
-    model = PE.resolve_model(
-        args.load_weights_folder,
-        PE.DEFAULT_WEIGHTS,
-        dcp=True,
-        label="dnet",
-        ext_disp=args.ext_disp_to_eval,
-    )
-    res = PE.run_model(split, model, ("dgc",), args.out_dir)["dgc"]
+    split, model, res = PE.run_dnet(args, ("dgc",), report_dgc=True)
+    res = res["dgc"]
     rows = PE.read_per_frame(res["csv"])
     ratio, err = scale_errors(rows)
     thr = PT.GROUND_RATIO_THRESHOLD
     png = plot(ratio, err, args.out_dir / f"{NAME}.png", f"DGC robustness: {split.describe()}", thr)
-    out = {
-        "script": NAME,
-        "data": split.describe(),
-        "synthetic": split.is_synthetic,
-        "model": model.source,
-        "threshold": thr,
-        "bin_rule": "[lo, hi), last bin [lo, hi]; error = (dgc_scale - gt_scale) / gt_scale",
-        "bins": binned_summary(ratio, err, edges),
-        "above_threshold": _stats(err[ratio > thr]),
-        "at_or_below_threshold": _stats(err[ratio <= thr]),
-        "all": _stats(err),
-        "per_frame_csv": res["csv"],
-        "png": png,
-        "evaluation": PE.summary(res),
-        "paper": f"{PT.PAPER_DATA}: DGC comparable to GT scaling above {thr:.2%} ground points (figure only)",
-    }
+    out = PE.record(
+        NAME,
+        split,
+        model,
+        threshold=thr,
+        bin_rule="[lo, hi), last bin [lo, hi]; error = (dgc_scale - gt_scale) / gt_scale",
+        bins=binned_summary(ratio, err, edges),
+        above_threshold=_stats(err[ratio > thr]),
+        at_or_below_threshold=_stats(err[ratio <= thr]),
+        all=_stats(err),
+        per_frame_csv=res["csv"],
+        png=png,
+        evaluation=PE.summary(res),
+        paper=f"{PT.PAPER_DATA}: DGC comparable to GT scaling above {thr:.2%} ground points (figure only)",
+    )
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
     print(f"Ground ratio vs DGC scale error on the {split.describe()} ({len(rows)} frames)")
     print(

@@ -1,6 +1,6 @@
 """Does it learn? Train from scratch on the synthetic train drives, evaluate on the held-out drive.
 
-    python experiments/learn_synthetic.py [--steps 600 --height 64 --width 192 --batch_size 4]
+    python -m experiments.learn_synthetic [--steps 600 --height 64 --width 192 --batch_size 4]
         [--learning_rate 1e-4 --lr_drop 0.75] [--use_stereo]
         [--dgc_loss_weight 0.1] [--also_baseline] [--out_dir experiments/results/learn_synthetic]
 
@@ -20,7 +20,6 @@ where the other experiments look for them.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import sys
@@ -30,9 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dnet_jax import evaluate as ev
-from dnet_jax import train
+from dnet_jax.evaluation import depth as ev
+from dnet_jax.training.loop import run as train_run
 from dnet_jax.config import DEFAULT_DATA_ROOT, Config
+from dnet_jax.data import splits, synthetic
+from experiments import paper_eval as PE
 
 KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
@@ -100,35 +101,22 @@ def _train_stage(
 ) -> dict:
     cfg = Config(
         data_path=str(args.data_path),
-        height=args.height,
-        width=args.width,
-        batch_size=args.batch_size,
         steps=steps,
         weights_init="scratch",
-        learning_rate=args.learning_rate,
         log_dir=str(out / "runs"),
         model_name=name,
         log_frequency=max(steps // 4, 1),
         save_step_frequency=max(steps // 4, 1),
-        num_workers=args.num_workers,
-        seed=args.seed,
         baseline_multiscale=baseline,
         dgc_loss_weight=dgc_loss_weight,
-        no_progress=args.no_progress,
         use_stereo=use_stereo,
         load_weights_folder=str(load_weights_folder or ""),
         pose_warmup_steps=pose_warmup_steps,
-        dgc_loss_s_max_deg=args.dgc_loss_s_max_deg,
-        dgc_loss_scale_only=args.dgc_loss_scale_only,
-        dgc_loss_target=args.dgc_loss_target,
-        dgc_loss_method=args.dgc_loss_method,
-        metric_scale_lr=args.metric_scale_lr,
-        pose_translation_gain=args.pose_translation_gain,
-        dgc_loss_min_ground_ratio=args.dgc_loss_min_ground_ratio,
         scheduler_step_size=_lr_drop_epoch(args, steps),
+        **{k: getattr(args, k) for k in TRAIN_FLAGS},
     ).validate()
     t0 = time.time()
-    summary = train.run(cfg)
+    summary = train_run(cfg)
     wall = time.time() - t0
     dest = out / dest_name
     if dest.exists():
@@ -147,8 +135,6 @@ def _train_stage(
 def _lr_drop_epoch(args, steps: int) -> int:
     """Monodepth2's schedule shape: lr ×0.1 after 15 of 20 epochs, i.e. at ``--lr_drop`` (0.75) of
     the step budget, in epochs of the train split (``--lr_drop 1`` keeps the rate constant)."""
-    from dnet_jax.data import splits
-
     n = len(splits.read_split(Path(args.data_path) / "splits", "synthetic", "train"))
     steps_per_epoch = max(n // args.batch_size, 1)
     return (
@@ -188,24 +174,21 @@ def _eval(
 
 
 def _per_frame_rows(eval_dir: Path) -> list[dict]:
-    """The rows of an evaluation's per_frame.csv."""
-    with open(eval_dir / "per_frame.csv", newline="") as f:
-        return list(csv.DictReader(f))
+    """The rows of an evaluation's per_frame.csv, numbers as float."""
+    return PE.read_per_frame(eval_dir / "per_frame.csv")
 
 
 def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> dict:
     """Mean abs_rel (median- and DGC-scaled) over the test frames whose *true* ground-pixel ratio is
     at least ``min_ratio``, and over the rest: DGC assumes visible ground, and a traffic jam frame
     (a truck filling the view) has none. Read back from the evaluations' per_frame.csv."""
-    from dnet_jax.data import synthetic
-
     out = {"min_true_ground_ratio": min_ratio}
     for scaling in ("gt", "dgc"):
         rows = _per_frame_rows(args.out_dir / f"eval{tag}_{scaling}_model")
         ratio = np.array(
             [float(synthetic.load_truth(root, *r["name"].split())["ground_ratio"]) for r in rows]
         )
-        absrel = np.array([float(r["abs_rel"]) for r in rows])
+        absrel = np.array([r["abs_rel"] for r in rows])
         sel = ratio >= min_ratio
         out[scaling] = {
             "frames_with_ground": int(sel.sum()),
@@ -219,8 +202,6 @@ def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> di
 def _all_drives_split(root: Path, out: Path) -> Path:
     """A splits folder whose ``synthetic/test_files.txt`` lists every frame of every drive of
     ``root`` (for a model trained on another seed's set, all of them are held out)."""
-    from dnet_jax.data import synthetic
-
     marker = synthetic.read_marker(root)
     d = out / "synthetic"
     d.mkdir(parents=True, exist_ok=True)
@@ -235,15 +216,13 @@ def _drive_breakdown(args, root: Path, tag: str) -> dict:
     evaluations' per_frame.csv: ``gt`` median-scaled per frame, ``gt_drive`` one median scale per
     drive (the best any one-scale-per-drive method can do: it bounds how scale-consistent the
     depth is), ``dgc`` DGC per frame, ``dgc_drive`` the drive's median DGC scale."""
-    from dnet_jax.data import synthetic
-
     jam = {i["folder"]: bool(i["jam"]) for i in synthetic.read_marker(root)["drives_info"]}
     rows = {
         s: _per_frame_rows(args.out_dir / f"eval{tag}_{s}_model")
         for s in ("gt", "gt_drive", "dgc", "dgc_drive")
     }
     drive = np.array([r["name"].split()[0] for r in rows["gt"]])
-    absrel = {s: np.array([float(r["abs_rel"]) for r in rows[s]]) for s in rows}
+    absrel = {s: np.array([r["abs_rel"] for r in rows[s]]) for s in rows}
     out = {"drives": {}}
     for d in sorted(set(drive)):
         sel = drive == d
@@ -268,118 +247,119 @@ def _drive_breakdown(args, root: Path, tag: str) -> dict:
 
 def _constant(args, root: Path, tag: str) -> dict:
     """A constant-depth predictor (one disparity everywhere), median-scaled per frame."""
-    n = len(ev._readlines(Path(root) / "splits" / "synthetic" / "test_files.txt"))
+    n = len(splits.read_split(Path(root) / "splits", "synthetic", "test"))
     with tempfile.TemporaryDirectory() as tmp:
         const = Path(tmp) / "const.npy"
         np.save(const, np.full((n, args.height, args.width), 0.5, np.float32))
         return _eval(None, args, "gt", ext=const, data_path=root, tag=tag)
 
 
-def main(argv=None) -> int:
+SEE_TRAIN = "see python -m dnet_jax.train --help"
+# flags that go to the training Config as they are
+TRAIN_FLAGS = (
+    "height",
+    "width",
+    "batch_size",
+    "learning_rate",
+    "num_workers",
+    "seed",
+    "no_progress",
+    "dgc_loss_s_max_deg",
+    "dgc_loss_min_ground_ratio",
+    "pose_translation_gain",
+    "dgc_loss_scale_only",
+    "dgc_loss_target",
+    "dgc_loss_method",
+    "metric_scale_lr",
+)
+
+
+def _flag(p: argparse.ArgumentParser, name: str, default, help: str | None = None, **kw) -> None:
+    """``--name``: a store_true flag for a False default, else one value of the default's type."""
+    if default is False:
+        p.add_argument(f"--{name}", action="store_true", help=help)
+    else:
+        kw.setdefault("type", type(default))
+        p.add_argument(f"--{name}", default=default, help=help, **kw)
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data_path", type=Path, default=DEFAULT_DATA_ROOT)
-    p.add_argument(
-        "--out_dir",
-        type=Path,
-        default=Path(__file__).resolve().parent / "results" / "learn_synthetic",
+    _flag(p, "data_path", DEFAULT_DATA_ROOT, type=Path)
+    _flag(p, "out_dir", Path(__file__).resolve().parent / "results" / "learn_synthetic", type=Path)
+    _flag(p, "steps", 600)
+    _flag(p, "height", 64)
+    _flag(p, "width", 192)
+    _flag(p, "batch_size", 4)
+    _flag(p, "learning_rate", 1e-4)
+    _flag(
+        p,
+        "lr_drop",
+        0.75,
+        "fraction of --steps after which the learning rate drops ×0.1 (1 = never)",
     )
-    p.add_argument("--steps", type=int, default=600)
-    p.add_argument("--height", type=int, default=64)
-    p.add_argument("--width", type=int, default=192)
-    p.add_argument("--batch_size", type=int, default=4)
-    p.add_argument("--learning_rate", type=float, default=1e-4)
-    p.add_argument(
-        "--lr_drop",
-        type=float,
-        default=0.75,
-        help="fraction of --steps after which the learning rate drops ×0.1 (1 = never)",
+    _flag(p, "num_workers", 4)
+    _flag(p, "seed", 0)
+    _flag(p, "dgc_loss_weight", 0.0)
+    _flag(
+        p,
+        "use_stereo",
+        False,
+        "Monodepth2's M+S: the right image is one more source with the known stereo pose",
     )
-    p.add_argument("--num_workers", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dgc_loss_weight", type=float, default=0.0)
-    p.add_argument(
-        "--use_stereo",
-        action="store_true",
-        help="Monodepth2's M+S: the right image is one more source with the known stereo pose",
-    )
-    p.add_argument(
-        "--load_weights_folder",
-        type=Path,
-        default=None,
-        help="start from these weights (e.g. an M+S run's weights/, then train monocular: a "
+    _flag(
+        p,
+        "load_weights_folder",
+        None,
+        "start from these weights (e.g. an M+S run's weights/, then train monocular: a "
         "stereo warm-up). Default: from scratch",
+        type=Path,
     )
-    p.add_argument(
-        "--dgc_loss_s_max_deg",
-        type=float,
-        default=5.0,
-        help="ground-normal angle of the DGC loss's soft ground weight",
-    )
-    p.add_argument(
-        "--dgc_loss_min_ground_ratio",
-        type=float,
-        default=0.0103,
-        help="see python -m dnet_jax.train --help",
-    )
-    p.add_argument(
-        "--pose_translation_gain",
-        type=float,
-        default=1.0,
-        help="see python -m dnet_jax.train --help",
-    )
-    p.add_argument(
-        "--dgc_loss_scale_only",
-        action="store_true",
-        help="the DGC loss rescales each frame's whole depth map",
-    )
-    p.add_argument(
-        "--dgc_loss_target",
-        choices=["scale", "depth"],
-        default="scale",
-        help="what the DGC loss trains: the model's learned metric scale, or the depth net "
+    _flag(p, "dgc_loss_s_max_deg", 5.0, "ground-normal angle of the DGC loss's soft ground weight")
+    _flag(p, "dgc_loss_min_ground_ratio", 0.0103, SEE_TRAIN)
+    _flag(p, "pose_translation_gain", 1.0, SEE_TRAIN)
+    _flag(p, "dgc_loss_scale_only", False, "the DGC loss rescales each frame's whole depth map")
+    _flag(
+        p,
+        "dgc_loss_target",
+        "scale",
+        "what the DGC loss trains: the model's learned metric scale, or the depth net "
         "(see python -m dnet_jax.train --help)",
+        choices=["scale", "depth"],
     )
-    p.add_argument("--dgc_loss_method", choices=["robust", "paper"], default="robust")
-    p.add_argument("--metric_scale_lr", type=float, default=1e-2, help="learned metric scale's lr")
-    p.add_argument(
-        "--pose_warmup_steps",
-        type=int,
-        default=0,
-        help="first N steps train the pose network only (depth frozen)",
-    )
-    p.add_argument(
-        "--stereo_steps",
-        type=int,
-        default=0,
-        help="two stages in one run: N steps M+S from scratch, then --steps monocular from "
+    _flag(p, "dgc_loss_method", "robust", choices=["robust", "paper"])
+    _flag(p, "metric_scale_lr", 1e-2, "learned metric scale's lr")
+    _flag(p, "pose_warmup_steps", 0, "first N steps train the pose network only (depth frozen)")
+    _flag(
+        p,
+        "stereo_steps",
+        0,
+        "two stages in one run: N steps M+S from scratch, then --steps monocular from "
         "those weights (use with --pose_warmup_steps)",
     )
-    p.add_argument(
-        "--drives",
-        type=int,
-        default=0,
-        help="train and test on a generated set of this many drives (seed --data_seed), under "
+    _flag(
+        p,
+        "drives",
+        0,
+        "train and test on a generated set of this many drives (seed --data_seed), under "
         "~/.cache/dnet_jax/synthetic_d<N>_s<S>, instead of --data_path; the default set's "
         "test drive is then evaluated too (a held-out drive of another seed)",
     )
-    p.add_argument("--data_seed", type=int, default=1)
-    p.add_argument(
-        "--eval_only",
-        action="store_true",
-        help="no training: evaluate --load_weights_folder as the trained model",
-    )
-    p.add_argument(
-        "--also_baseline", action="store_true", help="also train the baseline decoder (ablation)"
-    )
-    p.add_argument("--no_progress", action="store_true")
+    _flag(p, "data_seed", 1)
+    _flag(p, "eval_only", False, "no training: evaluate --load_weights_folder as the trained model")
+    _flag(p, "also_baseline", False, "also train the baseline decoder (ablation)")
+    _flag(p, "no_progress", False)
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     if args.eval_only and not args.load_weights_folder:
         p.error("--eval_only needs --load_weights_folder")
     if args.drives and args.drives < 3:
         p.error(f"--drives must be at least 3 (train, val and test drives), got {args.drives}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    from dnet_jax.data import synthetic
-
     extra_sets = {}
     if args.drives:
         default_set = args.data_path

@@ -7,7 +7,7 @@ offline for a trained model, for the paper's and the robust loss estimators and 
 per-frame scale (median height), on training frames whose true depth is known, and compares each
 with the frames' true scale ``median(gt / D)``:
 
-    python experiments/metric_scale_bias.py --load_weights_folder W [--data_path /tmp/syn16]
+    python -m experiments.metric_scale_bias --load_weights_folder W [--data_path /tmp/syn16]
 
 Prints one JSON object: per estimator, the rest point, its ratio to the median true scale, and the
 median over frames of (estimated / true) scale.
@@ -37,8 +37,9 @@ def main(argv=None) -> int:
     from dnet_jax import dgc
     from dnet_jax.training.checkpoint import load_weights_checked
     from dnet_jax.config import Config
-    from dnet_jax.data import kitti, splits
+    from dnet_jax.data import splits
     from dnet_jax.inference.predictor import make_predictor
+    from experiments.datasets import depth_frames
 
     weights = load_weights_checked(args.load_weights_folder)
     meta = weights["meta"]
@@ -47,14 +48,11 @@ def main(argv=None) -> int:
     lines = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")
     rng = np.random.default_rng(args.seed)
     lines = [lines[i] for i in rng.choice(len(lines), min(args.frames, len(lines)), replace=False)]
-    ds = kitti.KITTIRAWDataset(
+    ds = depth_frames(
         cfg.resolved_data_path,
         lines,
         cfg.height,
         cfg.width,
-        frame_ids=(0,),
-        num_scales=1,
-        load_depth=True,
         resize_filter=cfg.resolved_resize_filter,
     )
     predict = make_predictor(weights)

@@ -1,13 +1,13 @@
 """Run one model over an evaluation split and return its per-frame records (used by every table script).
 
     split = Split.from_args(args)                  # --data_path, --eval_split, --splits_dir, …
-    model = resolve_model(args.load_weights_folder, DEFAULT_WEIGHTS, dcp=True, label="DNet")
+    model = dnet_model(args)                       # --load_weights_folder or --ext_disp_to_eval
     results = run_model(split, model, ("gt", "dgc"), out_dir)   # {scaling: evaluate() result}
 
 A model is a weights folder, an external ``.npy`` of disparities (``--ext_disp_to_eval``), or —
 when the default weights (``experiments/results/learn_synthetic/weights``, written by
-``learn_synthetic.py``) are absent — random weights, with a printed warning. The network runs
-once (``python -m dnet_jax.evaluate --no_eval``); its disparities are saved to
+``python -m experiments.learn_synthetic``) are absent — random weights, with a printed warning.
+The network runs once (``python -m dnet_jax.evaluate --no_eval``); its disparities are saved to
 ``<out_dir>/disps_<label>.npy`` and scored under each scaling by ``dnet_jax.evaluate`` with
 ``--ext_disp_to_eval``, which writes ``metrics.json`` and ``per_frame.csv`` to
 ``<out_dir>/eval_<label>_<scaling>[_object]``. The default split is the synthetic test drive
@@ -23,7 +23,6 @@ import csv
 import dataclasses
 import io
 import json
-import math
 import sys
 import tempfile
 from pathlib import Path
@@ -31,7 +30,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from dnet_jax.evaluation.config import EvalConfig
 from dnet_jax.evaluation.results import json_safe
+from dnet_jax.models import random_depth_variables
 
 EXPERIMENTS = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights"
@@ -52,25 +53,14 @@ def results_dir(script: str) -> Path:
 # The split and the model
 
 
-@dataclasses.dataclass(frozen=True)
-class Split:
-    """Which frames to score and how (the ``dnet_jax.evaluate`` flags the experiments share)."""
+# Which frames to score and how: the ``dnet_jax.evaluate`` flags the experiments share, with
+# EvalConfig's types and defaults.
+SPLIT_FLAGS = ("eval_split", "data_path", "splits_dir", "png", "height", "width", "batch_size",
+               "cam_height", "dgc_intrinsics", "dgc_method", "post_process", "object_mask_dir",
+               "save_pred_disps", "quiet")  # fmt: skip
 
-    eval_split: str = "synthetic"
-    data_path: str = ""
-    splits_dir: str = ""
-    png: bool = False
-    height: int = 0
-    width: int = 0
-    batch_size: int = 8
-    cam_height: float = 1.65
-    dgc_intrinsics: str = "average"
-    dgc_method: str = "paper"
-    post_process: bool = False
-    object_mask_dir: str = ""
-    save_pred_disps: bool = False
-    quiet: bool = False
 
+class _SplitMethods:
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Split":
         split = cls(
@@ -106,6 +96,14 @@ class Split:
         )
 
 
+Split = dataclasses.make_dataclass(
+    "Split",
+    [(f.name, f.type, f.default) for f in dataclasses.fields(EvalConfig) if f.name in SPLIT_FLAGS],
+    bases=(_SplitMethods,),
+    frozen=True,
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class Model:
     """A source of disparities: a weights folder, an external .npy, or random weights (both None)."""
@@ -124,6 +122,25 @@ class Model:
             if self.weights is not None
             else f"random weights ({'DCP' if self.dcp else 'baseline'})"
         )
+
+
+def script_parser(name: str, description: str) -> argparse.ArgumentParser:
+    """A script's parser with the split flags; ``--out_dir`` defaults to ``results_dir(name)``."""
+    p = argparse.ArgumentParser(description=description)
+    add_split_args(p, results_dir(name))
+    return p
+
+
+def add_model_args(p: argparse.ArgumentParser) -> None:
+    """``--load_weights_folder`` / ``--ext_disp_to_eval``: the one DNet model a script scores."""
+    p.add_argument(
+        "--load_weights_folder", default="", help=f"the model (default: {DEFAULT_WEIGHTS})"
+    )
+    p.add_argument(
+        "--ext_disp_to_eval",
+        default="",
+        help="score these (N, h, w) disparities instead of a model",
+    )
 
 
 def add_split_args(p: argparse.ArgumentParser, out_default: Path) -> None:
@@ -203,39 +220,27 @@ def resolve_model(
     if default.exists():
         return Model(label, weights=default, dcp=dcp)
     print(
-        f"WARNING: {flag}: {default} is absent (run experiments/learn_synthetic.py to train it); "
+        f"WARNING: {flag}: {default} is absent (run python -m experiments.learn_synthetic to train it); "
         f"using RANDOM {'DCP' if dcp else 'baseline'} weights: the numbers below mean nothing",
         file=sys.stderr,
     )
     return Model(label, dcp=dcp)
 
 
-def random_weights(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dict:
-    """He-normal random DepthNet variables (BN: mean 0, var 1), in the ``load_weights`` layout.
-
-    Filled from the abstract shapes with numpy, so no ``init`` compile is needed.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from dnet_jax.models import DepthNet
-
-    abstract = jax.eval_shape(
-        DepthNet(num_layers, dcp).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))
+def dnet_model(args: argparse.Namespace) -> Model:
+    """The DCP model of ``add_model_args``' flags, labelled ``dnet``."""
+    return resolve_model(
+        args.load_weights_folder,
+        DEFAULT_WEIGHTS,
+        dcp=True,
+        label="dnet",
+        ext_disp=args.ext_disp_to_eval,
     )
-    rng = np.random.default_rng(seed)
 
-    def fill(path, leaf):
-        name = jax.tree_util.keystr(path)
-        if "var" in name or "scale" in name:
-            return np.ones(leaf.shape, np.float32)
-        if "kernel" in name:
-            return (
-                rng.standard_normal(leaf.shape) * math.sqrt(2.0 / np.prod(leaf.shape[:-1]))
-            ).astype(np.float32)
-        return np.zeros(leaf.shape, np.float32)
 
-    depth = jax.tree_util.tree_map_with_path(fill, abstract)
+def random_weights(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dict:
+    """:func:`dnet_jax.models.random_depth_variables` in the ``load_weights`` layout."""
+    depth = random_depth_variables(num_layers, dcp, seed)
     return {
         "depth": depth,
         "pose": None,
@@ -255,28 +260,17 @@ def random_weights(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dic
 # Running dnet_jax.evaluate
 
 
-def _eval_config(split: Split, **kw):
-    from dnet_jax.evaluate import EvalConfig
+# the Split fields that are not dnet_jax.evaluate's
+_NOT_EVAL = ("save_pred_disps", "quiet")
 
-    return EvalConfig(
-        eval_split=split.eval_split,
-        data_path=split.data_path,
-        splits_dir=split.splits_dir,
-        png=split.png,
-        height=split.height,
-        width=split.width,
-        batch_size=split.batch_size,
-        cam_height=split.cam_height,
-        dgc_intrinsics=split.dgc_intrinsics,
-        dgc_method=split.dgc_method,
-        post_process=split.post_process,
-        object_mask_dir=split.object_mask_dir,
-        **kw,
-    )
+
+def _eval_config(split: Split, **kw):
+    shared = {k: v for k, v in dataclasses.asdict(split).items() if k not in _NOT_EVAL}
+    return EvalConfig(**shared, **kw)
 
 
 def _evaluate(cfg, quiet: bool) -> dict:
-    from dnet_jax.evaluate import evaluate
+    from dnet_jax.evaluation.depth import evaluate
 
     log = (lambda s: None) if quiet else print
     if not quiet:
@@ -358,6 +352,16 @@ def run_model(
         }
 
 
+def run_dnet(
+    args: argparse.Namespace, scalings: Sequence[str] = ("gt", "dgc"), report_dgc: bool = False
+) -> tuple[Split, Model, dict[str, dict]]:
+    """The split and the DNet model of a script's flags (``add_model_args``), and ``run_model``'s
+    results of it under ``scalings`` into ``args.out_dir``."""
+    split = Split.from_args(args)
+    model = dnet_model(args)
+    return split, model, run_model(split, model, scalings, args.out_dir, report_dgc=report_dgc)
+
+
 def summary(result: dict) -> dict[str, Any]:
     """The JSON-worthy part of an evaluate result: metrics, scale statistics, DGC summary, paths."""
     keep = (
@@ -373,6 +377,22 @@ def summary(result: dict) -> dict[str, Any]:
     out["per_frame_csv"] = str(result.get("csv", ""))
     out["metrics_json"] = str(result.get("json", ""))
     return out
+
+
+def gt_dgc_summaries(results: dict[str, dict]) -> dict[str, dict]:
+    """``{"GT": summary, "DGC": summary}`` of ``run_model``'s ``gt`` and ``dgc`` results."""
+    return {"GT": summary(results["gt"]), "DGC": summary(results["dgc"])}
+
+
+def record(name: str, split: Split, model: Model, **fields) -> dict[str, Any]:
+    """A script's JSON record: its name, the split, whether it is synthetic, the model, ``fields``."""
+    return {
+        "script": name,
+        "data": split.describe(),
+        "synthetic": split.is_synthetic,
+        "model": model.source,
+        **fields,
+    }
 
 
 def read_per_frame(path: str | Path) -> list[dict[str, Any]]:

@@ -1,28 +1,31 @@
 """Table "Ablation study": Monodepth2's baseline decoder vs the DCP decoder, GT (median) scaling.
 
-    python experiments/table_ablation.py [--baseline_weights B] [--dcp_weights D]
+    python -m experiments.table_ablation [--baseline_weights B] [--dcp_weights D]
         [--data_path KITTI --eval_split eigen --splits_dir splits] [--out_dir DIR]
 
-The two models default to what ``learn_synthetic.py --also_baseline`` writes
+The two models default to what ``experiments.learn_synthetic --also_baseline`` writes
 (``experiments/results/learn_synthetic/weights_baseline`` and ``…/weights``); an absent default
 falls back to random weights with a warning. ``--baseline_ext_disp`` / ``--dcp_ext_disp`` score
 saved disparities instead. Prints both rows beside the paper's, with the relative improvement
 of DCP on the four error metrics ((baseline − DCP) / baseline, as the paper quotes it), and
-writes ``table_ablation.json``. :func:`run_ablation` is shared with ``table_object.py``.
+writes ``table_ablation.json``. :func:`run_ablation` is shared with ``table_object``.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import paper_eval as PE  # noqa: E402
-import paper_tables as PT  # noqa: E402
+from experiments import paper_eval as PE
+from experiments import paper_tables as PT
 
 NAME = "table_ablation"
 ERROR_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log")
+# label -> (DCP decoder, default weights); its flags are --<label>_weights, --<label>_ext_disp
+MODELS = {
+    "baseline": (False, PE.DEFAULT_BASELINE_WEIGHTS),
+    "dcp": (True, PE.DEFAULT_WEIGHTS),
+}
 
 
 def improvement(baseline: dict, dcp: dict) -> dict[str, float | None]:
@@ -35,8 +38,7 @@ def improvement(baseline: dict, dcp: dict) -> dict[str, float | None]:
 
 
 def build_parser(name: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=description)
-    PE.add_split_args(p, PE.results_dir(name))
+    p = PE.script_parser(name, description)
     p.add_argument(
         "--baseline_weights",
         default="",
@@ -54,21 +56,14 @@ def run_ablation(args, name: str, paper: dict, eval_object: bool, title: str) ->
     split = PE.Split.from_args(args)
     models = [
         PE.resolve_model(
-            args.baseline_weights,
-            PE.DEFAULT_BASELINE_WEIGHTS,
-            dcp=False,
-            label="baseline",
-            ext_disp=args.baseline_ext_disp,
-            flag="--baseline_weights",
-        ),
-        PE.resolve_model(
-            args.dcp_weights,
-            PE.DEFAULT_WEIGHTS,
-            dcp=True,
-            label="dcp",
-            ext_disp=args.dcp_ext_disp,
-            flag="--dcp_weights",
-        ),
+            getattr(args, f"{label}_weights"),
+            default,
+            dcp=dcp,
+            label=label,
+            ext_disp=getattr(args, f"{label}_ext_disp"),
+            flag=f"--{label}_weights",
+        )
+        for label, (dcp, default) in MODELS.items()
     ]
     res = {
         m.label: PE.run_model(
@@ -76,7 +71,7 @@ def run_ablation(args, name: str, paper: dict, eval_object: bool, title: str) ->
         )["gt"]
         for m in models
     }
-    tag = "synthetic" if split.is_synthetic else split.eval_split
+    tag = split.eval_split
     ours = {k: r["metrics"] for k, r in res.items()}
     rows = [
         ("paper baseline, KITTI", paper["baseline"]),

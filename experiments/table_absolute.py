@@ -1,6 +1,6 @@
 """Table "Quantitative results", DNet rows: depth metrics with GT (median) and DGC (metric) scaling.
 
-    python experiments/table_absolute.py [--load_weights_folder W | --ext_disp_to_eval D.npy]
+    python -m experiments.table_absolute [--load_weights_folder W | --ext_disp_to_eval D.npy]
         [--data_path KITTI --eval_split eigen --splits_dir splits] [--out_dir DIR]
 
 Runs the model once over the split and scores it with ``--scaling gt`` and ``--scaling dgc``
@@ -13,13 +13,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import paper_eval as PE  # noqa: E402
-import paper_tables as PT  # noqa: E402
+from experiments import paper_eval as PE
+from experiments import paper_tables as PT
 
 NAME = "table_absolute"
 
@@ -33,54 +31,33 @@ def mean_over(records, keep) -> dict[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    PE.add_split_args(p, PE.results_dir(NAME))
-    p.add_argument(
-        "--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})"
-    )
-    p.add_argument(
-        "--ext_disp_to_eval",
-        default="",
-        help="score these (N, h, w) disparities instead of a model",
-    )
+    p = PE.script_parser(NAME, __doc__.splitlines()[0])
+    PE.add_model_args(p)
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    split = PE.Split.from_args(args)
-    model = PE.resolve_model(
-        args.load_weights_folder,
-        PE.DEFAULT_WEIGHTS,
-        dcp=True,
-        label="dnet",
-        ext_disp=args.ext_disp_to_eval,
-    )
-    res = PE.run_model(split, model, ("gt", "dgc"), args.out_dir, report_dgc=False)
+    split, model, res = PE.run_dnet(args)
     thr = PT.GROUND_RATIO_THRESHOLD
     reliable = mean_over(res["dgc"]["per_frame"], lambda r: r["ground_ratio"] > thr)
-    tag = "synthetic" if split.is_synthetic else split.eval_split
+    tag = split.eval_split
     rows = [(f"paper {name} ({s}), KITTI", PT.ABSOLUTE[(name, s)]) for name, s in PT.ABSOLUTE]
     rows += [
         (f"ours (GT), {tag}", res["gt"]["metrics"]),
         (f"ours (DGC), {tag}", res["dgc"]["metrics"]),
         (f"ours (DGC, ground > {thr:.2%}: {reliable['n']} fr), {tag}", reliable),
     ]
-    out = {
-        "script": NAME,
-        "data": split.describe(),
-        "synthetic": split.is_synthetic,
-        "model": model.source,
-        "paper": {
+    out = PE.record(
+        NAME,
+        split,
+        model,
+        paper={
             "data": PT.PAPER_DATA,
             **{f"{n} ({s})": PT.as_dict(v) for (n, s), v in PT.ABSOLUTE.items()},
         },
-        "ours": {
-            "GT": PE.summary(res["gt"]),
-            "DGC": PE.summary(res["dgc"]),
-            "DGC_ground_over_threshold": reliable,
-        },
-    }
+        ours={**PE.gt_dgc_summaries(res), "DGC_ground_over_threshold": reliable},
+    )
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
     print(f"Quantitative results ({split.describe()}; model: {model.source})")
     print(PT.format_table(rows))

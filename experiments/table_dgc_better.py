@@ -1,6 +1,6 @@
 """Fraction of frames where DGC scaling beats GT (median) scaling, per metric (the paper's last tables).
 
-    python experiments/table_dgc_better.py [--load_weights_folder W | --ext_disp_to_eval D.npy]
+    python -m experiments.table_dgc_better [--load_weights_folder W | --ext_disp_to_eval D.npy]
         [--data_path KITTI --eval_split eigen --splits_dir splits] [--out_dir DIR] [--examples 4]
 
 Scores the model's disparities with ``--scaling gt`` and ``--scaling dgc`` and compares the
@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import paper_eval as PE  # noqa: E402
-import paper_tables as PT  # noqa: E402
+from experiments import paper_eval as PE
+from experiments import paper_tables as PT
 
 NAME = "table_dgc_better"
 LOWER_IS_BETTER = ("abs_rel", "sq_rel", "rmse", "rmse_log")
@@ -77,54 +75,36 @@ def best_examples(gt_records, dgc_records, k: int) -> list[dict]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    PE.add_split_args(p, PE.results_dir(NAME))
-    p.add_argument(
-        "--load_weights_folder", default="", help=f"the model (default: {PE.DEFAULT_WEIGHTS})"
-    )
-    p.add_argument(
-        "--ext_disp_to_eval",
-        default="",
-        help="score these (N, h, w) disparities instead of a model",
-    )
+    p = PE.script_parser(NAME, __doc__.splitlines()[0])
+    PE.add_model_args(p)
     p.add_argument("--examples", type=int, default=4, help="frames to list where DGC gains most")
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    split = PE.Split.from_args(args)
-    model = PE.resolve_model(
-        args.load_weights_folder,
-        PE.DEFAULT_WEIGHTS,
-        dcp=True,
-        label="dnet",
-        ext_disp=args.ext_disp_to_eval,
-    )
-    res = PE.run_model(split, model, ("gt", "dgc"), args.out_dir, report_dgc=False)
+    split, model, res = PE.run_dnet(args)
     gt, dgc = res["gt"]["per_frame"], res["dgc"]["per_frame"]
     thr = PT.GROUND_RATIO_THRESHOLD
     sel = [i for i, r in enumerate(dgc) if r["ground_ratio"] > thr]
     fr_all = dgc_better_fractions(gt, dgc)
     fr_sel = dgc_better_fractions([gt[i] for i in sel], [dgc[i] for i in sel])
     examples = best_examples(gt, dgc, args.examples)
-    out = {
-        "script": NAME,
-        "data": split.describe(),
-        "synthetic": split.is_synthetic,
-        "model": model.source,
-        "rule": "DGC better: strictly lower error / strictly higher accuracy on the same frame",
-        "paper": {"data": PT.PAPER_DATA, "fraction": PT.DGC_BETTER},
-        "ours": {
+    out = PE.record(
+        NAME,
+        split,
+        model,
+        rule="DGC better: strictly lower error / strictly higher accuracy on the same frame",
+        paper={"data": PT.PAPER_DATA, "fraction": PT.DGC_BETTER},
+        ours={
             "all_frames": fr_all,
             "ground_over_threshold": fr_sel,
             "examples": examples,
-            "GT": PE.summary(res["gt"]),
-            "DGC": PE.summary(res["dgc"]),
+            **PE.gt_dgc_summaries(res),
         },
-    }
+    )
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
-    tag = "synthetic" if split.is_synthetic else split.eval_split
+    tag = split.eval_split
     cols = LOWER_IS_BETTER + ("a1",)
     print(f"Frames where DGC beats GT scaling ({split.describe()}; model: {model.source})")
     print(

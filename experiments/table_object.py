@@ -1,9 +1,9 @@
 """Object-level ablation: baseline vs DCP decoder on object pixels only, GT (median) scaling.
 
-    python experiments/table_object.py [--baseline_weights B] [--dcp_weights D]
+    python -m experiments.table_object [--baseline_weights B] [--dcp_weights D]
         [--data_path KITTI --eval_split eigen --splits_dir splits --object_mask_dir MASKS] [--out_dir DIR]
 
-As ``table_ablation.py`` with ``dnet_jax.evaluate --eval_object``: the scale is still the frame's
+As ``experiments.table_ablation`` with ``dnet_jax.evaluate --eval_object``: the scale is still the frame's
 (median over all valid pixels, as the reference), the metrics use only pixels inside the object
 mask. On the synthetic set the masks are the rendered vehicle instances; on KITTI give
 ``--object_mask_dir`` (``<dir>/<folder>/<frame:010d>.npy`` or ``.png``, e.g. Mask R-CNN cars as
@@ -13,12 +13,10 @@ in the paper). Writes ``table_object.json``.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import paper_eval as PE  # noqa: E402
-import paper_tables as PT  # noqa: E402
-from table_ablation import build_parser, run_ablation  # noqa: E402
+from experiments import paper_eval as PE
+from experiments import paper_tables as PT
+from experiments.table_ablation import build_parser, run_ablation
 
 NAME = "table_object"
 

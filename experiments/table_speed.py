@@ -1,10 +1,10 @@
 """Table "Speed performance of DNet": depth-network inference and DGC scale-recovery time.
 
-    python experiments/table_speed.py [--load_weights_folder W] [--height H --width W]
+    python -m experiments.table_speed [--load_weights_folder W] [--height H --width W]
         [--dgc_sizes 192x640,375x1242] [--repeats 10] [--out_dir DIR]
 
-Calls the benchmarks of the other issues, ``bench_inference.py`` (compiled DepthNet forward,
-batch 1) and ``bench_dgc.py`` (``dgc_scale``), each through its ``main(argv)`` (they print one
+Calls the project's benchmarks ``experiments.bench_inference`` (compiled DepthNet forward,
+batch 1) and ``experiments.bench_dgc`` (``dgc_scale``), each through its ``main(argv)`` (they print one
 JSON object, captured here). A benchmark that is absent or fails is reported as such, not
 guessed. The network size defaults to the weights' training size (else 192x640, the paper's);
 DGC is timed at that size and at the KITTI ground-truth size 375x1242 at which the evaluation
@@ -24,32 +24,33 @@ import platform
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import paper_eval as PE  # noqa: E402
-import paper_tables as PT  # noqa: E402
+from experiments import paper_eval as PE
+from experiments import paper_tables as PT
 
 NAME = "table_speed"
 
 
 def call_benchmark(module: str, argv: list[str]) -> dict:
-    """``experiments/<module>.py``'s ``main(argv)`` JSON output, or ``{"error": …}``."""
+    """The JSON output of ``module``'s ``main(argv)`` (``experiments.bench_dgc``, …), or
+    ``{"error": …}`` naming its file."""
+    path = module.replace(".", "/") + ".py"
     try:
         mod = importlib.import_module(module)
     except ImportError as exc:
-        return {"error": f"experiments/{module}.py is not available ({exc}); no timing"}
+        return {"error": f"{path} is not available ({exc}); no timing"}
     if not hasattr(mod, "main"):
-        return {"error": f"experiments/{module}.py has no main(argv); no timing"}
+        return {"error": f"{path} has no main(argv); no timing"}
     buf = io.StringIO()
     try:
         with contextlib.redirect_stdout(buf):
             rc = mod.main(argv)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - a broken benchmark is reported, not fatal
-        return {"error": f"experiments/{module}.py failed: {type(exc).__name__}: {exc}"}
+        return {"error": f"{path} failed: {type(exc).__name__}: {exc}"}
     text = buf.getvalue()
     try:
         out = json.loads(text[text.index("{") :])
     except ValueError:
-        return {"error": f"experiments/{module}.py (exit {rc}) printed no JSON object"}
+        return {"error": f"{path} (exit {rc}) printed no JSON object"}
     return out
 
 
@@ -113,8 +114,8 @@ def main(argv=None) -> int:
     if weights:
         inf_argv += ["--load_weights_folder", weights]
     sizes = args.dgc_sizes or ",".join(dict.fromkeys([f"{h}x{w}", "375x1242"]))
-    inference = call_benchmark("bench_inference", inf_argv)
-    dgc = call_benchmark("bench_dgc", ["--runs", str(args.repeats), "--sizes", sizes])
+    inference = call_benchmark("experiments.bench_inference", inf_argv)
+    dgc = call_benchmark("experiments.bench_dgc", ["--runs", str(args.repeats), "--sizes", sizes])
 
     import jax
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dnet_jax.config import Config
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -70,20 +72,62 @@ def grad_capturing(tx):
     return optax.GradientTransformation(init, update)
 
 
+def subprocess_env(**extra) -> dict:
+    """This process's environment for a ``python -m dnet_jax.<command>`` child: CPU only, the
+    checkout first on ``PYTHONPATH``, then ``extra``."""
+    pythonpath = str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": pythonpath, **extra}
+
+
 def env_with_cache(tmp: Path, **extra) -> dict:
     """Subprocess environment with a persistent XLA compilation cache shared between runs."""
-    env = dict(os.environ)
-    env.update(
-        {
-            "JAX_COMPILATION_CACHE_DIR": str(tmp),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-            "JAX_PLATFORMS": "cpu",
-            "PYTHONPATH": str(REPO) + os.pathsep + env.get("PYTHONPATH", ""),
-        }
+    return subprocess_env(
+        JAX_COMPILATION_CACHE_DIR=str(tmp),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+        **extra,
     )
-    env.update(extra)
-    return env
+
+
+def cli_args(**flags) -> list[str]:
+    """A command line from keywords, in order: ``name=v`` is ``--name v``, a list or tuple gives
+    ``--name v1 v2 ...``, ``True`` a bare ``--name``; ``None`` and ``False`` are left out."""
+    out: list[str] = []
+    for name, value in flags.items():
+        if value is None or value is False:
+            continue
+        out.append(f"--{name}")
+        if value is not True:
+            out += [str(v) for v in value] if isinstance(value, (list, tuple)) else [str(value)]
+    return out
+
+
+# A tiny training run: 64x192, batch 2, from scratch, no progress bar.
+TINY_TRAIN = {
+    "height": 64,
+    "width": 192,
+    "batch_size": 2,
+    "num_workers": 2,
+    "no_progress": True,
+    "weights_init": "scratch",
+}
+# The reduced network: posecnn pose, scale 0 only, frames 0 and 1.
+POSECNN_S0 = {"pose_model_type": "posecnn", "scales": 0, "frame_ids": (0, 1)}
+
+
+def tiny_train_args(data, log_dir, *extra: str, module: bool = True, **flags) -> list[str]:
+    """``dnet_jax.train``'s command line for a ``TINY_TRAIN`` run on ``data`` logging to
+    ``log_dir``; ``flags`` add or override flags (``cli_args``), ``extra`` comes last as given.
+    ``module``: prefixed with ``-m dnet_jax.train`` (for ``run_module``); else for ``main(argv)``."""
+    args = cli_args(data_path=data, log_dir=log_dir, **{**TINY_TRAIN, **flags}) + list(extra)
+    return ["-m", "dnet_jax.train", *args] if module else args
+
+
+def scratch_config(height: int, width: int, batch_size: int, **overrides) -> Config:
+    """The ``Config`` of a from-scratch run (no ImageNet weights) at ``height x width``."""
+    return Config(
+        height=height, width=width, batch_size=batch_size, weights_init="scratch", **overrides
+    )
 
 
 def run_module(

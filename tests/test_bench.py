@@ -1,4 +1,5 @@
-"""``dnet_jax.bench``: its pieces at tiny sizes, and the CLI's one-JSON-object contract."""
+"""``dnet_jax.bench`` and ``dnet_jax.benchmarks``: the pieces at tiny sizes, the peer's command,
+and the CLI's one-JSON-object contract."""
 
 from __future__ import annotations
 
@@ -12,7 +13,12 @@ import numpy as np
 import pytest
 
 from _train_helpers import REPO, env_with_cache
-from dnet_jax import bench
+from dnet_jax.benchmarks import peer
+from dnet_jax.benchmarks.depth_inference import depth_model
+from dnet_jax.benchmarks.dgc_latency import road_depth
+from dnet_jax.benchmarks.layout import naive_decoder
+from dnet_jax.benchmarks.peer import peer_ratios
+from dnet_jax.benchmarks.xla_analysis import flops_of, hlo_census, memory_of
 
 HLO = """HloModule m
 
@@ -33,7 +39,7 @@ ENTRY %main.2 (x.1: f32[2,2]) -> f32[4,2] {
 
 
 def test_hlo_census_counts_fused_and_unfused():
-    c = bench.hlo_census(HLO)
+    c = hlo_census(HLO)
     assert c["total"] == {"transpose": 2, "pad": 1, "concatenate": 1, "copy": 1, "fusion": 1}
     assert c["unfused"] == {"transpose": 1, "copy": 1, "fusion": 1}
 
@@ -41,7 +47,7 @@ def test_hlo_census_counts_fused_and_unfused():
 def test_naive_decoder_equals_shipped_decoder():
     """The literal reference form (materialised up2 + concat + reflect pad + VALID conv) and the
     shipped polyphase / border-corrected decoder agree on the same weights."""
-    nets, variables = bench.depth_model()
+    nets, variables = depth_model()
     x = jnp.asarray(np.random.default_rng(0).uniform(size=(1, 64, 96, 3)), jnp.float32)
     enc = {
         "params": variables["params"]["depth"]["encoder"],
@@ -50,7 +56,7 @@ def test_naive_decoder_equals_shipped_decoder():
     feats = nets.encoder.apply(enc, x, train=False)
     dec = variables["params"]["depth"]["decoder"]
     shipped = jax.jit(lambda p, f: nets.decoder.apply({"params": p}, f))(dec, feats)
-    naive = jax.jit(bench.naive_decoder)(dec, feats)
+    naive = jax.jit(naive_decoder)(dec, feats)
     for s, (a, b) in enumerate(zip(shipped, naive)):
         assert a.shape == b.shape == (1, 64 >> s, 96 >> s, 1)
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
@@ -60,8 +66,8 @@ def test_memory_and_flops_of_a_matmul():
     n = 256
     a = jnp.ones((n, n), jnp.float32)
     compiled = jax.jit(jnp.matmul).lower(a, a).compile()
-    assert bench.flops_of(compiled) == pytest.approx(2 * n**3, rel=0.01)
-    mem = bench.memory_of(compiled)
+    assert flops_of(compiled) == pytest.approx(2 * n**3, rel=0.01)
+    mem = memory_of(compiled)
     assert mem["argument_mib"] == pytest.approx(2 * n * n * 4 / 2**20, rel=0.01)
     assert mem["output_mib"] == pytest.approx(n * n * 4 / 2**20, rel=0.01)
     assert mem["buffers_mib"] >= mem["argument_mib"] + mem["output_mib"] - 0.01
@@ -69,7 +75,7 @@ def test_memory_and_flops_of_a_matmul():
 
 
 def test_road_depth_puts_the_ground_165m_below():
-    d, K = bench.road_depth(48, 160, seed=0)
+    d, K = road_depth(48, 160, seed=0)
     v = 40  # a row below the horizon (cy = 24): depth · (v − cy) / fy is the camera height
     y = d[0, v] * (v - K[1, 2]) / K[1, 1]
     y = y[d[0, v] < 40.0]
@@ -130,8 +136,6 @@ def test_cli_quick_predict_reports_video_throughput(tmp_path):
 
 
 def test_peer_ratios_are_measured_against_the_peer():
-    from dnet_jax.bench import peer_ratios
-
     res = {
         "config": {"precision": "f32"},
         "depth_inference": {"batches": {"1": {"median_ms": 50.0}, "8": {"median_ms": 400.0}}},
@@ -160,3 +164,30 @@ def test_peer_that_cannot_run_is_one_line(python, tmp_path):
     r = run_bench(tmp_path, "--quick", "--only", "dgc", "--peer", python)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.startswith("error: --peer") and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):
+    """The peer is ``python -m experiments.torch_peer.bench_peer …`` with cwd = the repository."""
+    calls = []
+
+    def fake_run(cmd, **kw):
+        calls.append((cmd, kw))
+        return subprocess.CompletedProcess(cmd, 0, stdout='log\n{"dgc": {}}\n', stderr="")
+
+    monkeypatch.setattr(peer.subprocess, "run", fake_run)
+    p = {
+        "inference_hw": (192, 640),
+        "inference_batches": [1, 8],
+        "inference_repeats": 5,
+        "dgc_sizes": [(375, 1242)],
+        "train_hw": (96, 320),
+        "train_batch": 2,
+        "train_repeats": 3,
+    }
+    assert peer.run_peer("/torch/python", p, {"dgc", "train", "layout"}) == {"dgc": {}}
+    ((cmd, kw),) = calls
+    assert cmd[:3] == ["/torch/python", "-m", "experiments.torch_peer.bench_peer"]
+    assert kw["cwd"] == REPO and (REPO / "experiments" / "torch_peer" / "bench_peer.py").is_file()
+    args = " ".join(cmd[3:])
+    assert "--height 192 --width 640 --batches 1 8 --repeats 5 --dgc_sizes 375x1242" in args
+    assert args.endswith("--train_hw 96x320 --train_batch 2 --train_repeats 3 --sections dgc train")

@@ -15,9 +15,9 @@ COMMANDS = [
     "convert",
     "bench",
     "export",
-    "data.synthetic",
-    "data.splits",
-    "data.export_gt",
+    "synthetic",
+    "splits",
+    "export_gt",
 ]
 
 

@@ -35,6 +35,14 @@ def random_K(rng, height=H, width=W, batch=B):
     return K
 
 
+def random_scene(seed):
+    """``(rng, K, depth)``: the generator of ``seed``, ``random_K(rng)`` and a depth map
+    (B, H, W, 1) uniform in [0.5, 80] m, float32."""
+    rng = np.random.default_rng(seed)
+    K = random_K(rng)
+    return rng, K, rng.uniform(0.5, 80.0, (B, H, W, 1)).astype(np.float32)
+
+
 def pixel_uv(height=H, width=W):
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     return u, v
@@ -46,9 +54,7 @@ def pixel_uv(height=H, width=W):
 @PROP
 @given(seed=seeds)
 def test_project_backproject_is_identity_on_pixels(seed):
-    rng = np.random.default_rng(seed)
-    K = random_K(rng)
-    depth = rng.uniform(0.5, 80.0, (B, H, W, 1)).astype(np.float32)
+    _, K, depth = random_scene(seed)
     points = _backproject(depth, np.linalg.inv(K))
     np.testing.assert_allclose(np.asarray(points[..., 2:]), depth, rtol=1e-6)  # z of P is D
     pix = np.asarray(_project(points, K))
@@ -60,9 +66,7 @@ def test_project_backproject_is_identity_on_pixels(seed):
 @PROP
 @given(seed=seeds)
 def test_identity_pose_warp_returns_source(seed):
-    rng = np.random.default_rng(seed)
-    K = random_K(rng)
-    depth = rng.uniform(0.5, 80.0, (B, H, W, 1)).astype(np.float32)
+    rng, K, depth = random_scene(seed)
     src = rng.uniform(0.0, 1.0, (B, H, W, 3)).astype(np.float32)
     T = np.broadcast_to(np.eye(4, dtype=np.float32), (B, 4, 4))
     np.testing.assert_allclose(np.asarray(_warp(src, depth, T, K)), src, atol=2e-4)

@@ -31,8 +31,6 @@ import os
 import pickle
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -40,7 +38,8 @@ import cv2
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from _train_helpers import run_module, subprocess_env, tiny_train_args
+
 H, W = 64, 192
 ERROR_LINE = re.compile(r"^(python -m dnet_jax\.[\w.]+: )?error: ")
 
@@ -178,26 +177,9 @@ def resnet50_encoder_state(rng) -> dict:
 
 
 def _random_depthnet(num_layers: int, seed: int = 0):
-    import jax
-    import jax.numpy as jnp
-    from dnet_jax.models import DepthNet
+    from dnet_jax.models import random_depth_variables
 
-    abstract = jax.eval_shape(
-        DepthNet(num_layers, True).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))
-    )
-    rng = np.random.default_rng(seed)
-
-    def fill(path, leaf):
-        name = jax.tree_util.keystr(path)
-        if "var" in name or "scale" in name:
-            return np.ones(leaf.shape, np.float32)
-        if "kernel" in name:
-            return (
-                rng.standard_normal(leaf.shape) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
-            ).astype(np.float32)
-        return np.zeros(leaf.shape, np.float32)
-
-    return jax.tree_util.tree_map_with_path(fill, abstract)
+    return random_depth_variables(num_layers, True, seed)
 
 
 def _truncate(path: Path, frac: float = 0.5) -> None:
@@ -246,49 +228,22 @@ class World:
         return d
 
     # --- weights --------------------------------------------------------------------------
-    @functools.cached_property
-    def weights(self) -> Path:
+    def random_weights(self, num_layers: int) -> Path:
+        """Random DNet depth weights (ResNet-``num_layers``, H x W) saved under ``root``."""
         from dnet_jax.weights.store import save_weights
 
-        p = self.root / "weights18"
-        save_weights(
-            p,
-            {
-                "depth": _random_depthnet(18),
-                "pose": None,
-                "meta": {
-                    "num_layers": 18,
-                    "dcp": True,
-                    "height": H,
-                    "width": W,
-                    "use_stereo": False,
-                    "pose": None,
-                },
-            },
-        )
+        p = self.root / f"weights{num_layers}"
+        meta = dict(num_layers=num_layers, dcp=True, height=H, width=W, use_stereo=False, pose=None)
+        save_weights(p, {"depth": _random_depthnet(num_layers), "pose": None, "meta": meta})
         return p
+
+    @functools.cached_property
+    def weights(self) -> Path:
+        return self.random_weights(18)
 
     @functools.cached_property
     def weights50(self) -> Path:
-        from dnet_jax.weights.store import save_weights
-
-        p = self.root / "weights50"
-        save_weights(
-            p,
-            {
-                "depth": _random_depthnet(50),
-                "pose": None,
-                "meta": {
-                    "num_layers": 50,
-                    "dcp": True,
-                    "height": H,
-                    "width": W,
-                    "use_stereo": False,
-                    "pose": None,
-                },
-            },
-        )
-        return p
+        return self.random_weights(50)
 
     def truncated_weights(self) -> Path:
         """A copy of ``weights`` whose biggest array file lost its second half."""
@@ -374,27 +329,16 @@ class World:
 
 
 def train_args(w: World, name: str, *extra, data=None, splits=None) -> list[str]:
-    log = w.tmp("train_" + name)
-    args = [
-        "--data_path",
-        str(data or w.syn),
-        "--height",
-        str(H),
-        "--width",
-        str(W),
-        "--batch_size",
-        "2",
-        "--steps",
-        "1",
-        "--log_dir",
-        str(log),
-        "--num_workers",
-        "1",
-        "--no_progress",
-        "--weights_init",
-        "scratch",
+    args = tiny_train_args(
+        data or w.syn,
+        w.tmp("train_" + name),
         *extra,
-    ]
+        module=False,
+        height=H,
+        width=W,
+        steps=1,
+        num_workers=1,
+    )
     if splits is not None:
         args += ["--splits_dir", str(splits)]
     return args
@@ -524,7 +468,7 @@ def predict_flagged(w, argv, out, err):
     ), lines
 
 
-def eval_metrics_equal_masked_truth(w: World, argv, out, err):
+def equals_masked_truth(w: World, argv, out, err):
     """Bad ground-truth values are no measurements: the metrics equal those of the same truth with
     those pixels set to 0 (Monodepth2's 'no data'), computed by a second evaluation."""
     out_dir = Path(argv[argv.index("--out_dir") + 1])
@@ -689,191 +633,206 @@ class Case:
     entry: str  # train | evaluate | predict | convert | export_gt | dgc | inference | train-resume
     inp: Callable[[World], Any]  # argv (CLIs) or a callable(World) (APIs)
     expect: str  # error | flagged | ok
-    needles: Callable[[World, Any], list[str]] | tuple = ()
+    needles: tuple = ()  # strings, or callables (World, argv) -> string
     check: Callable | None = None
     sub: bool = False  # also run as a subprocess
 
 
-def N(*xs):
-    """Needles that are fixed strings."""
-    return lambda w, argv: list(xs)
+def error(entry: str, id: str, inp, needles: tuple, sub: bool = False) -> Case:
+    """A row whose input must be refused with one ``error:`` line holding every needle."""
+    return Case(id, entry, inp, "error", needles, sub=sub)
 
 
-def arg(flag):
-    return lambda w, argv: [argv[argv.index(flag) + 1]]
+def ok(entry: str, id: str, inp, check: Callable) -> Case:
+    return Case(id, entry, inp, "ok", check=check)
+
+
+def flagged(entry: str, id: str, inp, check: Callable) -> Case:
+    return Case(id, entry, inp, "flagged", check=check)
+
+
+def arg(flag: str):
+    """The needle that is the value of ``flag`` on the command line."""
+    return lambda w, argv: argv[argv.index(flag) + 1]
+
+
+def marked(w: World, argv) -> str:
+    """The needle a row appended after ``#`` (the path of the bad file)."""
+    return argv[-1]
+
+
+def needles_of(case: Case, w: World, inp) -> list[str]:
+    return [n(w, inp) if callable(n) else n for n in case.needles]
+
+
+IMAGE, DISP, WEIGHTS = arg("--image_path"), arg("--ext_disp_to_eval"), arg("--load_weights_folder")
+FOREIGN = ("encoder.pth", "refusing to load global", "system")
+FIELDS = "expected 'folder frame [side]'"
+BAD_DEPTH, BAD_K = dgc_flagged("REASON_BAD_DEPTH"), dgc_flagged("REASON_BAD_K")
+# Bad intrinsics: singular, NaN, and of the wrong shapes.
+K_SINGULAR, K_NAN = np.zeros((3, 3), np.float32), np.full((3, 3), np.nan, np.float32)
+K_2X3, K_3X4 = np.ones((2, 3), np.float32), np.ones((3, 4), np.float32)
+
+
+def on_image(kind: str, *extra, weights: Callable[[World], Path] | None = None):
+    """``predict`` on ``World.img(kind)``; ``weights(w)`` replaces the default weights."""
+    return lambda w: predict_args(w, w.img(kind), *extra, weights=weights and weights(w))
+
+
+def predict_with(*extra, weights: Callable[[World], Path] | None = None):
+    """``predict`` on the odd-size image with the flags ``extra`` (and weights)."""
+    return on_image("odd_size", *extra, weights=weights)
+
+
+def eval_with(name: str, *extra, weights=None, data=None):
+    """``evaluate`` of the network ``weights(w)`` (else ``w.weights``) on ``data(w)`` (else the
+    synthetic dataset)."""
+    return lambda w: eval_net(
+        w, name, weights(w) if weights else w.weights, *extra, data=data and data(w)
+    )
+
+
+def train_marked(name: str, broken: Callable[[World], tuple[Path, Path]]):
+    """``train`` on the dataset ``broken(w)`` returns, with its bad file after ``#``."""
+
+    def argv(w: World) -> list[str]:
+        root, bad = broken(w)
+        return train_args(w, name, data=root) + ["#", str(bad)]
+
+    return argv
+
+
+def export_gt_marked(w: World) -> list[str]:
+    """``export_gt`` of an eigen split of ``bad_velodyne``'s dataset, its bad scan after ``#``."""
+    root, scan = bad_velodyne(w)
+    splits = eigen_split_of(w, root)
+    return [
+        "--data_path",
+        str(root),
+        "--split",
+        "eigen",
+        "--splits_dir",
+        str(splits),
+        "#",
+        str(scan),
+    ]
+
+
+def train_corrupt(how: str):
+    return lambda w: train_args(w, how, data=corrupt_images(w, how))
+
+
+def train_split(name: str, *lines: str, rest: bool = False):
+    """``train`` on a train split of ``lines`` (followed by the real ones if ``rest``)."""
+    return lambda w: train_args(
+        w, name, splits=w.splits(name, train=[*lines, *(w.lines("train") if rest else [])])
+    )
+
+
+def eval_split(name: str, first: str):
+    """``evaluate`` on the test split with its first line replaced by ``first``."""
+    return lambda w: eval_ext(
+        w, name, None, splits=w.splits(name, test=[first, *w.lines("test")[1:]])
+    )
+
+
+def set_at(index, value):
+    return lambda d: d.__setitem__(index, value)
+
+
+def eval_disp(name: str, edit):
+    return lambda w: eval_ext(w, name, edit)
+
+
+def eval_gt(name: str, value):
+    return lambda w: eval_ext(w, name, None, splits=gt_with(w, value))
+
+
+def r50_pth(w: World) -> Path:
+    """A ResNet-50 encoder ``.pth`` beside the reference ResNet-18 depth decoder."""
+    state = resnet50_encoder_state(np.random.default_rng(0))
+    return w.pth_folder(
+        "r50pth", lambda p: write_legacy_pth(p, state), w.reference_pth("r18") / "depth.pth"
+    )
 
 
 CASES = [
     # ---- images ---------------------------------------------------------------------------
-    Case(
-        "missing image file",
-        "predict",
-        lambda w: predict_args(w, w.img("missing")),
-        "error",
-        lambda w, a: [a[1], "does not exist"],
-    ),
-    Case(
+    error("predict", "missing image file", on_image("missing"), (IMAGE, "does not exist")),
+    error(
+        "train",
         "missing image file (split names an absent frame)",
-        "train",
-        lambda w: (lambda r: train_args(w, "miss", data=r[0]) + ["#", str(r[1])])(
-            missing_target_frame(w)
-        ),
-        "error",
-        lambda w, a: [a[-1], "missing files"],
+        train_marked("miss", missing_target_frame),
+        (marked, "missing files"),
     ),
-    Case(
-        "zero-byte image",
-        "predict",
-        lambda w: predict_args(w, w.img("zero")),
-        "error",
-        lambda w, a: [a[1], "is empty"],
-    ),
-    Case(
-        "zero-byte images",
-        "train",
-        lambda w: train_args(w, "zero", data=corrupt_images(w, "zero")),
-        "error",
-        N("image ", "is empty", ".jpg"),
-    ),
-    Case(
-        "truncated JPEG",
-        "predict",
-        lambda w: predict_args(w, w.img("trunc_jpg")),
-        "error",
-        lambda w, a: [a[1], "truncated JPEG"],
-        sub=True,
-    ),
-    Case(
-        "truncated JPEGs",
-        "train",
-        lambda w: train_args(w, "trunc", data=corrupt_images(w, "trunc")),
-        "error",
-        N("image ", "truncated JPEG", ".jpg"),
-    ),
-    Case(
-        "truncated JPEGs",
+    error("predict", "zero-byte image", on_image("zero"), (IMAGE, "is empty")),
+    error("train", "zero-byte images", train_corrupt("zero"), ("image ", "is empty", ".jpg")),
+    error("predict", "truncated JPEG", on_image("trunc_jpg"), (IMAGE, "truncated JPEG"), sub=True),
+    error("train", "truncated JPEGs", train_corrupt("trunc"), ("image ", "truncated JPEG", ".jpg")),
+    error(
         "evaluate",
-        lambda w: eval_net(w, "trunc", w.weights, data=corrupt_images(w, "trunc")),
-        "error",
-        N("image ", "truncated JPEG", ".jpg"),
+        "truncated JPEGs",
+        eval_with("trunc", data=lambda w: corrupt_images(w, "trunc")),
+        ("image ", "truncated JPEG", ".jpg"),
     ),
-    Case(
-        "truncated PNG",
-        "predict",
-        lambda w: predict_args(w, w.img("trunc_png")),
-        "error",
-        lambda w, a: [a[1], "truncated PNG"],
-    ),
-    Case(
-        "grayscale image",
-        "predict",
-        lambda w: predict_args(w, w.img("gray")),
-        "ok",
-        check=predict_outputs_finite,
-    ),
-    Case(
-        "16-bit PNG",
-        "predict",
-        lambda w: predict_args(w, w.img("png16")),
-        "ok",
-        check=predict_outputs_finite,
-    ),
-    Case(
-        "wrong-size image (53x77)",
-        "predict",
-        lambda w: predict_args(w, w.img("odd_size")),
-        "ok",
-        check=predict_outputs_finite,
-    ),
-    Case(
+    error("predict", "truncated PNG", on_image("trunc_png"), (IMAGE, "truncated PNG")),
+    ok("predict", "grayscale image", on_image("gray"), predict_outputs_finite),
+    ok("predict", "16-bit PNG", on_image("png16"), predict_outputs_finite),
+    ok("predict", "wrong-size image (53x77)", on_image("odd_size"), predict_outputs_finite),
+    error(
+        "inference",
         "grayscale array",
-        "inference",
         infer_call(image=np.zeros((H, W), np.uint8)),
-        "error",
-        N("(H, W, 3)", f"({H}, {W})"),
+        ("(H, W, 3)", f"({H}, {W})"),
     ),
-    Case(
+    error(
+        "inference",
         "float image in 0-255",
-        "inference",
         infer_call(image=np.full((H, W, 3), 200.0, np.float32)),
-        "error",
-        N("[0, 1]", "200"),
+        ("[0, 1]", "200"),
     ),
-    Case(
-        "image with NaN",
+    error(
         "inference",
+        "image with NaN",
         infer_call(image=np.full((H, W, 3), np.nan, np.float32)),
-        "error",
-        N("NaN"),
+        ("NaN",),
     ),
     # ---- data layout ----------------------------------------------------------------------
-    Case(
-        "split line with too few fields",
+    error(
         "train",
-        lambda w: train_args(
-            w, "fields", splits=w.splits("fields", train=["2030_01_01/only_a_folder"])
-        ),
-        "error",
-        N("train_files.txt", "2030_01_01/only_a_folder", "expected 'folder frame [side]'"),
-    ),
-    Case(
         "split line with too few fields",
-        "evaluate",
-        lambda w: eval_ext(
-            w,
-            "fields",
-            None,
-            splits=w.splits(
-                "fields", test=["2030_01_02/2030_01_02_drive_0002_sync"] + w.lines("test")[1:]
-            ),
-        ),
-        "error",
-        N(
-            "test_files.txt",
-            "line 1",
-            "2030_01_02/2030_01_02_drive_0002_sync",
-            "expected 'folder frame [side]'",
-        ),
+        train_split("fields", "2030_01_01/only_a_folder"),
+        ("train_files.txt", "2030_01_01/only_a_folder", FIELDS),
     ),
-    Case(
-        "split line naming a missing drive",
+    error(
+        "evaluate",
+        "split line with too few fields",
+        eval_split("fields", "2030_01_02/2030_01_02_drive_0002_sync"),
+        ("test_files.txt", "line 1", "2030_01_02/2030_01_02_drive_0002_sync", FIELDS),
+    ),
+    error(
         "train",
-        lambda w: train_args(
-            w,
-            "drive",
-            splits=w.splits(
-                "drive", train=["2030_01_01/2030_01_01_drive_0099_sync 1 l"] + w.lines("train")
-            ),
-        ),
-        "error",
-        N("2030_01_01_drive_0099_sync", "missing files"),
-    ),
-    Case(
         "split line naming a missing drive",
-        "evaluate",
-        lambda w: eval_ext(
-            w,
-            "drive",
-            None,
-            splits=w.splits(
-                "drive", test=["2030_01_02/2030_01_02_drive_0099_sync 1 l"] + w.lines("test")[1:]
-            ),
-        ),
-        "error",
-        N("2030_01_02_drive_0099_sync", "does not exist"),
+        train_split("drive", "2030_01_01/2030_01_01_drive_0099_sync 1 l", rest=True),
+        ("2030_01_01_drive_0099_sync", "missing files"),
     ),
-    Case(
+    error(
+        "evaluate",
+        "split line naming a missing drive",
+        eval_split("drive", "2030_01_02/2030_01_02_drive_0099_sync 1 l"),
+        ("2030_01_02_drive_0099_sync", "does not exist"),
+    ),
+    error(
+        "train",
         "calib file missing P_rect_02",
-        "train",
         lambda w: train_args(
             w, "calib", "--use_calib_intrinsics", data=without_calib_key(w, "P_rect_02")
         ),
-        "error",
-        N("calib_cam_to_cam.txt", "P_rect_02"),
+        ("calib_cam_to_cam.txt", "P_rect_02"),
     ),
-    Case(
-        "calib file missing P_rect_02",
+    error(
         "evaluate",
+        "calib file missing P_rect_02",
         lambda w: eval_ext(
             w,
             "calib",
@@ -884,344 +843,215 @@ CASES = [
             "calib",
             data=without_calib_key(w, "P_rect_02"),
         ),
-        "error",
-        N("--dgc_intrinsics calib", "calib_cam_to_cam.txt", "P_rect_02"),
+        ("--dgc_intrinsics calib", "calib_cam_to_cam.txt", "P_rect_02"),
     ),
-    Case(
-        "velodyne file of the wrong length (val ground truth)",
+    error(
         "train",
-        lambda w: (lambda r: train_args(w, "velo", data=r[0]) + ["#", str(r[1])])(bad_velodyne(w)),
-        "error",
-        lambda w, a: [a[-1], "4001 floats"],
+        "velodyne file of the wrong length (val ground truth)",
+        train_marked("velo", bad_velodyne),
+        (marked, "4001 floats"),
     ),
-    Case(
-        "velodyne file of the wrong length",
-        "export_gt",
-        lambda w: (
-            lambda r: [
-                "--data_path",
-                str(r[0]),
-                "--split",
-                "eigen",
-                "--splits_dir",
-                str(eigen_split_of(w, r[0])),
-                "#",
-                str(r[1]),
-            ]
-        )(bad_velodyne(w)),
-        "error",
-        lambda w, a: [a[-1], "4001 floats"],
+    error(
+        "export_gt", "velodyne file of the wrong length", export_gt_marked, (marked, "4001 floats")
     ),
     # ---- geometry -------------------------------------------------------------------------
-    Case(
-        "depth with NaN",
+    flagged("dgc", "depth with NaN", dgc_call(set_at((0, 50, 20), np.nan)), BAD_DEPTH),
+    flagged("dgc", "depth with inf", dgc_call(set_at((0, 50, 20), np.inf)), BAD_DEPTH),
+    flagged(
         "dgc",
-        dgc_call(lambda d: d.__setitem__((0, 50, 20), np.nan)),
-        "flagged",
-        check=dgc_flagged("REASON_BAD_DEPTH"),
-    ),
-    Case(
-        "depth with inf",
-        "dgc",
-        dgc_call(lambda d: d.__setitem__((0, 50, 20), np.inf)),
-        "flagged",
-        check=dgc_flagged("REASON_BAD_DEPTH"),
-    ),
-    Case(
         "depth with negative values",
-        "dgc",
-        dgc_call(lambda d: d.__setitem__((0, 50, slice(0, 40)), -3.0)),
-        "flagged",
-        check=dgc_flagged("REASON_BAD_DEPTH"),
+        dgc_call(set_at((0, 50, slice(0, 40)), -3.0)),
+        BAD_DEPTH,
     ),
-    Case("depth with NaN (training loss)", "dgc", dgc_loss_nan, "flagged", check=dgc_loss_flagged),
-    Case(
-        "K singular",
-        "dgc",
-        dgc_call(K=np.zeros((3, 3), np.float32)),
-        "flagged",
-        check=dgc_flagged("REASON_BAD_K"),
-    ),
-    Case(
-        "K with NaN",
-        "dgc",
-        dgc_call(K=np.full((3, 3), np.nan, np.float32)),
-        "flagged",
-        check=dgc_flagged("REASON_BAD_K"),
-    ),
-    Case(
-        "K of the wrong shape (2x3)",
-        "dgc",
-        dgc_call(K=np.ones((2, 3), np.float32)),
-        "error",
-        N("K", "(2, 3)"),
-    ),
-    Case("camera height 0", "dgc", dgc_call(cam_height=0.0), "error", N("camera height", "0.0")),
-    Case(
-        "camera height -1.65",
-        "dgc",
-        dgc_call(cam_height=-1.65),
-        "error",
-        N("camera height", "-1.65"),
-    ),
-    Case(
-        "camera height NaN",
-        "dgc",
-        dgc_call(cam_height=float("nan")),
-        "error",
-        N("camera height", "nan"),
-    ),
-    Case(
-        "K singular",
+    flagged("dgc", "depth with NaN (training loss)", dgc_loss_nan, dgc_loss_flagged),
+    flagged("dgc", "K singular", dgc_call(K=K_SINGULAR), BAD_K),
+    flagged("dgc", "K with NaN", dgc_call(K=K_NAN), BAD_K),
+    error("dgc", "K of the wrong shape (2x3)", dgc_call(K=K_2X3), ("K", "(2, 3)")),
+    error("dgc", "camera height 0", dgc_call(cam_height=0.0), ("camera height", "0.0")),
+    error("dgc", "camera height -1.65", dgc_call(cam_height=-1.65), ("camera height", "-1.65")),
+    error("dgc", "camera height NaN", dgc_call(cam_height=float("nan")), ("camera height", "nan")),
+    flagged("inference", "K singular", infer_call(K=K_SINGULAR), infer_flagged),
+    error(
         "inference",
-        infer_call(K=np.zeros((3, 3), np.float32)),
-        "flagged",
-        check=infer_flagged,
-    ),
-    Case(
         "K of the wrong shape (3x4)",
-        "inference",
-        infer_call(K=np.ones((3, 4), np.float32)),
-        "error",
-        N("K must be 3x3 or 4x4", "(3, 4)"),
+        infer_call(K=K_3X4),
+        ("K must be 3x3 or 4x4", "(3, 4)"),
     ),
-    Case(
-        "camera height 0", "inference", infer_call(cam_height=0.0), "error", N("cam_height", "0.0")
-    ),
-    Case(
+    error("inference", "camera height 0", infer_call(cam_height=0.0), ("cam_height", "0.0")),
+    flagged(
+        "predict",
         "K singular (--intrinsics 0 0 0 0)",
-        "predict",
-        lambda w: predict_args(w, w.img("odd_size"), "--intrinsics", "0", "0", "0", "0"),
-        "flagged",
-        check=predict_flagged,
+        predict_with("--intrinsics", "0", "0", "0", "0"),
+        predict_flagged,
     ),
-    Case(
+    flagged(
+        "predict",
         "K with NaN (--intrinsics nan ...)",
-        "predict",
-        lambda w: predict_args(w, w.img("odd_size"), "--intrinsics", "nan", "100", "40", "20"),
-        "flagged",
-        check=predict_flagged,
+        predict_with("--intrinsics", "nan", "100", "40", "20"),
+        predict_flagged,
     ),
-    Case(
-        "camera height 0",
-        "predict",
-        lambda w: predict_args(w, w.img("odd_size"), "--cam_height", "0"),
-        "error",
-        N("--cam_height", "0.0"),
-    ),
-    Case(
+    error("predict", "camera height 0", predict_with("--cam_height", "0"), ("--cam_height", "0.0")),
+    error(
+        "evaluate",
         "camera height -1",
-        "evaluate",
         lambda w: eval_ext(w, "camh", None, "--cam_height", "-1"),
-        "error",
-        N("--cam_height", "-1.0"),
+        ("--cam_height", "-1.0"),
     ),
-    Case(
+    error(
+        "train",
         "camera height 0",
-        "train",
         lambda w: train_args(w, "camh", "--cam_height", "0"),
-        "error",
-        N("--cam_height", "0.0"),
+        ("--cam_height", "0.0"),
     ),
-    Case(
+    error(
+        "evaluate",
         "predicted disparity with NaN",
-        "evaluate",
-        lambda w: eval_ext(w, "nan", set_frame0(np.nan)),
-        "error",
-        lambda w, a: [a[a.index("--ext_disp_to_eval") + 1], "frame 0", "NaN"],
+        eval_disp("nan", set_frame0(np.nan)),
+        (DISP, "frame 0", "NaN"),
         sub=True,
     ),
-    Case(
+    error(
+        "evaluate",
         "predicted disparity with inf",
-        "evaluate",
-        lambda w: eval_ext(w, "inf", set_frame0(np.inf)),
-        "error",
-        lambda w, a: [a[a.index("--ext_disp_to_eval") + 1], "frame 0", "inf"],
+        eval_disp("inf", set_frame0(np.inf)),
+        (DISP, "frame 0", "inf"),
     ),
-    Case(
+    error(
+        "evaluate",
         "predicted disparity negative",
-        "evaluate",
-        lambda w: eval_ext(w, "neg", set_frame0(-0.1)),
-        "error",
-        lambda w, a: [a[a.index("--ext_disp_to_eval") + 1], "frame 0", "negative"],
+        eval_disp("neg", set_frame0(-0.1)),
+        (DISP, "frame 0", "negative"),
     ),
-    Case(
+    error(
+        "evaluate",
         "predicted disparity all zero",
-        "evaluate",
-        lambda w: eval_ext(w, "zero", lambda d: d.fill(0.0)),
-        "error",
-        N("frame 0", "no positive value"),
+        eval_disp("zero", lambda d: d.fill(0.0)),
+        ("frame 0", "no positive value"),
     ),
-    Case(
-        "ground-truth depth with NaN",
-        "evaluate",
-        lambda w: eval_ext(w, "gtnan", None, splits=gt_with(w, np.nan)),
-        "ok",
-        check=eval_metrics_equal_masked_truth,
-    ),
-    Case(
-        "ground-truth depth with inf",
-        "evaluate",
-        lambda w: eval_ext(w, "gtinf", None, splits=gt_with(w, np.inf)),
-        "ok",
-        check=eval_metrics_equal_masked_truth,
-    ),
-    Case(
-        "ground-truth depth negative",
-        "evaluate",
-        lambda w: eval_ext(w, "gtneg", None, splits=gt_with(w, -5.0)),
-        "ok",
-        check=eval_metrics_equal_masked_truth,
-    ),
+    ok("evaluate", "ground-truth depth with NaN", eval_gt("gtnan", np.nan), equals_masked_truth),
+    ok("evaluate", "ground-truth depth with inf", eval_gt("gtinf", np.inf), equals_masked_truth),
+    ok("evaluate", "ground-truth depth negative", eval_gt("gtneg", -5.0), equals_masked_truth),
     # ---- checkpoints ----------------------------------------------------------------------
-    Case(
-        "truncated orbax checkpoint",
+    error(
         "predict",
-        lambda w: predict_args(w, w.img("odd_size"), weights=w.truncated_weights()),
-        "error",
-        lambda w, a: [a[a.index("--load_weights_folder") + 1]],
+        "truncated orbax checkpoint",
+        predict_with(weights=World.truncated_weights),
+        (WEIGHTS,),
         sub=True,
     ),
-    Case(
-        "truncated orbax checkpoint",
+    error(
         "evaluate",
-        lambda w: eval_net(w, "trunc_ckpt", w.truncated_weights()),
-        "error",
-        lambda w, a: [a[a.index("--load_weights_folder") + 1]],
+        "truncated orbax checkpoint",
+        eval_with("trunc_ckpt", weights=World.truncated_weights),
+        (WEIGHTS,),
         sub=True,
     ),
-    Case(
-        "truncated orbax checkpoint",
+    error(
         "train",
+        "truncated orbax checkpoint",
         lambda w: train_args(w, "trunc_ckpt", "--load_weights_folder", str(w.truncated_weights())),
-        "error",
-        lambda w, a: [a[a.index("--load_weights_folder") + 1]],
+        (WEIGHTS,),
     ),
-    Case(
-        "truncated orbax checkpoint",
+    error(
         "inference",
-        infer_call(weights=lambda w: w.truncated_weights()),
-        "error",
-        N("weights", "trunc_orbax"),
+        "truncated orbax checkpoint",
+        infer_call(weights=World.truncated_weights),
+        ("weights", "trunc_orbax"),
     ),
-    Case(
-        "truncated newest training checkpoint (resume)",
+    flagged(
         "train-resume",
+        "truncated newest training checkpoint (resume)",
         resume_past_truncated_step,
-        "flagged",
-        check=resumed_from_previous,
+        resumed_from_previous,
     ),
-    Case(
-        "truncated .pth (legacy)",
+    error(
         "convert",
+        "truncated .pth (legacy)",
         lambda w: convert_args(w, w.truncated_pth("legacy")),
-        "error",
-        N("encoder.pth", "truncated"),
+        ("encoder.pth", "truncated"),
     ),
-    Case(
+    error(
+        "convert",
         "truncated .pth (zip)",
-        "convert",
         lambda w: convert_args(w, w.truncated_pth("zip")),
-        "error",
-        N("depth.pth", "zip"),
+        ("depth.pth", "zip"),
     ),
-    Case(
-        "truncated .pth (legacy)",
+    error(
         "predict",
-        lambda w: predict_args(w, w.img("odd_size"), weights=w.truncated_pth("legacy")),
-        "error",
-        N("encoder.pth", "truncated"),
+        "truncated .pth (legacy)",
+        predict_with(weights=lambda w: w.truncated_pth("legacy")),
+        ("encoder.pth", "truncated"),
     ),
-    Case(
-        ".pth with a foreign global (os.system)",
+    error(
         "convert",
+        ".pth with a foreign global (os.system)",
         lambda w: convert_args(w, w.malicious_pth()),
-        "error",
-        N("encoder.pth", "refusing to load global", "system"),
+        FOREIGN,
         sub=True,
     ),
-    Case(
-        ".pth with a foreign global (os.system)",
+    error(
         "evaluate",
-        lambda w: eval_net(w, "malicious", w.malicious_pth()),
-        "error",
-        N("encoder.pth", "refusing to load global", "system"),
-    ),
-    Case(
         ".pth with a foreign global (os.system)",
-        "train",
-        lambda w: train_args(w, "malicious", "--load_weights_folder", str(w.malicious_pth())),
-        "error",
-        N("encoder.pth", "refusing to load global", "system"),
+        eval_with("malicious", weights=World.malicious_pth),
+        FOREIGN,
     ),
-    Case(
-        "ResNet-50 weights into a ResNet-18 config",
+    error(
         "train",
+        ".pth with a foreign global (os.system)",
+        lambda w: train_args(w, "malicious", "--load_weights_folder", str(w.malicious_pth())),
+        FOREIGN,
+    ),
+    error(
+        "train",
+        "ResNet-50 weights into a ResNet-18 config",
         lambda w: train_args(
             w, "r50", "--num_layers", "18", "--load_weights_folder", str(w.weights50)
         ),
-        "error",
-        N("--load_weights_folder", "weights50", "--num_layers 18"),
+        ("--load_weights_folder", "weights50", "--num_layers 18"),
     ),
-    Case(
-        "ResNet-50 weights into a ResNet-18 config",
+    error(
         "evaluate",
-        lambda w: eval_net(w, "r50", w.weights50, "--num_layers", "18"),
-        "error",
-        N("weights50", "ResNet-50", "num_layers=18"),
+        "ResNet-50 weights into a ResNet-18 config",
+        eval_with("r50", "--num_layers", "18", weights=lambda w: w.weights50),
+        ("weights50", "ResNet-50", "num_layers=18"),
     ),
-    Case(
+    error(
+        "convert",
         "ResNet-50 .pth into --num_layers 18",
-        "convert",
-        lambda w: convert_args(
-            w,
-            w.pth_folder(
-                "r50pth",
-                lambda p: write_legacy_pth(p, resnet50_encoder_state(np.random.default_rng(0))),
-                w.reference_pth("r18") / "depth.pth",
-            ),
-            "--num_layers",
-            "18",
-        ),
-        "error",
-        N("encoder.pth", "different architecture", "--num_layers"),
+        lambda w: convert_args(w, r50_pth(w), "--num_layers", "18"),
+        ("encoder.pth", "different architecture", "--num_layers"),
     ),
-    Case(
-        "ResNet-18 .pth into --num_layers 50",
+    error(
         "convert",
+        "ResNet-18 .pth into --num_layers 50",
         lambda w: convert_args(w, w.reference_pth("r18to50"), "--num_layers", "50"),
-        "error",
-        N("encoder.pth", "does not match this architecture"),
+        ("encoder.pth", "does not match this architecture"),
     ),
     # ---- flags ----------------------------------------------------------------------------
-    Case(
-        "--height 100 (not a multiple of 32)",
+    error(
         "train",
+        "--height 100 (not a multiple of 32)",
         lambda w: train_args(w, "h100", "--height", "100"),
-        "error",
-        N("--height 100", "multiple of 32", "96 or 128"),
+        ("--height 100", "multiple of 32", "96 or 128"),
         sub=True,
     ),
-    Case(
-        "--width 200 (not a multiple of 32)",
+    error(
         "predict",
-        lambda w: predict_args(w, w.img("odd_size"), "--width", "200"),
-        "error",
-        N("--height/--width", "width 200", "192 or 224"),
+        "--width 200 (not a multiple of 32)",
+        predict_with("--width", "200"),
+        ("--height/--width", "width 200", "192 or 224"),
     ),
-    Case(
-        "--height 100 (not a multiple of 32)",
+    error(
         "evaluate",
-        lambda w: eval_net(w, "h100", w.weights, "--height", "100"),
-        "error",
-        N("--height/--width", "height 100", "96 or 128"),
+        "--height 100 (not a multiple of 32)",
+        eval_with("h100", "--height", "100"),
+        ("--height/--width", "height 100", "96 or 128"),
     ),
-    Case(
-        "image of 100x192 (not a multiple of 32)",
+    error(
         "inference",
+        "image of 100x192 (not a multiple of 32)",
         infer_call(image=np.zeros((100, W, 3), np.uint8)),
-        "error",
-        N("100x192", "96 or 128"),
+        ("100x192", "96 or 128"),
     ),
 ]
 
@@ -1280,7 +1110,7 @@ MAINS = {
     "evaluate": "dnet_jax.evaluate",
     "predict": "dnet_jax.predict",
     "convert": "dnet_jax.convert",
-    "export_gt": "dnet_jax.data.export_gt",
+    "export_gt": "dnet_jax.export_gt",
 }
 
 
@@ -1309,7 +1139,7 @@ def test_bad_input(case: Case, world: World, capsys, tmp_path):
     import importlib
 
     inp = case.inp(world) if case.entry in MAINS else case.inp
-    needles = case.needles(world, inp) if callable(case.needles) else list(case.needles)
+    needles = needles_of(case, world, inp)
     record = {"entry": case.entry, "input": case.id, "expect": case.expect}
     if case.entry in MAINS:
         argv = _split_marker(inp)
@@ -1329,25 +1159,11 @@ def test_bad_input(case: Case, world: World, capsys, tmp_path):
             case.check(world, argv, out, err)
             record["message"] = (out.strip().splitlines() or [""])[-1][:160]
         if case.sub:
-            env = dict(
-                os.environ,
-                JAX_PLATFORMS="cpu",
-                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-            )
             again = case.inp(world)  # fresh inputs (outputs of the first run must not exist)
-            p = subprocess.run(
-                [sys.executable, "-m", MAINS[case.entry], *_split_marker(again)],
-                capture_output=True,
-                text=True,
-                env=env,
-                cwd=REPO,
-                timeout=300,
-            )
+            argv = ["-m", MAINS[case.entry], *_split_marker(again)]
+            p = run_module(argv, subprocess_env(), timeout=300)
             assert p.returncode == 2, p.stderr[-3000:]
-            _check_error_text(
-                p.stderr,
-                case.needles(world, again) if callable(case.needles) else list(case.needles),
-            )
+            _check_error_text(p.stderr, needles_of(case, world, again))
             record["subprocess"] = "exit 2, one error line, no traceback"
         if getattr(world, "marker", None) is not None:
             assert not world.marker.exists(), "the malicious pickle ran its payload"

@@ -17,6 +17,8 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+from tqdm import tqdm
+
 __all__ = ["ChecksumError", "DownloadError", "fetch", "sha256_file", "sha256_matches"]
 
 CHUNK = 1 << 20  # bytes read, hashed and written at a time
@@ -92,8 +94,6 @@ def fetch(
             total = int(length) if length and length.isdigit() else None
             h = hashlib.sha256()
             got = 0
-            from tqdm import tqdm
-
             with (
                 tempfile.NamedTemporaryFile(
                     dir=dest.parent, prefix=f".{dest.name}.", suffix=".part", delete=False

@@ -1,7 +1,6 @@
 """Export ground-truth depth for a test split to ``gt_depths.npz`` (as Monodepth2 does).
 
-``python -m dnet_jax.data.export_gt --data_path DATA --split eigen|eigen_benchmark|synthetic
-[--splits_dir DIR] [--output FILE]``
+Run as ``python -m dnet_jax.export_gt``.
 
 For every line ``folder frame side`` of ``<splits_dir>/<split>/test_files.txt``:
   * ``eigen``: the velodyne scan projected into camera 02 with ``generate_depth_map(..., cam=2,
@@ -19,17 +18,16 @@ with ``data``. Defaults: ``--splits_dir`` = ``DATA/splits``; ``--output`` =
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from pathlib import Path
 from typing import Sequence
 
 import cv2
 import numpy as np
 
-from dnet_jax.data.kitti import SIDE_TO_CAM, generate_depth_map, parse_split_line
+from dnet_jax.data.kitti import SIDE_TO_CAM, parse_split_line
 from dnet_jax.data.splits import read_split
+from dnet_jax.data.velodyne import generate_depth_map
 
 
 def _as_array(maps: list[np.ndarray]) -> np.ndarray:
@@ -129,35 +127,3 @@ def export(
         )
     np.savez_compressed(out, **arrays)
     return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m dnet_jax.data.export_gt", description=__doc__.split("\n")[0]
-    )
-    ap.add_argument("--data_path", required=True, help="KITTI raw (or synthetic) root")
-    ap.add_argument(
-        "--split",
-        required=True,
-        help="eigen, eigen_benchmark, or a split folder name such as synthetic",
-    )
-    ap.add_argument(
-        "--splits_dir",
-        default=None,
-        help="folder holding <split>/test_files.txt (default DATA/splits)",
-    )
-    ap.add_argument(
-        "--output", default=None, help="output file (default <splits_dir>/<split>/gt_depths.npz)"
-    )
-    a = ap.parse_args(argv)
-    try:
-        out = export(a.data_path, a.split, a.splits_dir, a.output)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

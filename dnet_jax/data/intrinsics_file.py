@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dnet_jax.data.kitti import read_calib_file
+from dnet_jax.data.calibration import read_calib_file
 
 
 def parse_intrinsics(spec: list[str]) -> np.ndarray:

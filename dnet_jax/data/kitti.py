@@ -1,4 +1,5 @@
-"""KITTI raw and odometry datasets, calibration files and velodyne -> depth map.
+"""KITTI raw and odometry datasets (calibration: :mod:`~dnet_jax.data.calibration`, velodyne
+depth maps: :mod:`~dnet_jax.data.velodyne`, image files: :mod:`~dnet_jax.data.images`).
 
 Layout (as the official archives unzip; the synthetic dataset writes the same)::
 
@@ -22,7 +23,7 @@ Sample dict (numpy; F = len(frame_ids), frames in frame_ids order; float32 unles
 
 ``depth_gt`` convention: a drive with a ``truth/`` folder (the synthetic dataset) gives its exact
 dense depth at the native size (sky = 0). Otherwise the velodyne scan is projected with
-:func:`generate_depth_map` at the native size and resized nearest-neighbour to ``gt_shape``
+:func:`~dnet_jax.data.velodyne.generate_depth_map` at the native size and resized nearest-neighbour to ``gt_shape``
 (default Monodepth2's 375x1242, so batches stack across dates). Flipped with the images.
 
 Missing files (checked once at construction by :meth:`KITTIDataset.check_files`): a split line
@@ -46,10 +47,17 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from dnet_jax.data.calibration import (
+    calib_matrix,
+    normalised_intrinsics,
+    odom_velo_to_image,
+    read_calib_file,
+    velo_to_image,
+)
+from dnet_jax.data.images import CorruptImageError, DirIndex, MissingFrameError, read_image
 from dnet_jax.data.pipeline import (
     MONODEPTH2_K,
     RESIZE_FILTERS,
-    BadSampleError,
     Jitter,
     apply_jitter,
     resize_pyramid,
@@ -57,240 +65,11 @@ from dnet_jax.data.pipeline import (
     scaled_intrinsics,
     stereo_transform,
 )
+from dnet_jax.data.velodyne import load_velodyne_points, project_velodyne
 
 SIDE_TO_CAM = {"l": 2, "r": 3, "2": 2, "3": 3}
 OTHER_SIDE = {"l": "r", "r": "l", "2": "3", "3": "2"}
 FULL_RES_SHAPE = (375, 1242)  # Monodepth2's (H, W) for KITTI ground truth
-_JPEG_EXTS = (".jpg", ".jpeg")
-_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # decode straight to RGB (OpenCV >= 4.10)
-
-
-class CorruptImageError(BadSampleError):
-    """An image file that exists but does not decode completely."""
-
-
-class MissingFrameError(BadSampleError):
-    """A frame that vanished after the dataset checked its files."""
-
-
-# --------------------------------------------------------------------------------------------
-# Calibration
-
-
-def read_calib_file(path: str | os.PathLike) -> dict[str, np.ndarray | str]:
-    """Parse a KITTI calibration file (``key: v1 v2 ...`` per line).
-
-    Numeric values become float64 arrays; non-numeric values (``calib_time: 09-Jan-2012
-    13:57:47``) are kept as stripped strings; blank lines are skipped.
-
-    Raises:
-      FileNotFoundError: naming the file when it is absent.
-      ValueError: naming the file and line for a line without ``:``.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"calibration file {path} does not exist")
-    out: dict[str, np.ndarray | str] = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line:
-                continue
-            if ":" not in line:
-                raise ValueError(f"{path}:{lineno}: expected 'key: values', got {line!r}")
-            key, value = line.split(":", 1)
-            try:
-                out[key.strip()] = np.array([float(x) for x in value.split()], dtype=np.float64)
-            except ValueError:
-                out[key.strip()] = value.strip()
-    return out
-
-
-def write_calib_file(
-    path: str | os.PathLike, entries: dict[str, np.ndarray | str | Sequence[float]]
-) -> None:
-    """Write ``entries`` in KITTI's format (numbers as ``%e``, strings verbatim)."""
-    lines = []
-    for key, value in entries.items():
-        if isinstance(value, str):
-            lines.append(f"{key}: {value}")
-        else:
-            lines.append(f"{key}: " + " ".join(f"{float(v):.6e}" for v in np.ravel(value)))
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
-def calib_matrix(
-    calib: dict, key: str, shape: tuple[int, ...], source: str | os.PathLike
-) -> np.ndarray:
-    """``calib[key]`` reshaped to ``shape``, with one clear error when absent or mis-sized."""
-    if key not in calib:
-        raise ValueError(f"{source}: no {key!r} entry (have {sorted(calib)})")
-    v = calib[key]
-    if isinstance(v, str) or v.size != int(np.prod(shape)):
-        raise ValueError(f"{source}: {key!r} must hold {int(np.prod(shape))} numbers, got {v!r}")
-    return v.reshape(shape)
-
-
-def velo_to_image(calib_dir: str | os.PathLike, cam: int = 2) -> tuple[np.ndarray, tuple[int, int]]:
-    """KITTI raw projection from velodyne to camera ``cam``'s rectified image.
-
-    ``P_velo→im = P_rect_0c · R_rect_00 · [R | T]`` (3x4, R_rect_00 and [R|T] padded to 4x4),
-    and the image shape ``(H, W)`` from ``S_rect_02`` (as the reference does for both cameras).
-    """
-    calib_dir = Path(calib_dir)
-    c2c_path = calib_dir / "calib_cam_to_cam.txt"
-    v2c_path = calib_dir / "calib_velo_to_cam.txt"
-    cam2cam = read_calib_file(c2c_path)
-    velo2cam = read_calib_file(v2c_path)
-    V = np.eye(4)
-    V[:3, :3] = calib_matrix(velo2cam, "R", (3, 3), v2c_path)
-    V[:3, 3] = calib_matrix(velo2cam, "T", (3,), v2c_path)
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = calib_matrix(cam2cam, "R_rect_00", (3, 3), c2c_path)
-    P_rect = calib_matrix(cam2cam, f"P_rect_0{cam}", (3, 4), c2c_path)
-    w, h = calib_matrix(cam2cam, "S_rect_02", (2,), c2c_path)
-    return P_rect @ R_rect @ V, (int(h), int(w))
-
-
-def load_velodyne_points(path: str | os.PathLike) -> np.ndarray:
-    """A KITTI ``.bin`` scan as (N, 4) float32 (x, y, z, reflectance) in the velodyne frame."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"velodyne file {path} does not exist")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise ValueError(f"velodyne file {path} holds {raw.size} floats, not a multiple of 4")
-    return raw.reshape(-1, 4)
-
-
-def project_velodyne(
-    points: np.ndarray, P_velo2im: np.ndarray, im_shape: tuple[int, int], vel_depth: bool = False
-) -> np.ndarray:
-    """Sparse depth map of a scan: ``generate_depth_map`` semantics.
-
-    Keep points with x ≥ 0; ``(u, v, z) = P·[x y z 1]``, divide by z; pixel
-    ``(round(u) − 1, round(v) − 1)`` (the devkit's 1-based convention); keep pixels inside the
-    image; depth = z (or the velodyne x with ``vel_depth``); where points share a pixel the
-    smallest depth wins; negative depths become 0.
-
-    Returns:
-      (H, W) float32 depth, 0 where no point landed.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    pts = pts[pts[:, 0] >= 0]
-    hom = np.concatenate([pts[:, :3], np.ones((len(pts), 1))], axis=1)
-    im = hom @ np.asarray(P_velo2im, dtype=np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = im[:, :2] / im[:, 2:3]
-    depth = pts[:, 0] if vel_depth else im[:, 2]
-    u = np.round(uv[:, 0]) - 1
-    v = np.round(uv[:, 1]) - 1
-    h, w = im_shape
-    ok = (u >= 0) & (v >= 0) & (u < w) & (v < h)
-    u, v, depth = u[ok].astype(np.int64), v[ok].astype(np.int64), depth[ok]
-    out = np.full(h * w, np.inf)
-    np.minimum.at(out, v * w + u, depth)
-    out[~np.isfinite(out)] = 0.0
-    out[out < 0] = 0.0
-    return out.reshape(h, w).astype(np.float32)
-
-
-def generate_depth_map(
-    calib_dir: str | os.PathLike,
-    velo_filename: str | os.PathLike,
-    cam: int = 2,
-    vel_depth: bool = False,
-) -> np.ndarray:
-    """Project one velodyne scan into camera ``cam`` of the drive's date folder ``calib_dir``.
-
-    Returns:
-      (H, W) float32 depth at the size given by ``S_rect_02``, 0 = no data.
-    """
-    P, shape = velo_to_image(calib_dir, cam)
-    return project_velodyne(load_velodyne_points(velo_filename), P, shape, vel_depth)
-
-
-def odom_velo_to_image(calib_path: str | os.PathLike, cam: int = 2) -> np.ndarray:
-    """KITTI odometry projection ``P_c · [Tr; 0 0 0 1]`` from ``sequences/XX/calib.txt``."""
-    calib = read_calib_file(calib_path)
-    Tr = np.eye(4)
-    Tr[:3, :] = calib_matrix(calib, "Tr", (3, 4), calib_path)
-    return calib_matrix(calib, f"P{cam}", (3, 4), calib_path) @ Tr
-
-
-# --------------------------------------------------------------------------------------------
-# Images
-
-
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Decode an image file to (H, W, 3) uint8 RGB.
-
-    Truncation is detected from the container (JPEG must end with the EOI marker FFD9, PNG with
-    its IEND chunk), since libjpeg fills a truncated image with grey instead of failing.
-
-    Raises:
-      MissingFrameError: the file does not exist.
-      CorruptImageError: the file is empty, truncated or does not decode; names the file.
-    """
-    path = str(path)
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except FileNotFoundError:
-        raise MissingFrameError(f"image {path} does not exist", path) from None
-    if data.size == 0:
-        raise CorruptImageError(f"image {path} is empty", path)
-    head, tail = data[:8].tobytes(), data[-64:].tobytes()
-    if head[:2] == b"\xff\xd8" and b"\xff\xd9" not in tail:
-        raise CorruptImageError(f"image {path} is a truncated JPEG (no end-of-image marker)", path)
-    if head == b"\x89PNG\r\n\x1a\n" and b"IEND" not in tail:
-        raise CorruptImageError(f"image {path} is a truncated PNG (no IEND chunk)", path)
-    img = cv2.imdecode(data, _IMREAD_RGB) if _IMREAD_RGB is not None else None
-    if img is None:
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        img = None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if img is None or img.ndim != 3:
-        raise CorruptImageError(f"image {path} could not be decoded", path)
-    return img
-
-
-class _DirIndex:
-    """Cached, case-insensitive directory listings (one ``listdir`` per folder)."""
-
-    def __init__(self):
-        self._dirs: dict[str, dict[str, str] | None] = {}
-        self._lock = threading.Lock()
-
-    def _listing(self, d: str) -> dict[str, str] | None:
-        if d not in self._dirs:
-            try:
-                names = os.listdir(d)
-            except (FileNotFoundError, NotADirectoryError):
-                listing = None
-            else:
-                listing = {}
-                for n in names:
-                    listing.setdefault(n.lower(), n)
-            with self._lock:
-                self._dirs[d] = listing
-        return self._dirs[d]
-
-    def resolve(self, path: str) -> str | None:
-        """The existing file matching ``path`` (case-insensitive, .jpg ~ .jpeg), else None."""
-        d, name = os.path.split(path)
-        listing = self._listing(d)
-        if listing is None:
-            return None
-        stem, ext = os.path.splitext(name.lower())
-        exts = _JPEG_EXTS if ext in _JPEG_EXTS else (ext,)
-        for e in exts:
-            hit = listing.get(stem + e)
-            if hit is not None:
-                return os.path.join(d, hit)
-        return None
-
-    def forget(self) -> None:
-        with self._lock:
-            self._dirs.clear()
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,7 +190,7 @@ class KITTIDataset:
                 f"resize_filter must be one of {', '.join(RESIZE_FILTERS)}, got {resize_filter!r}"
             )
         self.resize_filter = resize_filter
-        self._files = _DirIndex()
+        self._files = DirIndex()
         self._cache: dict = {}
         self._cache_lock = threading.Lock()
 
@@ -629,7 +408,7 @@ class KITTIRAWDataset(KITTIDataset):
         P = calib_matrix(calib, f"P_rect_0{cam}", (3, 4), path)
         key = f"S_rect_0{cam}"
         w, h = calib_matrix(calib, key, (2,), path) if key in calib else native_hw[::-1]
-        return _normalise(P[:3, :3], h, w)
+        return normalised_intrinsics(P[:3, :3], h, w)
 
 
 class KITTIOdomDataset(KITTIDataset):
@@ -701,12 +480,4 @@ class KITTIOdomDataset(KITTIDataset):
     def _native_K(self, folder: str, side: str, native_hw: tuple[int, int]) -> np.ndarray:
         path = os.path.join(self._seq_dir(folder), "calib.txt")
         P = calib_matrix(read_calib_file(path), f"P{SIDE_TO_CAM[side]}", (3, 4), path)
-        return _normalise(P[:3, :3], native_hw[0], native_hw[1])
-
-
-def _normalise(K3: np.ndarray, height: float, width: float) -> np.ndarray:
-    """Pixel K (3x3) of an image of ``height`` x ``width`` -> normalised (4, 4)."""
-    K = np.eye(4)
-    K[0, :3] = K3[0] / width
-    K[1, :3] = K3[1] / height
-    return K.astype(np.float32)
+        return normalised_intrinsics(P[:3, :3], native_hw[0], native_hw[1])

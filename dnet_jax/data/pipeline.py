@@ -56,13 +56,22 @@ def scale_shape(height: int, width: int, scale: int) -> tuple[int, int]:
     return height // (2**scale), width // (2**scale)
 
 
+def _unit_pyramid(level, height: int, width: int, num_scales: int, out) -> list[np.ndarray]:
+    """``level(h, w)`` (an (h, w, 3) uint8 image) / 255 as float32 for the size of every scale s,
+    written into ``out[s]`` when given; an empty scale raises ValueError."""
+    res = []
+    for s in range(num_scales):
+        h, w = scale_shape(height, width, s)
+        if h < 1 or w < 1:
+            raise ValueError(f"scale {s} of {height}x{width} is empty; use fewer scales")
+        dst = np.empty((h, w, 3), np.float32) if out is None else out[s]
+        np.multiply(level(h, w), np.float32(1.0 / 255.0), out=dst, casting="unsafe")
+        res.append(dst)
+    return res
+
+
 def area_pyramid(
-    raw: np.ndarray,
-    height: int,
-    width: int,
-    num_scales: int,
-    out: list[np.ndarray] | None = None,
-    flip: bool = False,
+    raw: np.ndarray, height: int, width: int, num_scales: int, out=None, flip: bool = False
 ) -> list[np.ndarray]:
     """Area-resize one raw frame to every scale (each level from the raw frame).
 
@@ -75,31 +84,17 @@ def area_pyramid(
     Returns:
       ``num_scales`` float32 arrays, scale s of shape (H/2^s, W/2^s, 3), values in [0, 1].
     """
-    res = []
-    for s in range(num_scales):
-        h, w = scale_shape(height, width, s)
-        if h < 1 or w < 1:
-            raise ValueError(f"scale {s} of {height}x{width} is empty; use fewer scales")
-        img = (
-            raw
-            if raw.shape[:2] == (h, w)
-            else cv2.resize(raw, (w, h), interpolation=cv2.INTER_AREA)
-        )
-        if flip:
-            img = img[:, ::-1]
-        dst = np.empty((h, w, 3), np.float32) if out is None else out[s]
-        np.multiply(img, np.float32(1.0 / 255.0), out=dst, casting="unsafe")
-        res.append(dst)
-    return res
+
+    def level(h: int, w: int) -> np.ndarray:
+        same = raw.shape[:2] == (h, w)
+        img = raw if same else cv2.resize(raw, (w, h), interpolation=cv2.INTER_AREA)
+        return img[:, ::-1] if flip else img
+
+    return _unit_pyramid(level, height, width, num_scales, out)
 
 
 def lanczos_pyramid(
-    raw: np.ndarray,
-    height: int,
-    width: int,
-    num_scales: int,
-    out: list[np.ndarray] | None = None,
-    flip: bool = False,
+    raw: np.ndarray, height: int, width: int, num_scales: int, out=None, flip: bool = False
 ) -> list[np.ndarray]:
     """The reference loader's pyramid: PIL's antialiased Lanczos-3, scale s made from scale s−1.
 
@@ -109,18 +104,14 @@ def lanczos_pyramid(
 
     Args / returns: as :func:`area_pyramid`.
     """
-    img = Image.fromarray(np.ascontiguousarray(raw[:, ::-1] if flip else raw))
-    res = []
-    for s in range(num_scales):
-        h, w = scale_shape(height, width, s)
-        if h < 1 or w < 1:
-            raise ValueError(f"scale {s} of {height}x{width} is empty; use fewer scales")
-        if img.size != (w, h):
-            img = img.resize((w, h), Image.Resampling.LANCZOS)
-        dst = np.empty((h, w, 3), np.float32) if out is None else out[s]
-        np.multiply(np.asarray(img), np.float32(1.0 / 255.0), out=dst, casting="unsafe")
-        res.append(dst)
-    return res
+    chain = [Image.fromarray(np.ascontiguousarray(raw[:, ::-1] if flip else raw))]
+
+    def level(h: int, w: int) -> np.ndarray:
+        if chain[-1].size != (w, h):
+            chain.append(chain[-1].resize((w, h), Image.Resampling.LANCZOS))
+        return np.asarray(chain[-1])
+
+    return _unit_pyramid(level, height, width, num_scales, out)
 
 
 RESIZE_FILTERS = {"area": area_pyramid, "lanczos": lanczos_pyramid}

@@ -1,7 +1,7 @@
 """KITTI split files: read them from a folder, or fetch them with pinned sha256 checks.
 
 The split files are data from the Monodepth2 repository; this project does not ship copies.
-``python -m dnet_jax.data.splits --download DIR`` fetches them from
+``python -m dnet_jax.splits --download DIR`` fetches them from
 ``https://raw.githubusercontent.com/nianticlabs/monodepth2/master/splits/`` into ``DIR/<split>/``
 and checks each file against :data:`SHA256`; ``--verify DIR`` checks a local folder.
 
@@ -11,9 +11,7 @@ line is ``folder frame side`` (``benchmark/test_files.txt`` has ``image N``).
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -67,7 +65,7 @@ def split_file(splits_dir: str | os.PathLike, split: str, name: str = "test") ->
 
 def resolve_splits_dir(splits_dir: str, synthetic: bool, data_root: Path) -> Path:
     """``--splits_dir``, else ``<data root>/splits`` for the synthetic set (it carries its own)
-    and ``./splits`` for KITTI (where ``python -m dnet_jax.data.splits --download`` puts them)."""
+    and ``./splits`` for KITTI (where ``python -m dnet_jax.splits --download`` puts them)."""
     if splits_dir:
         return Path(splits_dir).expanduser()
     return Path(data_root) / "splits" if synthetic else Path("splits")
@@ -93,7 +91,7 @@ def read_split(splits_dir: str | os.PathLike, split: str, name: str = "test") ->
         )
         raise FileNotFoundError(
             f"split file {p} does not exist (splits in {splits_dir}: {have or 'none'}; "
-            f"fetch them with python -m dnet_jax.data.splits --download {splits_dir})"
+            f"fetch them with python -m dnet_jax.splits --download {splits_dir})"
         )
     return readlines(p)
 
@@ -148,37 +146,3 @@ def download(
             continue
         done.append(fetch(base_url.rstrip("/") + "/" + rel, target, SHA256[rel], timeout=timeout))
     return done
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m dnet_jax.data.splits", description=__doc__.split("\n")[0]
-    )
-    g = ap.add_mutually_exclusive_group(required=True)
-    g.add_argument("--download", metavar="DIR", help="fetch the split files into DIR")
-    g.add_argument("--verify", metavar="DIR", help="check the split files in DIR against the pins")
-    ap.add_argument(
-        "--split", nargs="+", default=None, help=f"only these splits ({', '.join(SPLITS)})"
-    )
-    ap.add_argument("--base_url", default=BASE_URL)
-    ap.add_argument("--overwrite", action="store_true")
-    a = ap.parse_args(argv)
-    try:
-        if a.download:
-            paths = download(a.download, a.split, a.base_url, a.overwrite)
-            print(f"{len(paths)} split files in {a.download} match their sha256 pins")
-            return 0
-        files = None if a.split is None else [k for k in SHA256 if k.split("/")[0] in a.split]
-        status = verify(a.verify, files)
-        bad = {k: v for k, v in status.items() if v != "ok"}
-        for k, v in sorted(bad.items()):
-            print(f"{v}: {Path(a.verify) / k}")
-        print(f"{len(status) - len(bad)} of {len(status)} split files ok")
-        return 1 if bad else 0
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

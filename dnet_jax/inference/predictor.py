@@ -27,6 +27,7 @@ import numpy as np
 from dnet_jax import dgc
 from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models import DepthNet, depth_forward
+from dnet_jax.training.checkpoint import load_weights_checked
 
 
 def check_size(height: int, width: int) -> None:
@@ -143,8 +144,6 @@ def make_predictor(weights, **kw) -> Predictor:
     """``Predictor`` from a weights dict (``weights.load_weights`` layout), a bare DepthNet
     variables dict, or a path (DNet checkpoint directory or folder of reference .pth files)."""
     if isinstance(weights, (str, Path)):
-        from dnet_jax.training.checkpoint import load_weights_checked
-
         weights = load_weights_checked(weights, flag="weights")
     if "depth" in weights:
         meta = weights.get("meta", {})

@@ -6,7 +6,7 @@ For frames t = 0, 1, … (a video or a folder of images, in order) :func:`predic
    compiled size serves the whole sequence) and gives D_rel at the network's size;
 2. runs DGC on the batch (``dgc.dgc_scale``, the paper's or the robust method) for the raw
    per-frame scale f_t, its ``valid`` flag, ground ratio, and (robust) the camera pitch / roll;
-3. smooths the scale over time (``temporal="median"``: :mod:`dnet_jax.scale_filter`, a causal
+3. smooths the scale over time (``temporal="median"``: :mod:`dnet_jax.dgc.scale_filter`, a causal
    running median of log f over ``window`` accepted frames with outlier rejection; ``"none"``:
    each frame's own f_t);
 4. writes, per frame, ``<name>_disp.png`` and the depth at the input's size.
@@ -34,7 +34,8 @@ import cv2
 import matplotlib
 import numpy as np
 
-from dnet_jax import dgc, scale_filter
+from dnet_jax import dgc
+from dnet_jax.dgc import scale_filter
 from dnet_jax.data.pipeline import pad_batch, resize_pyramid
 from dnet_jax.training.run_log import colormap_disparity
 

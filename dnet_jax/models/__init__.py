@@ -11,6 +11,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dnet_jax.models.depth_decoder import DepthDecoder
 from dnet_jax.models.pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
@@ -27,6 +28,8 @@ __all__ = [
     "num_pose_frames",
     "DepthNet",
     "depth_forward",
+    "random_depth_variables",
+    "random_variables",
 ]
 
 
@@ -57,3 +60,27 @@ def depth_forward(net: DepthNet, variables: dict, image, dtype=jnp.float32):
         image = image.astype(dtype)
     disps, features = net.apply(variables, image, train=False)
     return tuple(d.astype(jnp.float32) for d in disps), features
+
+
+def random_variables(module: nn.Module, example, rng: np.random.Generator) -> dict:
+    """Random variables of ``module`` (applied to ``example``) without an ``init`` compile:
+    kernels He-normal, N(0, 2 / fan_in) with fan_in = k·k·C_in; BatchNorm scale and running
+    variance 1; biases and means 0 (numpy float32, filled from the abstract shapes)."""
+    abstract = jax.eval_shape(module.init, jax.random.PRNGKey(0), example)
+
+    def fill(path, leaf):
+        name = jax.tree_util.keystr(path)
+        if "var" in name or "scale" in name:
+            return np.ones(leaf.shape, np.float32)
+        if "kernel" in name:
+            std = np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
+            return (rng.standard_normal(leaf.shape) * std).astype(np.float32)
+        return np.zeros(leaf.shape, np.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, abstract)
+
+
+def random_depth_variables(num_layers: int = 18, dcp: bool = True, seed: int = 0) -> dict:
+    """:func:`random_variables` of ``DepthNet(num_layers, dcp)``."""
+    example = jnp.zeros((1, 64, 64, 3))
+    return random_variables(DepthNet(num_layers, dcp), example, np.random.default_rng(seed))

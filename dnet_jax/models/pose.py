@@ -32,7 +32,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from dnet_jax.models.resnet import ResnetEncoder
+from dnet_jax.models.resnet import ResnetEncoder, conv_kxk
 from dnet_jax.models.torch_init import torch_conv_bias, torch_conv_kernel
 
 __all__ = ["PoseDecoder", "PoseCNN", "PoseNet", "num_pose_frames", "POSE_MODEL_TYPES"]
@@ -61,16 +61,8 @@ def _torch_conv(
     features: int, k: int, c_in: int, stride: int = 1, name: str | None = None
 ) -> nn.Conv:
     """``nn.Conv2d(c_in, features, k, stride, padding=k // 2)`` with torch's default initialisation."""
-    p = k // 2
-    return nn.Conv(
-        features,
-        (k, k),
-        strides=(stride, stride),
-        padding=((p, p), (p, p)),
-        kernel_init=torch_conv_kernel,
-        bias_init=torch_conv_bias(k * k * c_in),
-        name=name,
-    )
+    init = dict(kernel_init=torch_conv_kernel, bias_init=torch_conv_bias(k * k * c_in))
+    return conv_kxk(features, k, stride, name, **init)
 
 
 class PoseDecoder(nn.Module):

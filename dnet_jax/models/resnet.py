@@ -53,17 +53,13 @@ def _check_layers(num_layers: int) -> None:
         )
 
 
-def _conv(features: int, k: int, stride: int = 1, name: str | None = None) -> nn.Conv:
+def conv_kxk(features: int, k: int, stride: int = 1, name: str | None = None, **init) -> nn.Conv:
+    """torch's ``Conv2d(·, features, k, stride, padding=k // 2)``: a k×k convolution, zero-padded
+    by k // 2 (NHWC). ``init``: nn.Conv's initialisers (default: ResNet's, no bias)."""
+    init = init or dict(use_bias=False, kernel_init=resnet_conv_kernel)
     p = k // 2
-    return nn.Conv(
-        features,
-        (k, k),
-        strides=(stride, stride),
-        padding=((p, p), (p, p)),
-        use_bias=False,
-        kernel_init=resnet_conv_kernel,
-        name=name,
-    )
+    return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
+                   name=name, **init)  # fmt: skip
 
 
 def _bn(train: bool, name: str) -> nn.BatchNorm:
@@ -87,42 +83,33 @@ def max_pool_3x3_s2(x: jnp.ndarray) -> jnp.ndarray:
     return out
 
 
-class BasicBlock(nn.Module):
-    """y = ReLU(BN(conv3x3(ReLU(BN(conv3x3/s(x))))) + shortcut(x)); shortcut = BN(conv1x1/s) if shape changes."""
+def _shortcut(x, out: int, stride: int, train: bool):
+    """The residual branch: x, or BN(conv1x1/stride(x)) when the shape changes."""
+    if stride == 1 and x.shape[-1] == out:
+        return x
+    return _bn(train, "downsample_bn")(conv_kxk(out, 1, stride, "downsample_conv")(x))
+
+
+class ResidualBlock(nn.Module):
+    """torchvision's residual block, y = ReLU(F(x) + shortcut(x)), shortcut(x) = x or
+    BN(conv1x1/s(x)) when the shape changes. Basic: F = BN(conv3x3(ReLU(BN(conv3x3/s(x))))).
+    Bottleneck (v1.5, stride on the 3x3): 1x1 → 3x3/s → 1x1 with 4·planes output channels."""
 
     planes: int
     stride: int = 1
-
-    expansion = 1
-
-    @nn.compact
-    def __call__(self, x, train: bool):
-        y = nn.relu(_bn(train, "bn1")(_conv(self.planes, 3, self.stride, "conv1")(x)))
-        y = _bn(train, "bn2")(_conv(self.planes, 3, 1, "conv2")(y))
-        if self.stride != 1 or x.shape[-1] != self.planes:
-            x = _bn(train, "downsample_bn")(
-                _conv(self.planes, 1, self.stride, "downsample_conv")(x)
-            )
-        return nn.relu(y + x)
-
-
-class Bottleneck(nn.Module):
-    """torchvision v1.5 bottleneck: 1x1 → 3x3/s → 1x1 (×4 channels), stride on the 3x3."""
-
-    planes: int
-    stride: int = 1
-
-    expansion = 4
+    bottleneck: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool):
-        out = self.planes * 4
-        y = nn.relu(_bn(train, "bn1")(_conv(self.planes, 1, 1, "conv1")(x)))
-        y = nn.relu(_bn(train, "bn2")(_conv(self.planes, 3, self.stride, "conv2")(y)))
-        y = _bn(train, "bn3")(_conv(out, 1, 1, "conv3")(y))
-        if self.stride != 1 or x.shape[-1] != out:
-            x = _bn(train, "downsample_bn")(_conv(out, 1, self.stride, "downsample_conv")(x))
-        return nn.relu(y + x)
+        if self.bottleneck:
+            layers = ((1, self.planes, 1), (3, self.planes, self.stride), (1, 4 * self.planes, 1))
+        else:
+            layers = ((3, self.planes, self.stride), (3, self.planes, 1))
+        y = x
+        for i, (k, c, s) in enumerate(layers, 1):
+            y = _bn(train, f"bn{i}")(conv_kxk(c, k, s, f"conv{i}")(y))
+            y = nn.relu(y) if i < len(layers) else y
+        return nn.relu(y + _shortcut(x, layers[-1][1], self.stride, train))
 
 
 class ResnetEncoder(nn.Module):
@@ -142,9 +129,9 @@ class ResnetEncoder(nn.Module):
                 f"ResnetEncoder(num_input_images={self.num_input_images}) expects "
                 f"{3 * self.num_input_images} input channels, got input shape {x.shape}"
             )
-        block = Bottleneck if BOTTLENECK[self.num_layers] else BasicBlock
+        bottleneck = BOTTLENECK[self.num_layers]
         x = (x - IMAGE_MEAN) / IMAGE_STD
-        x = nn.relu(_bn(train, "bn1")(_conv(64, 7, 2, "conv1")(x)))
+        x = nn.relu(_bn(train, "bn1")(conv_kxk(64, 7, 2, "conv1")(x)))
         features = [x]
         x = max_pool_3x3_s2(x)
         for stage, (n_blocks, planes) in enumerate(
@@ -152,6 +139,7 @@ class ResnetEncoder(nn.Module):
         ):
             for b in range(n_blocks):
                 stride = 2 if (stage > 0 and b == 0) else 1
-                x = block(planes, stride, name=f"layer{stage + 1}_{b}")(x, train)
+                block = ResidualBlock(planes, stride, bottleneck, name=f"layer{stage + 1}_{b}")
+                x = block(x, train)
             features.append(x)
         return features

@@ -27,6 +27,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from dnet_jax.weights.integrity import verify_readable
+from dnet_jax.weights.store import load_weights
 
 
 class CheckpointError(RuntimeError):
@@ -69,8 +70,6 @@ def silence_abandoned_reads() -> None:
 def load_weights_checked(path, *args, flag: str = "--load_weights_folder", **kwargs) -> dict:
     """``weights.load_weights`` whose every failure is a one-line ``WeightsLoadError`` naming
     ``path`` (``FileNotFoundError`` stays itself): what the command lines call."""
-    from dnet_jax.weights.store import load_weights
-
     try:
         return load_weights(path, *args, **kwargs)
     except FileNotFoundError as e:

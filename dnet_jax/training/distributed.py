@@ -13,7 +13,9 @@ devices of other processes); its process-local rows, in order, are what this pro
 
 from __future__ import annotations
 
+import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 __all__ = ["initialize", "process_local"]
 
@@ -42,7 +44,6 @@ def initialize(
         host, _, port = coordinator_address.rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise ValueError(f"coordinator_address {coordinator_address!r} is not host:port")
-    import jax
 
     if (
         cpu_collectives
@@ -60,8 +61,6 @@ def initialize(
     # Build the cross-process collective context now, while every process has just left the
     # initialize barrier: gloo gives up when peers reach their first collective > 30 s apart
     # (one process still compiling or loading while another waits).
-    from jax.experimental import multihost_utils
-
     multihost_utils.sync_global_devices("dnet_jax.training.distributed.initialize")
 
 

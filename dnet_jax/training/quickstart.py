@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dnet_jax import evaluate as ev
+from dnet_jax.evaluation import depth as ev
 from dnet_jax.camera import intrinsics
 from dnet_jax.config import Config
 from dnet_jax.data import splits, synthetic
@@ -83,7 +83,7 @@ def _first_test_frame(cfg: Config) -> tuple[np.ndarray, float, str]:
 def images(cfg: Config, weights: Path, out: Path) -> dict:
     """Write ``depth.png`` and ``depth_metric.png`` for the first test frame; returns paths and
     the frame's DGC result."""
-    import matplotlib
+    import matplotlib  # a head-less backend set before pyplot loads, only when drawing
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -56,17 +56,13 @@ def loss_config(cfg: Config) -> "losses.LossConfig":
     invert) (``losses.scale_pose_translations``), as Monodepth2 does; the other pose networks'
     poses and the stereo pose are used as predicted / given.
     """
+    same_name = ("min_depth", "max_depth", "disparity_smoothness", "no_ssim", "avg_reprojection",
+                 "disable_automasking", "full_res_multiscale")  # fmt: skip
     return losses.LossConfig(
         frame_ids=cfg.loader_frame_ids,
         scales=tuple(cfg.scales),
-        min_depth=cfg.min_depth,
-        max_depth=cfg.max_depth,
-        disparity_smoothness=cfg.disparity_smoothness,
-        no_ssim=cfg.no_ssim,
-        avg_reprojection=cfg.avg_reprojection,
-        disable_automasking=cfg.disable_automasking,
-        full_res_multiscale=cfg.full_res_multiscale,
         scale_translation_by_inv_depth=cfg.pose_model_type == "posecnn",
+        **{k: getattr(cfg, k) for k in same_name},
     )
 
 

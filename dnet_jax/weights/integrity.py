@@ -24,7 +24,7 @@ def verify_readable(item_dir: str | Path) -> None:
     """Raise ``ValueError("<item_dir>: ... (truncated or corrupt?)")`` unless every key of the OCDBT
     database rooted at ``item_dir`` reads back whole. Items not stored as OCDBT (no
     ``manifest.ocdbt``) are left to orbax."""
-    import tensorstore as ts
+    import tensorstore as ts  # orbax's storage layer: loaded only when a checkpoint is checked
 
     item_dir = Path(item_dir).absolute()
     if not (item_dir / MANIFEST).is_file():

@@ -29,7 +29,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 
+from dnet_jax.models import DepthNet, PoseNet, num_ch_enc
+from dnet_jax.models.resnet import BLOCKS, BOTTLENECK
 from dnet_jax.weights.from_torch import load_pth_folder
 from dnet_jax.weights.integrity import verify_readable
 
@@ -40,7 +43,6 @@ FORMAT_VERSION = 1
 
 
 def _checkpointer():
-    import orbax.checkpoint as ocp
 
     pid = jax.process_index()  # process-local: only process 0 exports, so no cross-process barrier
     return ocp.StandardCheckpointer(
@@ -108,8 +110,6 @@ def _check_against_model(variables, abstract, what: str, source: Path) -> None:
 
 
 def _load_orbax(path: Path) -> dict[str, Any]:
-    from dnet_jax.models import DepthNet
-
     try:
         meta = json.loads((path / META_FILE).read_text())
     except (OSError, json.JSONDecodeError) as exc:
@@ -146,8 +146,6 @@ def _load_orbax(path: Path) -> dict[str, Any]:
 
 def _pose_abstract(cfg: dict, depth_num_layers: int):
     """Abstract PoseNet(**cfg) variables (shapes only)."""
-    from dnet_jax.models import PoseNet, num_ch_enc
-
     net = PoseNet(
         cfg["pose_model_type"],
         cfg.get("num_layers") or depth_num_layers,
@@ -168,7 +166,6 @@ def infer_meta(depth: dict, pose: dict | None) -> dict[str, Any]:
     num_layers from the ``layer{L}_{B}`` block counts (+ bottleneck ``conv3``), dcp from ``dcpconv_0``;
     pose type from which submodules exist (``encoder`` → separate_resnet, ``posecnn``, else shared).
     """
-    from dnet_jax.models.resnet import BLOCKS, BOTTLENECK
 
     def layers(enc: dict) -> int:
         counts = tuple(len([k for k in enc if k.startswith(f"layer{L}_")]) for L in range(1, 5))

@@ -1,7 +1,7 @@
 """The PyTorch peer's figures for ``python -m dnet_jax.bench --peer PYTHON`` (one JSON object).
 
 Measured on the same inputs as dnet_jax's bench (random images, Monodepth2's K, the closed-form
-road of ``dnet_jax.bench.road_depth`` rebuilt here in torch):
+road of ``dnet_jax.benchmarks.dgc_latency.road_depth`` rebuilt here in torch):
 
 * depth net (``dnet_torch`` ResNet-18 encoder + DCP decoder, eval mode) at each ``--batches``,
   in float32 and in ``torch.autocast("cpu", torch.bfloat16)``;
@@ -11,6 +11,7 @@ road of ``dnet_jax.bench.road_depth`` rebuilt here in torch):
   at ``--train_hw`` and ``--train_batch``.
 
 Run with the peer's interpreter (torch installed), not dnet_jax's: this file imports no JAX.
+From the repository root: ``python -m experiments.torch_peer.bench_peer --help``.
 """
 
 from __future__ import annotations
@@ -21,16 +22,12 @@ import math
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import dnet_torch  # noqa: E402
-from bench_train_step import make_batch  # noqa: E402
-
-K_NORM = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
+from experiments.torch_peer import dnet_torch
+from experiments.torch_peer.bench_train_step import K_NORMALISED, make_batch
 
 
 def timed(fn, repeats: int, warmup: int = 2) -> dict:
@@ -49,7 +46,7 @@ def timed(fn, repeats: int, warmup: int = 2) -> dict:
 
 
 def K_of(h: int, w: int) -> torch.Tensor:
-    K = torch.tensor(K_NORM, dtype=torch.float64)
+    K = torch.tensor(K_NORMALISED, dtype=torch.float64)[:3, :3]
     K[0] *= w
     K[1] *= h
     return K.float()

@@ -13,12 +13,10 @@ import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import dnet_torch  # noqa: E402
+from experiments.torch_peer import dnet_torch
 
 # Monodepth2's KITTI intrinsics, normalised by image width / height
 K_NORMALISED = (

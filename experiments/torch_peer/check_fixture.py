@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import dnet_torch  # noqa: E402
+from experiments.torch_peer import dnet_torch
 
 DEFAULT_DIR = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "dnet_reference"
 ENCODER_EXTRAS = ("height", "width", "use_stereo")

@@ -52,6 +52,7 @@ REPO = HERE.parents[1]
 SCALES = (0, 1, 2, 3)
 FRAMES = (0, -1, 1)
 PROTOCOL = "HARNESS "
+JAX_SIDE = "experiments.torch_peer.harness"  # this module, run by the jax interpreter in REPO
 SINGLE_THREAD_ENV = {
     "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
     "OMP_NUM_THREADS": "1",
@@ -240,7 +241,7 @@ class BatchFile:
 
 def _load_or_make_batches(cfg, root: Path, n: int, path: Path) -> BatchFile:
     """``n`` batches of dnet_jax's training loader, saved once to ``path`` and read back from it."""
-    from dnet_jax import train as dtrain
+    from dnet_jax.training import start as dtrain
     from dnet_jax.data import synthetic
     from dnet_jax.data.pipeline import Loader
     from dnet_jax.training.step import device_batch
@@ -553,15 +554,15 @@ def run_steps(args) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    sys.path.insert(0, str(HERE))
-    import dnet_torch
+    from experiments.torch_peer import dnet_torch  # imports torch: only this (torch) side needs it
 
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(REPO), **SINGLE_THREAD_ENV)
     cmd = [
         args.jax_python,
-        str(Path(__file__).resolve()),
+        "-m",
+        JAX_SIDE,
         "jax-steps",
         "--workdir",
         str(work),
@@ -1005,19 +1006,16 @@ def _forced_branch_grads(model_init64, batch, noise64, on, terms32, model, param
 def jax_loader(args) -> int:
     """The dnet_jax half of ``loader``: its samples for the chosen lines, plus raw frames."""
     from dnet_jax.config import DEFAULT_DATA_ROOT
-    from dnet_jax.data import kitti, splits, synthetic
+    from dnet_jax.data import kitti, synthetic
     from dnet_jax.data.pipeline import apply_jitter, sample_jitter
+    from experiments.datasets import triplets
 
     root = Path(args.data_path).expanduser() if args.data_path else DEFAULT_DATA_ROOT
     synthetic.ensure_dataset(root)
-    files = splits.read_split(root / "splits", "synthetic", "train")
-    ds = kitti.KITTIRAWDataset(
-        str(root),
-        files,
+    ds = triplets(
+        root,
         args.height,
         args.width,
-        FRAMES,
-        4,
         is_train=True,
         load_depth=False,
         resize_filter=args.resize_filter,
@@ -1136,7 +1134,8 @@ def run_loader(args) -> int:
     for height, width in args.sizes:
         cmd = [
             args.jax_python,
-            str(Path(__file__).resolve()),
+            "-m",
+            JAX_SIDE,
             "jax-loader",
             "--workdir",
             args.workdir,

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from dnet_jax.data import calibration, images, velodyne
 from dnet_jax.data import kitti as Kt
 from dnet_jax.data import synthetic as S
 from dnet_jax.data.export_gt import export
@@ -27,16 +28,8 @@ P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.2
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return S.generate(
-        tmp_path_factory.mktemp("syn"),
-        drives=2,
-        frames=FRAMES,
-        height=H,
-        width=W,
-        seed=11,
-        workers=1,
-    )
+def root(synthetic_set):
+    return synthetic_set(seed=11, frames=FRAMES, height=H, width=W)
 
 
 @pytest.fixture
@@ -57,25 +50,25 @@ def _lines(root, name="train"):
 def test_calib_parsing_real_kitti_lines(tmp_path):
     p = tmp_path / "calib_cam_to_cam.txt"
     p.write_text(REAL_CALIB)
-    c = Kt.read_calib_file(p)
+    c = calibration.read_calib_file(p)
     assert c["calib_time"] == "09-Jan-2012 13:57:47"
-    P = Kt.calib_matrix(c, "P_rect_02", (3, 4), p)
+    P = calibration.calib_matrix(c, "P_rect_02", (3, 4), p)
     assert (
         P[0, 0] == 721.5377 and P[0, 2] == 609.5593 and P[0, 3] == 44.85728 and P[1, 2] == 172.854
     )
     assert P[1, 3] == 0.2163791 and P[2, 3] == 0.002745884 and P[2, 2] == 1.0
     assert c["S_rect_02"].tolist() == [1242.0, 375.0]
-    assert Kt.calib_matrix(c, "R_rect_00", (3, 3), p)[2, 2] == 0.9999631
+    assert calibration.calib_matrix(c, "R_rect_00", (3, 3), p)[2, 2] == 0.9999631
     with pytest.raises(ValueError, match=r"calib_cam_to_cam.txt: no 'P_rect_01'"):
-        Kt.calib_matrix(c, "P_rect_01", (3, 4), p)
+        calibration.calib_matrix(c, "P_rect_01", (3, 4), p)
     with pytest.raises(ValueError, match=r"'S_rect_02' must hold 12 numbers"):
-        Kt.calib_matrix(c, "S_rect_02", (3, 4), p)
+        calibration.calib_matrix(c, "S_rect_02", (3, 4), p)
     bad = tmp_path / "bad.txt"
     bad.write_text("P_rect_02 1 2 3\n")
     with pytest.raises(ValueError, match=r"bad.txt:1: expected 'key: values'"):
-        Kt.read_calib_file(bad)
+        calibration.read_calib_file(bad)
     with pytest.raises(FileNotFoundError, match="nothere.txt"):
-        Kt.read_calib_file(tmp_path / "nothere.txt")
+        calibration.read_calib_file(tmp_path / "nothere.txt")
 
 
 def test_calib_intrinsics_normalise_real_P(tmp_path):
@@ -125,7 +118,7 @@ def test_project_velodyne_semantics(vel_depth):
     )  # velo x forward
     pts = rng.uniform([-5, -8, -4, 0], [40, 8, 3, 1], (3000, 4)).astype(np.float32)
     shape = (30, 40)
-    got = Kt.project_velodyne(pts, P, shape, vel_depth)
+    got = velodyne.project_velodyne(pts, P, shape, vel_depth)
     want = _reference_projection(pts.astype(np.float64), P, shape, vel_depth)
     np.testing.assert_allclose(got, want, rtol=1e-6)
     assert (got > 0).sum() > 100
@@ -135,12 +128,14 @@ def test_project_velodyne_semantics(vel_depth):
     near = np.array(
         [[6.0, 0.5, -1.0, 0.0], [12.0, 1.0, -2.0, 0.0], [9.0, 0.75, -1.5, 0.0]], np.float32
     )
-    one = Kt.project_velodyne(near, P0, (40, 60), vel_depth)
+    one = velodyne.project_velodyne(near, P0, (40, 60), vel_depth)
     assert (one > 0).sum() == 1 and one.max() == pytest.approx(
         6.0 if vel_depth else P0[2] @ [6, 0.5, -1, 0]
     )
     # a hand-checked point
-    one = Kt.project_velodyne(np.array([[4.0, 0.0, -1.0, 0.0]], np.float32), P, (40, 60), vel_depth)
+    one = velodyne.project_velodyne(
+        np.array([[4.0, 0.0, -1.0, 0.0]], np.float32), P, (40, 60), vel_depth
+    )
     # (u, v, z) = (201, 42, 4.28) -> (46.96, 9.81) -> pixel (round − 1) = (46, 9)
     assert one[9, 46] == pytest.approx(4.0 if vel_depth else 4.28) and (one > 0).sum() == 1
 
@@ -157,7 +152,7 @@ def test_velodyne_projection_agrees_with_rendered_truth(root):
     for d in range(2):
         folder = S.drive_folder(d)
         for f in range(FRAMES):
-            D = Kt.generate_depth_map(
+            D = velodyne.generate_depth_map(
                 root / folder.split("/")[0], root / folder / f"velodyne_points/data/{f:010d}.bin", 2
             )
             T = S.load_truth(root, folder, f, "l")["depth"]
@@ -222,7 +217,7 @@ def test_depth_from_velodyne_and_calib_intrinsics(copy):
     ds = Kt.KITTIRAWDataset(
         copy, lines, 32, 96, frame_ids=(0,), depth_source="velodyne", gt_shape=None
     )
-    want = Kt.generate_depth_map(
+    want = velodyne.generate_depth_map(
         copy / "2030_01_01", copy / S.drive_folder(0) / "velodyne_points/data/0000000002.bin", 2
     )
     np.testing.assert_array_equal(ds[0]["depth_gt"], want)
@@ -230,11 +225,11 @@ def test_depth_from_velodyne_and_calib_intrinsics(copy):
     assert ds[0]["depth_gt"].shape == Kt.FULL_RES_SHAPE
     # calib intrinsics: change the date's P_rect_02 and read it back, normalised and rescaled
     calib_path = copy / "2030_01_01/calib_cam_to_cam.txt"
-    calib = Kt.read_calib_file(calib_path)
+    calib = calibration.read_calib_file(calib_path)
     P = calib["P_rect_02"].reshape(3, 4).copy()
     P[0, 0], P[0, 2], P[1, 1], P[1, 2] = 150.0, 90.0, 140.0, 30.0
     calib["P_rect_02"] = P
-    Kt.write_calib_file(calib_path, calib)
+    calibration.write_calib_file(calib_path, calib)
     ds = Kt.KITTIRAWDataset(
         copy, lines, 32, 96, frame_ids=(0,), use_calib_intrinsics=True, load_depth=False
     )
@@ -288,10 +283,10 @@ def test_truncated_jpeg_error_or_skip(copy):
     data = bad.read_bytes()
     bad.write_bytes(data[: len(data) // 2])
     ds = Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0,))
-    with pytest.raises(Kt.CorruptImageError, match=r"0000000002.jpg is a truncated JPEG") as e:
+    with pytest.raises(images.CorruptImageError, match=r"0000000002.jpg is a truncated JPEG") as e:
         ds[1]
     assert e.value.path.endswith("0000000002.jpg")
-    with pytest.raises(Kt.CorruptImageError):
+    with pytest.raises(images.CorruptImageError):
         next(iter(Loader(ds, 3, shuffle=False, seed=0, num_workers=0)))
     ds = Kt.KITTIRAWDataset(copy, lines, 32, 96, frame_ids=(0,), skip_bad=True)
     loader = Loader(ds, 3, shuffle=False, seed=0, num_workers=2)
@@ -299,11 +294,11 @@ def test_truncated_jpeg_error_or_skip(copy):
     assert batch["color_0"].shape[0] == 3 and loader.skipped == 1 and loader.bad_files == [str(bad)]
     assert sorted(batch["index"].tolist()) == [0, 2, 2]  # the bad sample replaced by the next one
     bad.write_bytes(b"")
-    with pytest.raises(Kt.CorruptImageError, match="is empty"):
-        Kt.read_image(bad)
+    with pytest.raises(images.CorruptImageError, match="is empty"):
+        images.read_image(bad)
     bad.write_bytes(b"\xff\xd8 not a jpeg at all \xff\xd9")
-    with pytest.raises(Kt.CorruptImageError, match="could not be decoded"):
-        Kt.read_image(bad)
+    with pytest.raises(images.CorruptImageError, match="could not be decoded"):
+        images.read_image(bad)
 
 
 def test_extension_case_insensitive(copy):
@@ -335,7 +330,7 @@ def test_odometry_layout(root, tmp_path):
             img = cv2.imread(str(root / S.drive_folder(0) / src / "data" / f"{f:010d}.jpg"))
             cv2.imwrite(str(seq / f"image_{cam}" / f"{f:06d}.png"), img)
     P2 = S.intrinsics(H, W) @ np.hstack([np.eye(3), [[0.06], [0], [0]]])
-    Kt.write_calib_file(seq / "calib.txt", {"P2": P2, "P3": P2, "Tr": np.eye(4)[:3]})
+    calibration.write_calib_file(seq / "calib.txt", {"P2": P2, "P3": P2, "Tr": np.eye(4)[:3]})
     ds = Kt.KITTIOdomDataset(
         tmp_path, ["9 2 l"], 32, 96, frame_ids=(0, -1, 1, "s"), use_calib_intrinsics=True
     )
@@ -391,7 +386,7 @@ def test_export_eigen_velodyne_object_array_and_benchmark_png(root, tmp_path):
             ("2030_01_05", "2030_01_05/2030_01_05_drive_0001_sync", 2),
         ],
     ):
-        want = Kt.generate_depth_map(
+        want = velodyne.generate_depth_map(
             data / date, data / drive / f"velodyne_points/data/{frame:010d}.bin", 2, vel_depth=True
         )
         np.testing.assert_array_equal(arr, want)
@@ -412,7 +407,7 @@ def test_export_cli_errors(root, tmp_path):
         [
             sys.executable,
             "-m",
-            "dnet_jax.data.export_gt",
+            "dnet_jax.export_gt",
             "--data_path",
             str(tmp_path / "none"),
             "--split",
@@ -430,7 +425,7 @@ def test_export_cli_errors(root, tmp_path):
         [
             sys.executable,
             "-m",
-            "dnet_jax.data.export_gt",
+            "dnet_jax.export_gt",
             "--data_path",
             str(root),
             "--split",

@@ -279,7 +279,8 @@ def test_data_side_never_imports_jax():
 
     code = (
         "import sys, dnet_jax.data.kitti, dnet_jax.data.pipeline, dnet_jax.data.splits, "
-        "dnet_jax.data.synthetic, dnet_jax.data.export_gt; print('jax' in sys.modules)"
+        "dnet_jax.data.synthetic, dnet_jax.data.export_gt, dnet_jax.synthetic, dnet_jax.splits, "
+        "dnet_jax.export_gt; print('jax' in sys.modules)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr

@@ -14,16 +14,8 @@ H, W, FRAMES = 64, 192, 5
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return S.generate(
-        tmp_path_factory.mktemp("syn"),
-        drives=2,
-        frames=FRAMES,
-        height=H,
-        width=W,
-        seed=3,
-        workers=1,
-    )
+def root(synthetic_set):
+    return synthetic_set(seed=3, frames=FRAMES, height=H, width=W)
 
 
 def _drive(d):
@@ -210,7 +202,7 @@ def test_ensure_dataset_regenerates_only_when_needed(tmp_path):
 
 def test_prepare_replaces_an_outdated_set_only_at_the_default_location(tmp_path, monkeypatch):
     small = dict(S.DEFAULTS, drives=1, frames=3, height=24, width=72)
-    monkeypatch.setattr(S, "DEFAULTS", small)
+    monkeypatch.setattr(S.dataset, "DEFAULTS", small)
     root, said = tmp_path / "set", []
     S.generate(root, **dict(small, drives=2), workers=1)  # made with an older default
     sentinel = root / _drive(0) / "image_02/data/0000000000.jpg"
@@ -234,7 +226,7 @@ def test_cli(tmp_path):
         [
             sys.executable,
             "-m",
-            "dnet_jax.data.synthetic",
+            "dnet_jax.synthetic",
             "--out",
             str(tmp_path / "d"),
             "--drives",
@@ -257,7 +249,7 @@ def test_cli(tmp_path):
         [
             sys.executable,
             "-m",
-            "dnet_jax.data.synthetic",
+            "dnet_jax.synthetic",
             "--out",
             str(tmp_path / "e"),
             "--frames",
@@ -274,21 +266,12 @@ def test_cli(tmp_path):
     )
 
 
-def test_attitude_pitches_and_rolls_the_rig(root, tmp_path):
+def test_attitude_pitches_and_rolls_the_rig(root, synthetic_set):
     """``attitude_deg``: the road's normal in the camera frame is R_x(p) R_z(r) (0, 1, 0) for the
     drive's (p, r) (the trajectory adds its own small pitch, never roll); the same scene is
     rendered otherwise, and a level set records no attitude in its marker."""
     assert "attitude_deg" not in S.read_marker(root)
-    tilted = S.generate(
-        tmp_path / "att",
-        drives=2,
-        frames=FRAMES,
-        height=H,
-        width=W,
-        seed=3,
-        workers=1,
-        attitude_deg=4.0,
-    )
+    tilted = synthetic_set(seed=3, frames=FRAMES, height=H, width=W, attitude_deg=4.0)
     marker = S.read_marker(tilted)
     assert marker["attitude_deg"] == 4.0
     checked = 0

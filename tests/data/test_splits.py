@@ -58,7 +58,7 @@ def test_read_split_errors(tmp_path):
 
 def test_cli(splits_dir, tmp_path):
     ok = subprocess.run(
-        [sys.executable, "-m", "dnet_jax.data.splits", "--verify", str(splits_dir)],
+        [sys.executable, "-m", "dnet_jax.splits", "--verify", str(splits_dir)],
         capture_output=True,
         text=True,
     )
@@ -70,7 +70,7 @@ def test_cli(splits_dir, tmp_path):
         [
             sys.executable,
             "-m",
-            "dnet_jax.data.splits",
+            "dnet_jax.splits",
             "--download",
             str(tmp_path / "d"),
             "--split",
@@ -86,7 +86,7 @@ def test_cli(splits_dir, tmp_path):
         [
             sys.executable,
             "-m",
-            "dnet_jax.data.splits",
+            "dnet_jax.splits",
             "--download",
             str(tmp_path / "e"),
             "--split",
@@ -101,7 +101,7 @@ def test_cli(splits_dir, tmp_path):
         and "Traceback" not in bad.stderr
     )
     missing = subprocess.run(
-        [sys.executable, "-m", "dnet_jax.data.splits", "--verify", str(tmp_path / "d")],
+        [sys.executable, "-m", "dnet_jax.splits", "--verify", str(tmp_path / "d")],
         capture_output=True,
         text=True,
     )

@@ -15,6 +15,7 @@ import pytest
 from hypothesis import assume, given, settings, strategies as st
 
 from dnet_jax import dgc, geometry
+from dnet_jax.data import planar_scene as ps
 
 H, W = 48, 160  # every synthetic test uses this size, so each jitted function compiles once
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True)
@@ -29,16 +30,12 @@ def intrinsics(fx, fy, cx, cy):
 
 
 def rays(K):
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    return ps.pixel_rays(K, (H, W))
 
 
 def ground_normal(pitch_deg, roll_deg):
     """Camera-frame unit normal of the ground for a camera pitched about X and rolled about Z."""
-    p, r = math.radians(pitch_deg), math.radians(roll_deg)
-    rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
-    return rx @ rz @ np.array([0.0, 1.0, 0.0])
+    return ps.camera_rotation(pitch_deg, roll_deg) @ np.array([0.0, 1.0, 0.0])
 
 
 def render_ground(K, cam_h, pitch_deg, roll_deg, wall=60.0):

@@ -30,8 +30,9 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from dnet_jax import dgc
+from dnet_jax.data import planar_scene as ps
 
-H, W = 48, 160  # the size tests/test_dgc.py uses: the jitted DGC compiles once per session
+H, W = 48, 160  # the size test_dgc.py uses: the jitted DGC compiles once per test run
 PAPER_MIN_RATIO = 0.0103
 FAR = 80.0
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True)
@@ -46,18 +47,6 @@ def kitti_K(dcx=0.0, dcy=0.0, shape=(H, W)):
     )
 
 
-def rays(K, shape=(H, W)):
-    v, u = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
-    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-
-
-def ground_normal(pitch_deg, roll_deg):
-    p, r = math.radians(pitch_deg), math.radians(roll_deg)
-    rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
-    return rx @ rz @ np.array([0.0, 1.0, 0.0])
-
-
 def hit(r, n, d):
     """Ray parameter t (= depth, r_z = 1) where rays r meet the plane n·P = d; inf when behind."""
     den = r @ n
@@ -69,8 +58,8 @@ def hit(r, n, d):
 def ground_scene(K, cam_h, pitch=0.0, roll=0.0, back_wall=FAR, shape=(H, W)):
     """Depth of the ground n·P = h closed by a fronto-parallel wall Z = back_wall, and the mask of
     pixels that see the ground."""
-    r = rays(K, shape)
-    t_ground = hit(r, ground_normal(pitch, roll), cam_h)
+    r = ps.pixel_rays(K, shape)
+    t_ground = hit(r, ps.camera_rotation(pitch, roll) @ np.array([0.0, 1.0, 0.0]), cam_h)
     depth = np.minimum(t_ground, back_wall)
     return depth, t_ground < back_wall
 
@@ -232,7 +221,7 @@ def wall_scene(K, cam_h, side_wall_x, back_wall, pitch=0.0, roll=0.0):
     """Left half of the columns: a vertical side wall X = -side_wall_x (a building facade along
     the road) closed at Z = FAR; right half: the ground closed by a wall Z = back_wall.
     Returns depth and the ground mask."""
-    r = rays(K, (HK, WK))
+    r = ps.pixel_rays(K, (HK, WK))
     t_side = np.minimum(hit(r, np.array([-1.0, 0.0, 0.0]), side_wall_x), FAR)
     depth, on_ground = ground_scene(K, cam_h, pitch, roll, back_wall, (HK, WK))
     left = np.zeros((HK, WK), bool)

@@ -1,11 +1,11 @@
-"""dnet_jax.scale_filter: closed-form sequences (constant, outliers, gaps, steps of the scale)."""
+"""dnet_jax.dgc.scale_filter: closed-form sequences (constant, outliers, gaps, steps of scale)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from dnet_jax.scale_filter import ScaleState, smooth_scales, step
+from dnet_jax.dgc.scale_filter import ScaleState, smooth_scales, step
 
 
 def test_constant_scale_with_noise_outliers_and_gaps():

@@ -1,5 +1,5 @@
-"""``dnet_jax.evaluate``: the protocol on closed-form scenes, the CLI's outputs and errors, and the
-synthetic test split (perfect prediction under gt and DGC scaling, object masks)."""
+"""``dnet_jax.evaluate`` and :mod:`dnet_jax.evaluation.depth`: the protocol on closed-form scenes,
+the CLI's outputs and errors, and the synthetic test split (perfect prediction under gt and DGC scaling, object masks)."""
 
 import csv
 import json
@@ -10,8 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from dnet_jax import evaluate as E
+from dnet_jax import evaluate
 from dnet_jax import metrics as M
+from dnet_jax.camera import intrinsics
+from dnet_jax.evaluation.config import EvalError
+from dnet_jax.evaluation.depth import evaluate_predictions
+from dnet_jax.evaluation.disparity import batch_post_process_disparity
+from dnet_jax.evaluation.results import CSV_FIELDS
 
 H, W = 64, 192
 CAM_HEIGHT = 1.65
@@ -36,7 +41,7 @@ def test_gt_scaling_recovers_any_scale_and_matches_manual_protocol():
     gt = rng.uniform(0.5, 90.0, (3, 40, 120))
     rel = gt * rng.lognormal(0, 0.2, gt.shape) / np.array([3.0, 10.0, 0.5])[:, None, None]
     gt[:, 20:23] = 0.0  # no measurement (inside the crop)
-    res = E.evaluate_predictions(1.0 / rel, gt, use_crop=True, scaling="gt")
+    res = evaluate_predictions(1.0 / rel, gt, use_crop=True, scaling="gt")
     # manual protocol, written out here: mask, median ratio, clip, metrics, mean over frames
     expected, ratios = [], []
     for g, p in zip(gt, rel):
@@ -75,7 +80,7 @@ def test_gt_scaling_recovers_any_scale_and_matches_manual_protocol():
 def test_disable_scaling_with_factor_and_no_crop():
     gt = np.full((1, 30, 40), 10.0)
     gt[0, 0, 0] = 0.0
-    res = E.evaluate_predictions(
+    res = evaluate_predictions(
         np.full((1, 15, 20), 1.0),
         gt,
         use_crop=False,
@@ -92,7 +97,7 @@ def test_prediction_is_clipped_after_scaling():
     # relative depth 1 with gt scale 50 -> 50; then one far pixel: 1e4 * 50 clipped to 80
     disp = np.ones((1, 20, 20))
     disp[0, 15, 10] = 1e-4
-    res = E.evaluate_predictions(disp, gt, use_crop=False, scaling="gt")
+    res = evaluate_predictions(disp, gt, use_crop=False, scaling="gt")
     n = 400
     assert res["metrics"]["abs_rel"] == pytest.approx((80 - 50) / 50 / n, rel=1e-6)
 
@@ -102,7 +107,7 @@ def test_dgc_scaling_on_a_road_plane_recovers_metric_scale():
     gt = np.stack([depth, depth * 1.0, np.full((H, W), 20.0)])  # last frame: a wall, no ground
     rel_scale = np.array([7.0, 0.3, 2.0])
     disp = 1.0 / (gt / rel_scale[:, None, None])
-    res = E.evaluate_predictions(disp, gt, scaling="dgc", cam_height=CAM_HEIGHT)
+    res = evaluate_predictions(disp, gt, scaling="dgc", cam_height=CAM_HEIGHT)
     f = res["per_frame"]
     np.testing.assert_allclose([f[0]["dgc_scale"], f[1]["dgc_scale"]], rel_scale[:2], rtol=1e-4)
     assert f[0]["ground_ratio"] > 0.3 and f[2]["ground_ratio"] == 0.0
@@ -115,7 +120,7 @@ def test_dgc_scaling_on_a_road_plane_recovers_metric_scale():
 
 def test_dgc_with_wrong_camera_height_is_off_by_its_ratio():
     depth = _road_scene()
-    res = E.evaluate_predictions(
+    res = evaluate_predictions(
         1.0 / depth[None], depth[None], scaling="dgc", cam_height=2 * CAM_HEIGHT
     )
     assert res["per_frame"][0]["dgc_scale"] == pytest.approx(2.0, rel=1e-4)
@@ -131,7 +136,7 @@ def test_drive_scope_gives_each_drive_the_median_of_its_frames_scales():
     rel = np.array([2.0, 3.0, 10.0, 0.5, 0.5])
     disp = rel[:, None, None] / gt
     names = ["a 0 l", "a 1 l", "a 2 l", "b 0 l", "b 1 l"]
-    dgc = E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="drive")
+    dgc = evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="drive")
     np.testing.assert_allclose(
         [r["scale"] for r in dgc["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4
     )
@@ -140,16 +145,16 @@ def test_drive_scope_gives_each_drive_the_median_of_its_frames_scales():
     # the frames scaled by their drive's median are off by rel_i / 3: abs_rel |1 - 3/rel_i|
     assert dgc["per_frame"][0]["abs_rel"] == pytest.approx(0.5, rel=1e-3)
     assert dgc["per_frame"][1]["abs_rel"] < 1e-4 and dgc["per_frame"][3]["abs_rel"] < 1e-4
-    gts = E.evaluate_predictions(disp, gt, scaling="gt", frame_names=names, scale_scope="drive")
+    gts = evaluate_predictions(disp, gt, scaling="gt", frame_names=names, scale_scope="drive")
     np.testing.assert_allclose(
         [r["scale"] for r in gts["per_frame"]], [3, 3, 3, 0.5, 0.5], rtol=1e-4
     )
-    frame = E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names)
+    frame = evaluate_predictions(disp, gt, scaling="dgc", frame_names=names)
     np.testing.assert_allclose([r["scale"] for r in frame["per_frame"][:4]], rel[:4], rtol=1e-4)
-    with pytest.raises(E.EvalError, match="names"):
-        E.evaluate_predictions(disp, gt, scaling="dgc", scale_scope="drive")
-    with pytest.raises(E.EvalError, match="scale_scope"):
-        E.evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="sequence")
+    with pytest.raises(EvalError, match="names"):
+        evaluate_predictions(disp, gt, scaling="dgc", scale_scope="drive")
+    with pytest.raises(EvalError, match="scale_scope"):
+        evaluate_predictions(disp, gt, scaling="dgc", frame_names=names, scale_scope="sequence")
 
 
 def test_object_masks_restrict_pixels():
@@ -159,12 +164,10 @@ def test_object_masks_restrict_pixels():
     masks[:, 20:28, 10:30] = True
     pred = gt * rng.lognormal(0, 0.1, gt.shape)
     corrupt = np.where(masks, pred, pred * rng.uniform(0.1, 10, gt.shape))
-    a = E.evaluate_predictions(1 / pred, gt, use_crop=False, scaling="disable", object_masks=masks)
-    b = E.evaluate_predictions(
-        1 / corrupt, gt, use_crop=False, scaling="disable", object_masks=masks
-    )
+    a = evaluate_predictions(1 / pred, gt, use_crop=False, scaling="disable", object_masks=masks)
+    b = evaluate_predictions(1 / corrupt, gt, use_crop=False, scaling="disable", object_masks=masks)
     np.testing.assert_allclose(a["mean_errors"], b["mean_errors"], rtol=1e-6)
-    full = E.evaluate_predictions(1 / corrupt, gt, use_crop=False, scaling="disable")
+    full = evaluate_predictions(1 / corrupt, gt, use_crop=False, scaling="disable")
     assert full["metrics"]["abs_rel"] > 2 * b["metrics"]["abs_rel"]  # the corruption is visible
     assert a["per_frame"][0]["num_pixels"] == 8 * 20
 
@@ -172,30 +175,28 @@ def test_object_masks_restrict_pixels():
 def test_post_process_weights():
     left = np.ones((1, 4, 101))
     right = np.zeros((1, 4, 101))
-    out = E.batch_post_process_disparity(left, right)
+    out = batch_post_process_disparity(left, right)
     # leftmost 5 %: the flipped prediction; rightmost 5 %: the plain one; middle: their mean
     assert out[0, 0, 0] == 0.0 and out[0, 0, -1] == 1.0
     np.testing.assert_allclose(out[0, :, 10:91], 0.5)
     same = np.full((2, 4, 30), 3.0)
-    np.testing.assert_allclose(E.batch_post_process_disparity(same, same), 3.0)
+    np.testing.assert_allclose(batch_post_process_disparity(same, same), 3.0)
 
 
 def test_average_intrinsics_scaled_to_gt_resolution():
-    K = E.average_intrinsics(375, 1242)
+    K = intrinsics(375, 1242, dtype=np.float64)
     np.testing.assert_allclose(
         K, [[0.58 * 1242, 0, 0.5 * 1242], [0, 1.92 * 375, 0.5 * 375], [0, 0, 1]]
     )
 
 
 def test_evaluate_predictions_rejects_bad_shapes():
-    with pytest.raises(E.EvalError, match="entries"):
-        E.evaluate_predictions(np.ones((2, 8, 8)), [np.ones((8, 8))])
-    with pytest.raises(E.EvalError, match="object mask"):
-        E.evaluate_predictions(
-            np.ones((1, 8, 8)), [np.ones((8, 8))], object_masks=[np.ones((4, 4))]
-        )
-    with pytest.raises(E.EvalError, match="scaling"):
-        E.evaluate_predictions(np.ones((1, 8, 8)), [np.ones((8, 8))], scaling="median")
+    with pytest.raises(EvalError, match="entries"):
+        evaluate_predictions(np.ones((2, 8, 8)), [np.ones((8, 8))])
+    with pytest.raises(EvalError, match="object mask"):
+        evaluate_predictions(np.ones((1, 8, 8)), [np.ones((8, 8))], object_masks=[np.ones((4, 4))])
+    with pytest.raises(EvalError, match="scaling"):
+        evaluate_predictions(np.ones((1, 8, 8)), [np.ones((8, 8))], scaling="median")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -221,27 +222,22 @@ def eigen_split(tmp_path):
 
 
 def _cli(argv):
-    return E.main(argv)
+    return evaluate.main(argv)
+
+
+def _split_flags(split: str, root, disps: str = "", splits_dir=None) -> list[str]:
+    """``--eval_split`` ``split`` of dataset ``root`` (splits in ``<root>/splits``), scoring the
+    disparities ``<root>/<disps>`` when given."""
+    flags = ["--eval_split", split, "--data_path", str(root)]
+    flags += ["--splits_dir", str(splits_dir or root / "splits")]
+    return flags + (["--ext_disp_to_eval", str(root / disps)] if disps else [])
 
 
 def test_cli_ext_disp_writes_json_csv_and_prints_reference_table(eigen_split, capsys):
     out = eigen_split / "out"
     rc = _cli(
-        [
-            "--eval_mono",
-            "--eval_split",
-            "eigen",
-            "--data_path",
-            str(eigen_split),
-            "--splits_dir",
-            str(eigen_split / "splits"),
-            "--ext_disp_to_eval",
-            str(eigen_split / "disps.npy"),
-            "--out_dir",
-            str(out),
-            "--scaling",
-            "gt",
-        ]
+        ["--eval_mono", *_split_flags("eigen", eigen_split, "disps.npy")]
+        + ["--out_dir", str(out), "--scaling", "gt"]
     )
     assert rc == 0
     text = capsys.readouterr().out
@@ -257,7 +253,7 @@ def test_cli_ext_disp_writes_json_csv_and_prints_reference_table(eigen_split, ca
     assert summary["settings"]["eval_split"] == "eigen"
     rows = list(csv.DictReader(open(out / "per_frame.csv")))
     assert [r["frame"] for r in rows] == ["0", "1", "2"]
-    assert set(E.CSV_FIELDS) <= set(rows[0])
+    assert set(CSV_FIELDS) <= set(rows[0])
     assert float(rows[0]["gt_scale"]) == pytest.approx(4.0, rel=0.02)
     assert rows[0]["dgc_valid"] in ("True", "False") and rows[0]["ground_ratio"] != ""
     # per-frame metrics average to the table
@@ -267,28 +263,16 @@ def test_cli_ext_disp_writes_json_csv_and_prints_reference_table(eigen_split, ca
 
 
 def test_cli_dgc_scaling_and_calib_intrinsics(eigen_split, capsys):
-    from dnet_jax.data import kitti
+    from dnet_jax.data import calibration
 
     date = eigen_split / "2011_09_26"
     date.mkdir()
     # the drive's real K differs from the average one: f_y 2x the average at the gt size
     P = np.array([[0.58 * 1242, 0, 0.5 * 1242, 0], [0, 2 * 1.92 * 375, 0.5 * 375, 0], [0, 0, 1, 0]])
-    kitti.write_calib_file(
+    calibration.write_calib_file(
         date / "calib_cam_to_cam.txt", {"P_rect_02": P, "S_rect_02": [1242, 375]}
     )
-    common = [
-        "--eval_split",
-        "eigen",
-        "--data_path",
-        str(eigen_split),
-        "--splits_dir",
-        str(eigen_split / "splits"),
-        "--ext_disp_to_eval",
-        str(eigen_split / "disps.npy"),
-        "--scaling",
-        "dgc",
-        "--quiet",
-    ]
+    common = _split_flags("eigen", eigen_split, "disps.npy") + ["--scaling", "dgc", "--quiet"]
     assert _cli(common + ["--out_dir", str(eigen_split / "avg")]) == 0
     assert _cli(common + ["--out_dir", str(eigen_split / "cal"), "--dgc_intrinsics", "calib"]) == 0
     avg = json.loads((eigen_split / "avg" / "metrics.json").read_text())
@@ -313,15 +297,7 @@ def test_cli_dgc_scaling_and_calib_intrinsics(eigen_split, capsys):
 def test_cli_bad_input_one_line_exit_2(eigen_split, capsys, argv, needle):
     np.save(eigen_split / "bad.npy", np.ones(5))
     np.save(eigen_split / "short.npy", np.ones((2, 8, 8), np.float32))
-    base = [
-        "--eval_split",
-        "eigen",
-        "--data_path",
-        str(eigen_split),
-        "--splits_dir",
-        str(eigen_split / "splits"),
-    ]
-    rc = _cli(base + [a.format(d=eigen_split) for a in argv])
+    rc = _cli(_split_flags("eigen", eigen_split) + [a.format(d=eigen_split) for a in argv])
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert len(err.splitlines()) == 1 and needle in err, err
@@ -334,14 +310,7 @@ def test_cli_missing_gt_file_subprocess_no_traceback(eigen_split):
             sys.executable,
             "-m",
             "dnet_jax.evaluate",
-            "--eval_split",
-            "eigen",
-            "--data_path",
-            str(eigen_split),
-            "--splits_dir",
-            str(eigen_split / "splits"),
-            "--ext_disp_to_eval",
-            str(eigen_split / "disps.npy"),
+            *_split_flags("eigen", eigen_split, "disps.npy"),
             "--no_dgc_report",
         ],
         capture_output=True,
@@ -361,21 +330,8 @@ def test_cli_benchmark_pngs_and_save_disps(tmp_path):
     disps[1] = 0.01  # 5.4 / 0.01 = 540 m, clipped to 80
     np.save(tmp_path / "d.npy", disps)
     rc = _cli(
-        [
-            "--eval_stereo",
-            "--eval_split",
-            "benchmark",
-            "--data_path",
-            str(tmp_path),
-            "--splits_dir",
-            str(splits),
-            "--ext_disp_to_eval",
-            str(tmp_path / "d.npy"),
-            "--out_dir",
-            str(tmp_path / "o"),
-            "--save_pred_disps",
-            "--quiet",
-        ]
+        ["--eval_stereo", *_split_flags("benchmark", tmp_path, "d.npy", splits)]
+        + ["--out_dir", str(tmp_path / "o"), "--save_pred_disps", "--quiet"]
     )
     assert rc == 0
     png0 = cv2.imread(
@@ -402,22 +358,8 @@ def test_eval_eigen_to_benchmark_reindexes(eigen_split, capsys):
     )
     np.save(eigen_split / "e.npy", disps.astype(np.float32))
     rc = _cli(
-        [
-            "--eval_split",
-            "eigen",
-            "--eval_eigen_to_benchmark",
-            "--data_path",
-            str(eigen_split),
-            "--splits_dir",
-            str(splits),
-            "--ext_disp_to_eval",
-            str(eigen_split / "e.npy"),
-            "--scaling",
-            "disable",
-            "--out_dir",
-            str(eigen_split / "o"),
-            "--quiet",
-        ]
+        ["--eval_eigen_to_benchmark", *_split_flags("eigen", eigen_split, "e.npy", splits)]
+        + ["--scaling", "disable", "--out_dir", str(eigen_split / "o"), "--quiet"]
     )
     assert rc == 0
     summary = json.loads((eigen_split / "o" / "metrics.json").read_text())
@@ -443,7 +385,8 @@ def syn(tmp_path_factory):
 
 
 def _perfect_disps(truth, rel):
-    """Disparity of the exact depth divided by a per-frame relative scale; sky (depth 0) far away."""
+    """Disparity of the exact depth divided by a per-frame relative scale; sky (depth 0) far
+    away."""
     out = []
     for t, c in zip(truth, rel):
         d = t["depth"].astype(np.float64)
@@ -451,22 +394,18 @@ def _perfect_disps(truth, rel):
     return np.stack(out).astype(np.float32)
 
 
-def _run_syn(syn, tmp_path, disps, *extra):
+def _syn_cli(syn, tmp_path, disps, out, *extra) -> int:
+    """The command on the synthetic split (the default) scoring ``disps`` saved in ``tmp_path``."""
     np.save(tmp_path / "d.npy", disps)
-    out = tmp_path / "out"
-    rc = _cli(
-        [
-            "--data_path",
-            str(syn["root"]),
-            "--ext_disp_to_eval",
-            str(tmp_path / "d.npy"),
-            "--out_dir",
-            str(out),
-            "--quiet",
-            *extra,
-        ]
+    return _cli(
+        ["--data_path", str(syn["root"]), "--ext_disp_to_eval", str(tmp_path / "d.npy")]
+        + ["--out_dir", str(out), *extra]
     )
-    assert rc == 0
+
+
+def _run_syn(syn, tmp_path, disps, *extra):
+    out = tmp_path / "out"
+    assert _syn_cli(syn, tmp_path, disps, out, "--quiet", *extra) == 0
     return json.loads((out / "metrics.json").read_text()), list(
         csv.DictReader(open(out / "per_frame.csv"))
     )
@@ -536,64 +475,25 @@ def test_synthetic_object_metrics_use_only_masked_pixels(syn, tmp_path):
 
 
 def test_synthetic_missing_object_mask_dir_entry(syn, tmp_path, capsys):
-    np.save(tmp_path / "d.npy", _perfect_disps(syn["truth"], [1.0] * len(syn["lines"])))
-    rc = _cli(
-        [
-            "--data_path",
-            str(syn["root"]),
-            "--ext_disp_to_eval",
-            str(tmp_path / "d.npy"),
-            "--eval_object",
-            "--object_mask_dir",
-            str(tmp_path / "nomasks"),
-            "--out_dir",
-            str(tmp_path / "o"),
-        ]
+    disps = _perfect_disps(syn["truth"], [1.0] * len(syn["lines"]))
+    rc = _syn_cli(
+        syn,
+        tmp_path,
+        disps,
+        tmp_path / "o",
+        "--eval_object",
+        "--object_mask_dir",
+        str(tmp_path / "nomasks"),
     )
     assert rc == 2
     assert "object mask" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
-def random_weights(tmp_path_factory):
-    """He-normal random DepthNet variables (filled from the abstract shapes: no slow init compile)."""
-    import jax
-    import jax.numpy as jnp
-    from dnet_jax.models import DepthNet
-    from dnet_jax.weights.store import save_weights
-
-    abstract = jax.eval_shape(
-        DepthNet(18, True).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))
-    )
-    rng = np.random.default_rng(0)
-
-    def fill(path, leaf):
-        name = jax.tree_util.keystr(path)
-        if "var" in name or "scale" in name:
-            return np.ones(leaf.shape, np.float32)
-        if "kernel" in name:
-            std = np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
-            return (rng.standard_normal(leaf.shape) * std).astype(np.float32)
-        return np.zeros(leaf.shape, np.float32)
-
-    variables = jax.tree_util.tree_map_with_path(fill, abstract)
+def random_weights(tmp_path_factory, random_weights_saver):
+    """Random DepthNet weights saved as a checkpoint, and their variables."""
     path = tmp_path_factory.mktemp("w") / "weights"
-    save_weights(
-        path,
-        {
-            "depth": variables,
-            "pose": None,
-            "meta": {
-                "num_layers": 18,
-                "dcp": True,
-                "height": 64,
-                "width": 192,
-                "use_stereo": False,
-                "pose": None,
-            },
-        },
-    )
-    return path, variables
+    return path, random_weights_saver(path)
 
 
 def test_network_predictions_and_post_process(syn, random_weights, tmp_path):

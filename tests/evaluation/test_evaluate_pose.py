@@ -1,4 +1,5 @@
-"""Pose evaluation: Monodepth2's snippet ATE (aligned) and the DGC metric ATE (no alignment)."""
+"""``dnet_jax.evaluate_pose`` and :mod:`dnet_jax.evaluation.trajectory`: Monodepth2's snippet ATE
+(aligned) and the DGC metric ATE (no alignment)."""
 
 import functools
 import json
@@ -8,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from dnet_jax import evaluate_pose as EP
+from dnet_jax import evaluate_pose
+from dnet_jax.evaluation import trajectory as T
 
 
 def _rot(axis, angle):
@@ -53,7 +55,7 @@ def _ate_numpy(gt, pred, align=True):
 
 def test_local_poses_are_relative_motions():
     G = _trajectory(6)
-    L = EP.local_poses(G)
+    L = T.local_poses(G)
     assert L.shape == (5, 4, 4)
     for i in range(5):
         np.testing.assert_allclose(L[i], _inv_rigid(G[i + 1]) @ G[i], atol=1e-12)
@@ -67,28 +69,28 @@ def test_local_poses_are_relative_motions():
 def test_snippet_xyz_and_compute_ate_match_independent_numpy():
     rng = np.random.default_rng(1)
     G = _trajectory(5, seed=3)
-    L = EP.local_poses(G)
-    np.testing.assert_allclose(EP.snippet_xyz(L), _positions(L), atol=1e-12)
+    L = T.local_poses(G)
+    np.testing.assert_allclose(T.snippet_xyz(L), _positions(L), atol=1e-12)
     for _ in range(20):
         gt = rng.normal(size=(5, 3)) * 3
         pred = rng.normal(size=(5, 3)) * rng.uniform(0.1, 10)
-        assert EP.compute_ate(gt, pred) == pytest.approx(_ate_numpy(gt, pred), rel=1e-9, abs=1e-12)
-        assert EP.compute_ate(gt, pred, align_scale=False) == pytest.approx(
+        assert T.compute_ate(gt, pred) == pytest.approx(_ate_numpy(gt, pred), rel=1e-9, abs=1e-12)
+        assert T.compute_ate(gt, pred, align_scale=False) == pytest.approx(
             _ate_numpy(gt, pred, False), rel=1e-9
         )
     with pytest.raises(ValueError):
-        EP.compute_ate(np.zeros((5, 3)), np.zeros((4, 3)))
+        T.compute_ate(np.zeros((5, 3)), np.zeros((4, 3)))
 
 
 def test_snippets_follow_monodepth2_slicing():
     G = _trajectory(12, seed=4)
-    gt = EP.local_poses(G)
+    gt = T.local_poses(G)
     rng = np.random.default_rng(2)
     pred = (
-        EP.scale_translations(gt, 1.0)
+        T.scale_translations(gt, 1.0)
         + rng.normal(0, 0.02, gt.shape) * np.r_[np.ones(3), 0][None, :, None]
     )
-    ates = EP.snippet_ates(pred, gt)
+    ates = T.snippet_ates(pred, gt)
     assert len(ates) == len(gt)  # one snippet per frame pair; the last ones are shorter
     expect = [
         _ate_numpy(_positions(gt[i : i + 4]), _positions(pred[i : i + 4])) for i in range(len(gt))
@@ -99,8 +101,8 @@ def test_snippets_follow_monodepth2_slicing():
 
 def test_true_poses_have_zero_ate():
     G = _trajectory(20, seed=5)
-    L = EP.local_poses(G)
-    r = EP.evaluate_trajectory(L, L, metric_scales=np.ones(len(L)))
+    L = T.local_poses(G)
+    r = T.evaluate_trajectory(L, L, metric_scales=np.ones(len(L)))
     assert r["ate_aligned"]["mean"] == pytest.approx(0, abs=1e-12)
     assert r["ate_metric"]["mean"] == pytest.approx(0, abs=1e-12)
     assert r["ate_aligned"]["n"] == len(L)
@@ -108,10 +110,10 @@ def test_true_poses_have_zero_ate():
 
 def test_pure_scale_error_aligned_zero_metric_nonzero():
     G = _trajectory(15, seed=6)
-    gt = EP.local_poses(G)
+    gt = T.local_poses(G)
     s = 0.37
-    pred = EP.scale_translations(gt, s)  # what a relative-scale pose net gives
-    r = EP.evaluate_trajectory(pred, gt, metric_scales=np.ones(len(gt)))
+    pred = T.scale_translations(gt, s)  # what a relative-scale pose net gives
+    r = T.evaluate_trajectory(pred, gt, metric_scales=np.ones(len(gt)))
     assert r["ate_aligned"]["mean"] == pytest.approx(0, abs=1e-9)
     assert r["alignment_scale_median"] == pytest.approx(1 / s, rel=1e-9)
     expect = [
@@ -121,17 +123,17 @@ def test_pure_scale_error_aligned_zero_metric_nonzero():
     assert r["ate_metric"]["mean"] == pytest.approx(np.mean(expect), rel=1e-9)
     assert r["ate_metric"]["mean"] > 0.1
     # the right metric scale (what DGC should recover) makes the metric ATE vanish too
-    fixed = EP.evaluate_trajectory(pred, gt, metric_scales=np.full(len(gt), 1 / s))
+    fixed = T.evaluate_trajectory(pred, gt, metric_scales=np.full(len(gt), 1 / s))
     assert fixed["ate_metric"]["mean"] == pytest.approx(0, abs=1e-9)
 
 
 def test_runs_keep_snippets_inside_a_sequence():
     lines = [("a", 0), ("a", 1), ("a", 2), ("b", 3), ("b", 4), ("a", 7)]
-    assert EP.consecutive_runs(lines) == [slice(0, 3), slice(3, 5), slice(5, 6)]
+    assert T.consecutive_runs(lines) == [slice(0, 3), slice(3, 5), slice(5, 6)]
     G1, G2 = _trajectory(4, 1), _trajectory(3, 2)
-    gt = np.concatenate([EP.local_poses(G1), EP.local_poses(G2)])
+    gt = np.concatenate([T.local_poses(G1), T.local_poses(G2)])
     runs = [slice(0, 3), slice(3, 5)]
-    r = EP.evaluate_trajectory(gt, gt, runs)
+    r = T.evaluate_trajectory(gt, gt, runs)
     assert r["ate_aligned"]["n"] == 5 and r["ate_aligned"]["mean"] == pytest.approx(0, abs=1e-12)
 
 
@@ -139,78 +141,33 @@ def test_load_kitti_poses(tmp_path):
     G = _trajectory(4)
     p = tmp_path / "09.txt"
     np.savetxt(p, G[:, :3, :].reshape(4, 12))
-    np.testing.assert_allclose(EP.load_kitti_poses(p), G, atol=1e-12)
+    np.testing.assert_allclose(T.load_kitti_poses(p), G, atol=1e-12)
     (tmp_path / "bad.txt").write_text("1 2 3\n")
     with pytest.raises(ValueError, match="12 numbers"):
-        EP.load_kitti_poses(tmp_path / "bad.txt")
+        T.load_kitti_poses(tmp_path / "bad.txt")
     with pytest.raises(ValueError, match="do not exist"):
-        EP.load_kitti_poses(tmp_path / "none.txt")
+        T.load_kitti_poses(tmp_path / "none.txt")
 
 
 # ----------------------------------------------------------------------------------------------
 # The command on a tiny synthetic set with random weights (depth + pose)
 
 
-def _random_variables(module, x, rng):
-    import jax
-
-    abstract = jax.eval_shape(module.init, jax.random.PRNGKey(0), x)
-
-    def fill(path, leaf):
-        name = jax.tree_util.keystr(path)
-        if "var" in name or "scale" in name:
-            return np.ones(leaf.shape, np.float32)
-        if "kernel" in name:
-            return (
-                rng.standard_normal(leaf.shape) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
-            ).astype(np.float32)
-        return np.zeros(leaf.shape, np.float32)
-
-    return jax.tree_util.tree_map_with_path(fill, abstract)
-
-
 @pytest.fixture(scope="module")
-def syn_and_weights(tmp_path_factory):
-    import jax.numpy as jnp
-
+def syn_and_weights(tmp_path_factory, random_weights_saver):
     from dnet_jax.data import synthetic
-    from dnet_jax.models import DepthNet, PoseNet
-    from dnet_jax.weights.store import save_weights
 
     root = tmp_path_factory.mktemp("syn")
     synthetic.generate(root, drives=1, frames=6, height=64, width=192, workers=1)
-    rng = np.random.default_rng(0)
-    depth = _random_variables(DepthNet(18, True), jnp.zeros((1, 64, 64, 3)), rng)
-    pose = _random_variables(PoseNet("separate_resnet", 18, 2, 2), jnp.zeros((1, 64, 64, 6)), rng)
     path = tmp_path_factory.mktemp("w") / "weights"
-    pose_meta = {
-        "pose_model_type": "separate_resnet",
-        "num_layers": 18,
-        "num_input_frames": 2,
-        "num_frames_to_predict_for": 2,
-    }
-    save_weights(
-        path,
-        {
-            "depth": depth,
-            "pose": pose,
-            "meta": {
-                "num_layers": 18,
-                "dcp": True,
-                "height": 64,
-                "width": 192,
-                "use_stereo": False,
-                "pose": pose_meta,
-            },
-        },
-    )
+    random_weights_saver(path, with_pose=True)
     return root, path
 
 
 def test_cli_synthetic_with_dgc(syn_and_weights, tmp_path, capsys):
     root, weights = syn_and_weights
     out = tmp_path / "o"
-    rc = EP.main(
+    rc = evaluate_pose.main(
         [
             "--load_weights_folder",
             str(weights),
@@ -244,7 +201,7 @@ def test_cli_synthetic_with_dgc(syn_and_weights, tmp_path, capsys):
     G = np.stack([synthetic.load_truth(root, folder, f)["pose"] for f in range(6)])
     ates = [
         _ate_numpy(
-            _positions(EP.local_poses(G)[i : i + 4]),
+            _positions(T.local_poses(G)[i : i + 4]),
             _positions(poses[i : i + 4].astype(np.float64)),
         )
         for i in range(5)

@@ -1,4 +1,5 @@
-"""dnet_jax.evaluation.results.json_safe: what reaches a JSON file, against values written out by hand."""
+"""dnet_jax.evaluation.results.json_safe: what reaches a JSON file, against values written out by
+hand."""
 
 import json
 from pathlib import Path

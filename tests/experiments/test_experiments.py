@@ -1,20 +1,26 @@
 """The paper's experiment scripts on a tiny synthetic set, with near-exact depth as the prediction."""
 
+import ast
 import csv
 import json
 import statistics
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
-sys.path.insert(0, str(EXPERIMENTS))
+from experiments import (
+    fig_ground_ratio,
+    paper_eval,
+    table_absolute,
+    table_dgc_better,
+    table_object,
+    table_speed,
+)
 
-import fig_ground_ratio  # noqa: E402
-import paper_eval  # noqa: E402
-import table_dgc_better  # noqa: E402
+EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +51,14 @@ def _rows(csv_path):
         return list(csv.DictReader(f))
 
 
+def _run(main, syn, out, **flags):
+    """``main`` on the synthetic set, quiet, writing to ``out``; ``flags``: ``--name value``."""
+    argv = ["--data_path", str(syn["root"]), "--out_dir", str(out), "--quiet"]
+    for name, value in flags.items():
+        argv += [f"--{name}", str(value)]
+    return main(argv)
+
+
 def test_dgc_method_robust_reaches_the_scripts(syn, tmp_path):
     """``--dgc_method robust`` goes through the scripts' shared flags to ``evaluate``: on the
     untilted frames (exact depth × c) with road in view its scale is the prediction's 1/c."""
@@ -64,17 +78,7 @@ def test_dgc_method_robust_reaches_the_scripts(syn, tmp_path):
 
 def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path, capsys):
     out = tmp_path / "fig"
-    rc = fig_ground_ratio.main(
-        [
-            "--data_path",
-            str(syn["root"]),
-            "--ext_disp_to_eval",
-            str(syn["disps"]),
-            "--out_dir",
-            str(out),
-            "--quiet",
-        ]
-    )
+    rc = _run(fig_ground_ratio.main, syn, out, ext_disp_to_eval=syn["disps"])
     assert rc == 0
     assert "Wrote" in capsys.readouterr().out
     png = out / "fig_ground_ratio.png"
@@ -120,20 +124,7 @@ def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path,
 
 def test_dgc_better_fractions_match_per_frame_csvs(syn, tmp_path):
     out = tmp_path / "better"
-    assert (
-        table_dgc_better.main(
-            [
-                "--data_path",
-                str(syn["root"]),
-                "--ext_disp_to_eval",
-                str(syn["disps"]),
-                "--out_dir",
-                str(out),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert _run(table_dgc_better.main, syn, out, ext_disp_to_eval=syn["disps"]) == 0
     summary = json.loads((out / "table_dgc_better.json").read_text())
     gt = _rows(summary["ours"]["GT"]["per_frame_csv"])
     dgc = _rows(summary["ours"]["DGC"]["per_frame_csv"])
@@ -173,25 +164,10 @@ def test_bad_inputs_one_line_exit_2(syn, tmp_path, capsys):
 
 
 def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
-    import table_absolute
-    import table_object
     from dnet_jax.data import synthetic
 
     out = tmp_path / "abs"
-    assert (
-        table_absolute.main(
-            [
-                "--data_path",
-                str(syn["root"]),
-                "--ext_disp_to_eval",
-                str(syn["disps"]),
-                "--out_dir",
-                str(out),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert _run(table_absolute.main, syn, out, ext_disp_to_eval=syn["disps"]) == 0
     res = json.loads((out / "table_absolute.json").read_text())
     gt_rows = _rows(res["ours"]["GT"]["per_frame_csv"])
     assert res["ours"]["GT"]["metrics"]["abs_rel"] == pytest.approx(
@@ -221,22 +197,14 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
     ).astype(np.float32)
     np.save(tmp_path / "bad.npy", bad)
     out = tmp_path / "obj"
-    assert (
-        table_object.main(
-            [
-                "--data_path",
-                str(syn["root"]),
-                "--baseline_ext_disp",
-                str(tmp_path / "bad.npy"),
-                "--dcp_ext_disp",
-                str(syn["disps"]),
-                "--out_dir",
-                str(out),
-                "--quiet",
-            ]
-        )
-        == 0
+    rc = _run(
+        table_object.main,
+        syn,
+        out,
+        baseline_ext_disp=tmp_path / "bad.npy",
+        dcp_ext_disp=syn["disps"],
     )
+    assert rc == 0
     obj = json.loads((out / "table_object.json").read_text())
     assert obj["object_only"] is True
     b, d = obj["ours"]["baseline"]["metrics"], obj["ours"]["dcp"]["metrics"]
@@ -252,8 +220,6 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
 
 
 def test_table_object_on_kitti_needs_masks(tmp_path, capsys):
-    import table_object
-
     rc = paper_eval.run_script(
         table_object.main, ["--eval_split", "eigen", "--data_path", str(tmp_path)]
     )
@@ -261,8 +227,6 @@ def test_table_object_on_kitti_needs_masks(tmp_path, capsys):
 
 
 def test_speed_table_reports_absent_or_failing_benchmarks(tmp_path, monkeypatch):
-    import table_speed
-
     assert "not available" in table_speed.call_benchmark("no_such_benchmark_module", [])["error"]
     (tmp_path / "fake_bench_ok.py").write_text(
         "import json\ndef main(argv):\n    print('warming up')\n"
@@ -276,3 +240,40 @@ def test_speed_table_reports_absent_or_failing_benchmarks(tmp_path, monkeypatch)
         "latency_ms": {"1": 3.5},
     }
     assert "RuntimeError: boom" in table_speed.call_benchmark("fake_bench_bad", [])["error"]
+
+
+def _top_level_imports(path):
+    """The modules a file imports at its top level (not inside functions)."""
+    names = []
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names.append(node.module or "")
+    return names
+
+
+def test_torch_peer_imports_no_jax_and_siblings_by_package():
+    """The peer's scripts run under a torch interpreter (``python -m experiments.torch_peer.x``):
+    none imports jax or dnet_jax at its top level, and the experiments import each other as
+    ``experiments.<name>``, never through a changed ``sys.path``."""
+    peer = sorted((EXPERIMENTS / "torch_peer").glob("*.py"))
+    assert {p.stem for p in peer} >= {"__init__", "bench_peer", "dnet_torch", "harness"}
+    for path in peer:
+        bad = [m for m in _top_level_imports(path) if m.split(".")[0] in ("jax", "dnet_jax")]
+        assert not bad, (path.name, bad)
+    for path in sorted(EXPERIMENTS.rglob("*.py")):
+        assert "sys.path" not in path.read_text(), path
+
+
+def test_scripts_run_as_modules_from_the_repository_root():
+    """``python -m experiments.<name>``, as the docs write it, from the repository root."""
+    r = subprocess.run(
+        [sys.executable, "-m", "experiments.table_absolute", "--help"],
+        cwd=EXPERIMENTS.parent,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "--ext_disp_to_eval" in r.stdout and "--eval_split" in r.stdout

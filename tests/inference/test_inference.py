@@ -13,6 +13,8 @@ import dnet_jax
 from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models import DepthNet
 
+from _train_helpers import cli_args
+
 H, W = 64, 192
 
 
@@ -104,17 +106,7 @@ def test_predict_cli_on_synthetic_image(tmp_path, capsys):
     img = sorted(root.glob("*/*/image_02/data/*.jpg"))[0]
     out_dir = tmp_path / "out"
     rc = predict.main(
-        [
-            "--image_path",
-            str(img),
-            "--height",
-            str(H),
-            "--width",
-            str(W),
-            "--out_dir",
-            str(out_dir),
-            "--no_progress",
-        ]
+        cli_args(image_path=img, height=H, width=W, out_dir=out_dir, no_progress=True)
     )
     assert rc == 0
     h0, w0 = cv2.imread(str(img)).shape[:2]

@@ -62,6 +62,14 @@ class Oracle:
         return 1.0 / depth, depth
 
 
+def oracle_sequence(frames, depths, K_fn, out_dir, **kw):
+    """``video.predict_sequence`` of ``frames`` with the ``Oracle`` of ``depths`` as the network
+    (NET_H x NET_W, robust DGC); ``kw`` are its other arguments."""
+    return video.predict_sequence(
+        frames, Oracle(depths), K_fn, out_dir, height=NET_H, width=NET_W, dgc_method="robust", **kw
+    )
+
+
 def read_csv(path):
     with open(path) as f:
         return list(csv.DictReader(f))
@@ -70,15 +78,12 @@ def read_csv(path):
 def test_video_pipeline_gives_metric_depth_of_the_truth(drive, tmp_path):
     frames = [(f"f{i:03d}", im) for i, im in enumerate(drive["rgb"])]
     out_mp4 = tmp_path / "out.mp4"
-    rows = video.predict_sequence(
+    rows = oracle_sequence(
         frames,
-        Oracle(drive["truth"]),
+        drive["truth"],
         lambda h, w: intrinsics(h, w),
         tmp_path,
-        height=NET_H,
-        width=NET_W,
         batch_size=4,  # 10 frames: the last batch is padded
-        dgc_method="robust",
         video_path=out_mp4,
     )
     assert [r["frame"] for r in rows] == [n for n, _ in frames]
@@ -124,16 +129,8 @@ def test_units_never_mix(tmp_path):
     for temporal in ("median", "none"):
         out = tmp_path / temporal
         out.mkdir()
-        rows = video.predict_sequence(
-            frames,
-            Oracle(depths),
-            lambda h, w: Ks,
-            out,
-            height=NET_H,
-            width=NET_W,
-            batch_size=3,
-            dgc_method="robust",
-            temporal=temporal,
+        rows = oracle_sequence(
+            frames, depths, lambda h, w: Ks, out, batch_size=3, temporal=temporal
         )
         for i, r in enumerate(rows):
             metric = (out / f"t{i}_depth.npy").exists()
@@ -156,15 +153,12 @@ def test_learned_scale_makes_every_frame_metric(drive, tmp_path):
     """A model's learned metric scale (here the oracle's exact REL) on every frame, with or without
     visible road: metres within 5 % of the truth, never carried, DGC's own scale still reported."""
     frames = [(f"f{i:03d}", im) for i, im in enumerate(drive["rgb"])]
-    rows = video.predict_sequence(
+    rows = oracle_sequence(
         frames,
-        Oracle(drive["truth"]),
+        drive["truth"],
         lambda h, w: intrinsics(h, w),
         tmp_path,
-        height=NET_H,
-        width=NET_W,
         batch_size=4,
-        dgc_method="robust",
         learned_scale=REL,
     )
     assert [r["smoothed_scale"] for r in rows] == [REL] * FRAMES

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _train_helpers import random_batch
+from _train_helpers import random_batch, scratch_config
 
 from dnet_jax import losses as L
 from dnet_jax.config import Config
@@ -239,14 +239,7 @@ def test_objective_scales_posecnn_and_leaves_separate_resnet(data, pose_model_ty
     """The training objective's L_p,s against the unscaled loss: with numpy's T_s from the raw
     posecnn outputs (and ≠ the unscaled poses), or with forward's separate_resnet poses as they
     are (the path before the scaling)."""
-    cfg = Config(
-        height=H,
-        width=W,
-        batch_size=B,
-        weights_init="scratch",
-        use_stereo=True,
-        pose_model_type=pose_model_type,
-    )
+    cfg = scratch_config(H, W, B, use_stereo=True, pose_model_type=pose_model_type)
     assert loss_config(cfg) == dataclasses.replace(
         CFG_OFF, scale_translation_by_inv_depth=(pose_model_type == "posecnn")
     )

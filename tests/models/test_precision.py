@@ -14,8 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from _train_helpers import random_batch
-from dnet_jax.config import Config
+from _train_helpers import random_batch, scratch_config
 from dnet_jax.models.networks import Networks
 from dnet_jax.training.state import create_state, make_optimizer
 from dnet_jax.training.step import compile_train_step, make_mesh, replicate, shard_batch
@@ -25,14 +24,7 @@ REL_TOL = 0.02
 
 
 def _run(precision: str, variables, batch):
-    cfg = Config(
-        height=H,
-        width=W,
-        batch_size=B,
-        weights_init="scratch",
-        precision=precision,
-        learning_rate=1e-3,
-    )
+    cfg = scratch_config(H, W, B, precision=precision, learning_rate=1e-3)
     nets = Networks(cfg)
     tx = make_optimizer(cfg, 100)
     mesh = make_mesh(jax.devices()[:1])
@@ -56,7 +48,7 @@ def _run(precision: str, variables, batch):
 
 @pytest.fixture(scope="module")
 def runs():
-    cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch")
+    cfg = scratch_config(H, W, B)
     variables = jax.tree_util.tree_map(np.asarray, Networks(cfg).init(jax.random.PRNGKey(0)))
     batch = random_batch(B, H, W, seed=2)
     return {p: _run(p, variables, batch) for p in ("f32", "bf16")}

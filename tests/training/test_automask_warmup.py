@@ -11,9 +11,6 @@ trains the first steps that way (``tests/test_train_step.py`` checks the step's 
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -21,9 +18,7 @@ import pytest
 from dnet_jax import losses
 from dnet_jax.data import kitti
 from dnet_jax.data import synthetic as S
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
-from automask_landscape import directional_loss  # noqa: E402
+from experiments.automask_landscape import directional_loss
 
 H, W = 64, 192
 DIRECTIONS = {

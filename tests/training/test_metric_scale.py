@@ -100,7 +100,7 @@ def test_first_step_moves_log_s_by_the_metric_lr_towards_h_R(two_steps):
 
 
 def test_exported_weights_carry_the_learned_scale(two_steps, tmp_path):
-    from dnet_jax.train import export_weights
+    from dnet_jax.training.export import export_weights
 
     _, out = two_steps
     cfg, _, _, new, _ = out[1.0]

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _train_helpers import REPO, env_with_cache
+from _train_helpers import REPO, env_with_cache, tiny_train_args
 
 pytestmark = pytest.mark.slow
 
@@ -208,39 +208,20 @@ def test_train_cli_two_processes_only_process0_writes(env, tmp_path):
     logs = tmp_path / "logs"
 
     def argv(i):
-        return [
-            "-m",
-            "dnet_jax.train",
-            "--data_path",
-            str(data),
-            "--height",
-            str(H),
-            "--width",
-            str(W),
-            "--batch_size",
-            "2",
-            "--steps",
-            "2",
-            "--save_step_frequency",
-            "2",
-            "--log_frequency",
-            "1000",
-            "--num_workers",
-            "1",
-            "--no_progress",
-            "--weights_init",
-            "scratch",
-            "--model_name",
-            "mh",
-            "--log_dir",
-            str(logs),
-            "--num_processes",
-            "2",
-            "--process_id",
-            str(i),
-            "--coordinator_address",
-            f"127.0.0.1:{port}",
-        ]
+        return tiny_train_args(
+            data,
+            logs,
+            height=H,
+            width=W,
+            steps=2,
+            save_step_frequency=2,
+            log_frequency=1000,
+            num_workers=1,
+            model_name="mh",
+            num_processes=2,
+            process_id=i,
+            coordinator_address=f"127.0.0.1:{port}",
+        )
 
     trace = tmp_path / "p1.strace"
     strace = shutil.which("strace")

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import errno
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -23,7 +21,7 @@ import pytest
 from dnet_jax import train
 from dnet_jax.training.checkpoint import TRASH_SUBDIR, Checkpointer, CheckpointError
 
-from _train_helpers import REPO, env_with_cache
+from _train_helpers import POSECNN_S0, cli_args, env_with_cache, run_module, tiny_train_args
 
 
 def state_at(step: int) -> dict:
@@ -88,6 +86,20 @@ def one_line(msg: str) -> str:
     return msg
 
 
+def fail_at_start(log_dir: Path, data: Path) -> int:
+    """``train.main`` with ``--log_dir log_dir`` (model ``m``) on ``data``, which it never reads."""
+    return train.main(
+        cli_args(
+            log_dir=log_dir,
+            model_name="m",
+            data_path=data,
+            height=64,
+            width=192,
+            weights_init="scratch",
+        )
+    )
+
+
 # ------------------------------------------------------------------------------------------
 # Unwritable log dir: at start-up, before any data is read or network built.
 
@@ -95,22 +107,7 @@ def one_line(msg: str) -> str:
 def test_log_dir_under_a_file_fails_at_start(tmp_path, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
-    rc = train.main(
-        [
-            "--log_dir",
-            str(blocker / "logs"),
-            "--model_name",
-            "m",
-            "--data_path",
-            str(tmp_path / "nodata"),
-            "--height",
-            "64",
-            "--width",
-            "192",
-            "--weights_init",
-            "scratch",
-        ]
-    )
+    rc = fail_at_start(blocker / "logs", tmp_path / "nodata")
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert err[-1].startswith("error: --log_dir: cannot write to ") and str(blocker) in err[-1], err
@@ -127,22 +124,7 @@ def test_read_only_log_dir_fails_at_start(tmp_path, capsys, monkeypatch):
         return real(self, *a, **k)
 
     monkeypatch.setattr(Path, "write_text", read_only)
-    rc = train.main(
-        [
-            "--log_dir",
-            str(tmp_path / "ro"),
-            "--model_name",
-            "m",
-            "--data_path",
-            str(tmp_path / "nodata"),
-            "--height",
-            "64",
-            "--width",
-            "192",
-            "--weights_init",
-            "scratch",
-        ]
-    )
+    rc = fail_at_start(tmp_path / "ro", tmp_path / "nodata")
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert (
@@ -254,28 +236,6 @@ def test_interrupted_saves_do_not_pile_up(tmp_path):
 # ------------------------------------------------------------------------------------------
 # The training command with a disk that fills at its second save (slow: trains).
 
-TRAIN_FLAGS = [
-    "--height",
-    "64",
-    "--width",
-    "192",
-    "--batch_size",
-    "2",
-    "--log_frequency",
-    "1000",
-    "--num_workers",
-    "2",
-    "--no_progress",
-    "--weights_init",
-    "scratch",
-    "--pose_model_type",
-    "posecnn",
-    "--scales",
-    "0",
-    "--frame_ids",
-    "0",
-    "1",
-]
 FAULT = """
 import errno, sys
 import orbax.checkpoint as ocp
@@ -304,27 +264,17 @@ def test_train_disk_full_one_line_then_resume(tmp_path, tmp_path_factory):
         or tmp_path_factory.getbasetemp() / "reliability_xla_cache"
     )
     env = env_with_cache(Path(cache))
-    args = [
-        "--data_path",
-        str(data),
-        "--log_dir",
-        str(tmp_path / "runs"),
-        "--model_name",
-        "full",
-        "--steps",
-        "4",
-        "--save_step_frequency",
-        "2",
-        *TRAIN_FLAGS,
-    ]
-    p = subprocess.run(
-        [sys.executable, "-c", FAULT, *args],
-        env=env,
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=900,
+    args = tiny_train_args(
+        data,
+        tmp_path / "runs",
+        module=False,
+        model_name="full",
+        steps=4,
+        save_step_frequency=2,
+        log_frequency=1000,
+        **POSECNN_S0,
     )
+    p = run_module(["-c", FAULT, *args], env)
     assert p.returncode == 2, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     last = p.stderr.strip().splitlines()[-1]
@@ -342,14 +292,7 @@ def test_train_disk_full_one_line_then_resume(tmp_path, tmp_path_factory):
     assert int(r["state"]["step"]) == 2 and r["meta"]["step"] == 2
     ckpt.close()
     # space is back: the same command resumes from step 2 and finishes
-    p = subprocess.run(
-        [sys.executable, "-m", "dnet_jax.train", *args],
-        env=env,
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    p = run_module(["-m", "dnet_jax.train", *args], env)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "resuming from step 2" in p.stdout
     assert json.loads(p.stdout.strip().splitlines()[-1])["step"] == 4

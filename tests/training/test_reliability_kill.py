@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _train_helpers import REPO, env_with_cache
+from _train_helpers import POSECNN_S0, REPO, env_with_cache, tiny_train_args
 
 pytestmark = pytest.mark.slow
 
@@ -53,40 +53,17 @@ RUN_TIMEOUT = 600.0
 
 
 def train_argv(data_root: Path, log_dir: Path, name: str) -> list[str]:
-    return [
-        "-m",
-        "dnet_jax.train",
-        "--data_path",
-        str(data_root),
-        "--height",
-        str(H),
-        "--width",
-        str(W),
-        "--batch_size",
-        "2",
-        "--steps",
-        str(STEPS),
-        "--save_step_frequency",
-        str(SAVE_EVERY),
-        "--log_dir",
-        str(log_dir),
-        "--model_name",
-        name,
-        "--log_frequency",
-        "1000",
-        "--num_workers",
-        "2",
-        "--no_progress",
-        "--weights_init",
-        "scratch",
-        "--pose_model_type",
-        "posecnn",
-        "--scales",
-        "0",
-        "--frame_ids",
-        "0",
-        "1",
-    ]
+    return tiny_train_args(
+        data_root,
+        log_dir,
+        height=H,
+        width=W,
+        steps=STEPS,
+        save_step_frequency=SAVE_EVERY,
+        model_name=name,
+        log_frequency=1000,
+        **POSECNN_S0,
+    )
 
 
 def committed_steps(models: Path) -> list[int]:

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from _train_helpers import env_with_cache, run_module
+from _train_helpers import env_with_cache, run_module, tiny_train_args
 
 H, W = 64, 192
 
@@ -35,33 +35,16 @@ def env(tmp_path_factory):
 
 
 def train_args(data_root, log_dir, name, steps):
-    return [
-        "-m",
-        "dnet_jax.train",
-        "--data_path",
-        str(data_root),
-        "--height",
-        str(H),
-        "--width",
-        str(W),
-        "--batch_size",
-        "2",
-        "--steps",
-        str(steps),
-        "--save_step_frequency",
-        "2",
-        "--log_dir",
-        str(log_dir),
-        "--model_name",
-        name,
-        "--log_frequency",
-        "1000",
-        "--num_workers",
-        "2",
-        "--no_progress",
-        "--weights_init",
-        "scratch",
-    ]
+    return tiny_train_args(
+        data_root,
+        log_dir,
+        height=H,
+        width=W,
+        steps=steps,
+        save_step_frequency=2,
+        model_name=name,
+        log_frequency=1000,
+    )
 
 
 def leaves(path):

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from dnet_jax import train
+from dnet_jax.training import start
 
 from dnet_jax.data import download
 
@@ -217,7 +218,7 @@ def test_truncated_body_leaves_no_partial_file(server, tmp_path):
 def test_default_weights_init_pretrained_for_kitti_scratch_for_synthetic(refused_url, monkeypatch):
     monkeypatch.setenv(IMAGENET_URL_ENV, refused_url)
     assert Config.from_args([]).resolved_weights_init == "scratch"
-    assert train.imagenet_weights_path(Config.from_args([])) is None  # no download tried
+    assert start.imagenet_weights_path(Config.from_args([])) is None  # no download tried
     assert Config.from_args(["--dataset", "kitti"]).resolved_weights_init == "pretrained"
     assert Config.from_args(["--dataset", "kitti_odom"]).resolved_weights_init == "pretrained"
     assert (

@@ -1,35 +1,10 @@
-"""A robust ground plane for DGC: the plane ``N_g · P = h_M`` fitted to the back-projected points.
+"""The robust ground plane of DGC: the plane ``N_g · P = h_M`` fitted to the back-projected points.
 
-The paper's DGC takes every pixel whose own 8-neighbour normal lies within S_max = 5° of the
-camera's (0, 1, 0). That breaks when the camera is pitched or rolled, the road slopes, the
-depth is noisy (1-2 % relative noise already scatters per-pixel normals far beyond 5° at
-375x1242) or walls stand beside the road. This method estimates the plane itself and never
-looks at per-pixel normals:
-
-1. **Hypotheses in three rounds, coarse to fine.** A normal ``N(p, r) = R_x(p) R_z(r) (0,1,0) =
-   (−sin r, cos p cos r, sin p cos r)`` for a grid of camera pitch p and roll r (11×11 over
-   ±``max_tilt_deg``, then 5×5 at a third and a ninth of that spacing around the best). For
-   each, the heights ``h_i = N · P_i`` of the voting block means (about 8 000) go into a
-   histogram of ``log h_i`` (bins 0.06, 0.03, 0.02 wide: wide bins would let a tilted plane
-   gather a short road and its neighbours into one peak); the hypothesis with the tallest peak
-   (three bins summed) wins, and the peak gives h. Relative depth noise ε moves a ground point
-   to ``(1+ε)P``, so its height to the right plane is ``(1+ε) h``: ground stacks into one bin at
-   any distance, while a wall's heights spread over [0, h] and never stack. Log bins make the
-   vote independent of the depth's unknown scale.
-2. **Trimmed total least squares** on the voting block means (a plane's block means lie on
-   it), a first round on those nearer than their mean depth, then three on all: inliers
-   ``|N·P − h| <= band · h`` (band 5 %, then 3 × the inliers' RMS residual, never wider), the plane through their centroid c with N the eigenvector of the smallest
-   eigenvalue of their covariance, ``h = N · c``, N oriented to ``N_y > 0``. Then, at full
-   resolution with N fixed: the band again from the pixels' own RMS residual within 5 %, the
-   inlier pixels, and ``h_M`` = their mean ``N · P``.
-3. ``f_t = h_R / h_M`` as in the paper, and the camera pitch and roll the fitted normal implies:
-   ``p = atan2(N_z, N_y)`` (p > 0: the camera looks down at the road, its horizon above the
-   image centre) and ``r = asin(−N_x)``.
-
-Everything has fixed shapes and a fixed number of iterations (jit, batched over frames).
-A frame is flagged, never NaN: ``REASON_FEW_GROUND`` when the inliers cover less than
-``min_ground_ratio`` of the image, ``REASON_IMPLAUSIBLE_PLANE`` when the fitted normal is more
-than ``max_tilt_deg`` from (0, 1, 0).
+Hypotheses ``N(p, r) = R_x(p) R_z(r) (0,1,0) = (−sin r, cos p cos r, sin p cos r)`` over camera
+pitch p and roll r vote with a histogram of ``log(N · P)`` of block means (three rounds, coarse
+to fine); trimmed total least squares then refits the plane, and at full resolution ``h_M`` is
+the mean ``N_g · P`` of the inlier pixels. Fixed shapes and iteration counts (jit, batched).
+The method, its constants and why it votes in log heights: docs/dgc.md.
 """
 
 from __future__ import annotations
@@ -162,7 +137,7 @@ def _pooled_candidates(X, Y, Z, ok, s, cone_deg):
 
 
 def fit_ground_plane(X, Y, Z, ok, max_tilt_deg: float = DEFAULT_MAX_TILT_DEG) -> PlaneFit:
-    """The robust ground plane of back-projected points (see the module docstring).
+    """The robust ground plane of back-projected points (docs/dgc.md).
 
     The hypotheses are voted on by block means over s×s blocks (s = ``subsample_stride``)
     whose block-grid normal lies within 2 × ``max_tilt_deg`` of (0, 1, 0); the least-squares

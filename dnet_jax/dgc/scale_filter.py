@@ -2,18 +2,10 @@
 
     f̂_t = exp(median{log f_k : k ∈ W_t})
 
-W_t holds the log-scales of the last ``window`` accepted frames up to t. A frame with
-``valid=False`` is not accepted. Nor is one whose |log f_t − log f̂_{t−1}| exceeds
-log(1 + ``max_jump``) once W holds ``min_history`` frames: it is an outlier. A frame that is not
-accepted takes f̂_{t−1} and is marked *carried*. Before the first accepted frame f̂ is NaN.
-
-A real, lasting change of scale comes through: ``min_history`` outliers in a row replace W.
-Delay: a single outlier never moves f̂. A step of the true scale smaller than ``max_jump`` is
-half followed after about ``window`` / 2 frames (the median's lag) and fully after ``window``;
-a larger step is followed after ``min_history`` frames.
-
-:func:`step` is the streaming form, on a small immutable :class:`ScaleState`;
-:func:`smooth_scales` runs it over a whole sequence.
+W_t holds the log-scales of the last ``window`` accepted frames. A frame is not accepted when
+``valid=False``, or as an outlier when |log f_t − log f̂_{t−1}| > log(1 + ``max_jump``) once W
+holds ``min_history`` frames; it then takes f̂_{t−1} and is marked *carried* (f̂ is NaN before
+the first accepted frame). ``min_history`` outliers in a row replace W. Delays: docs/dgc.md.
 """
 
 from __future__ import annotations

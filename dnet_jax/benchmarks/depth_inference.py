@@ -1,0 +1,72 @@
+"""``depth_inference``: latency and achieved GFLOP/s of the depth network (ResNet-18 + DCP, all
+four disparities, eval mode) per batch size, and the random-weight model every section uses."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dnet_jax.benchmarks.timing import compile_timed, timed
+from dnet_jax.benchmarks.xla_analysis import flops_of
+from dnet_jax.config import Config
+from dnet_jax.models import DepthNet, depth_forward
+from dnet_jax.models.networks import Networks
+
+
+def scratch_config(**fields) -> Config:
+    """``Config(weights_init="scratch", **fields)``: random weights, no download."""
+    return Config(weights_init="scratch", **fields)
+
+
+def depth_model(num_layers: int = 18, precision: str = "f32"):
+    """``(nets, variables)``: random-weight depth network of a scratch config."""
+    nets = Networks(scratch_config(num_layers=num_layers, precision=precision))
+    return nets, jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
+
+
+def depth_variables(variables: dict) -> dict:
+    """The DepthNet variables ``{'params', 'batch_stats'}`` of a ``Networks.init`` pytree."""
+    return {k: variables[k]["depth"] for k in ("params", "batch_stats")}
+
+
+def encoder_features(net: DepthNet, variables: dict, image):
+    """The 5 encoder maps of ``depth_forward`` (under jit the unused decoder is compiled away)."""
+    return depth_forward(net, variables, image)[1]
+
+
+def depth_inference(
+    height: int, width: int, batches, repeats: int, peak_gflops: float, precision: str = "f32"
+) -> dict:
+    """Latency and achieved GFLOP/s of ``Networks.depth`` (eval mode) per batch size.
+
+    achieved_gflops = flops · B / t with XLA's flop count of the compiled batch-B program.
+    """
+    nets, variables = depth_model(precision=precision)
+    variables = jax.device_put(variables)
+    fwd = jax.jit(lambda v, x: nets.depth(v, x))
+    rng = np.random.default_rng(0)
+    out = {
+        "height": height,
+        "width": width,
+        "precision": precision,
+        "model": "ResNet-18 DCP",
+        "batches": {},
+    }
+    for b in batches:
+        x = jnp.asarray(rng.uniform(size=(b, height, width, 3)), jnp.float32)
+        compiled, compile_s = compile_timed(fwd, variables, x)
+        flops = flops_of(compiled)
+        t = timed(lambda: compiled(variables, x), max(3, repeats // max(1, b // 2)))
+        rec = {
+            **t,
+            "compile_s": round(compile_s, 2),
+            "ms_per_image": round(t["median_ms"] / b, 3),
+            "images_per_s": round(b * 1e3 / t["median_ms"], 2),
+            "flops_per_image": flops / b,
+            "achieved_gflops": round(flops / t["median_ms"] / 1e6, 1),
+        }
+        if peak_gflops:
+            rec["fraction_of_peak"] = round(rec["achieved_gflops"] / peak_gflops, 3)
+        out["batches"][str(b)] = rec
+    return out

@@ -1,0 +1,57 @@
+"""Procedural driving sequences written in the KITTI raw layout, with exact truth.
+
+Numpy and cv2 only. The files, truth keys, calibration and splits: ``docs/synthetic.md``.
+
+* :mod:`~dnet_jax.data.synthetic.textures` -- spectral-noise textures, mip-mapped;
+* :mod:`~dnet_jax.data.synthetic.scene` -- one drive's road, walls, vehicles, poles and sky;
+* :mod:`~dnet_jax.data.synthetic.render` -- ray casting and shading;
+* :mod:`~dnet_jax.data.synthetic.rig` -- camera rig, KITTI calibration files, lidar beams;
+* :mod:`~dnet_jax.data.synthetic.drive` -- one drive's images, scans, truth and masks on disk;
+* :mod:`~dnet_jax.data.synthetic.dataset` -- :func:`generate`, :func:`ensure_dataset`, splits;
+* :mod:`~dnet_jax.data.synthetic.truth` -- :func:`load_truth`, :func:`load_object_mask`.
+"""
+
+from dnet_jax.data.synthetic.dataset import (
+    DEFAULTS,
+    MARKER,
+    SPLIT_NAME,
+    VERSION,
+    ensure_dataset,
+    generate,
+    prepare,
+    read_marker,
+    split_drives,
+)
+from dnet_jax.data.synthetic.drive import drive_folder, render_drive, save_npz
+from dnet_jax.data.synthetic.rig import BASELINE, CAM_T, DateCalib, attitude, date_calib, intrinsics
+from dnet_jax.data.synthetic.truth import (
+    load_object_mask,
+    load_truth,
+    object_mask_path,
+    truth_path,
+)
+
+__all__ = [
+    "BASELINE",
+    "CAM_T",
+    "DEFAULTS",
+    "MARKER",
+    "SPLIT_NAME",
+    "VERSION",
+    "DateCalib",
+    "attitude",
+    "date_calib",
+    "drive_folder",
+    "ensure_dataset",
+    "generate",
+    "intrinsics",
+    "load_object_mask",
+    "load_truth",
+    "object_mask_path",
+    "prepare",
+    "read_marker",
+    "render_drive",
+    "save_npz",
+    "split_drives",
+    "truth_path",
+]

@@ -1,0 +1,192 @@
+"""The synthetic dataset on disk: generate it, reuse it when complete, and its split files.
+
+Layout, truth keys, calibration and splits: ``docs/synthetic.md``. Drive d draws everything from
+``default_rng([seed, d])``; the marker file :data:`MARKER` (generation parameters) is written last.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from dnet_jax.data.synthetic.drive import Drive, date_name, drive_folder, render_drive
+from dnet_jax.data.synthetic.rig import date_calib, write_date_calib
+
+VERSION = 1
+MARKER = "synthetic_dataset.json"
+SPLIT_NAME = "synthetic"
+DEFAULTS = dict(drives=16, frames=40, height=188, width=620, seed=0, camera_height=1.65, png=False)
+
+
+def _params(drives, frames, height, width, seed, camera_height, png) -> dict:
+    ch = (
+        [float(camera_height)] * drives
+        if np.isscalar(camera_height)
+        else [float(c) for c in camera_height]
+    )
+    if len(ch) != drives:
+        raise ValueError(f"camera_height has {len(ch)} values for {drives} drives")
+    if drives < 1 or frames < 3 or height < 8 or width < 8:
+        raise ValueError(
+            f"need drives >= 1, frames >= 3, height/width >= 8; got {drives}, {frames}, {height}x{width}"
+        )
+    return dict(
+        version=VERSION,
+        drives=int(drives),
+        frames=int(frames),
+        height=int(height),
+        width=int(width),
+        seed=int(seed),
+        camera_height=ch,
+        png=bool(png),
+    )
+
+
+def split_drives(drives: int) -> dict[str, list[int]]:
+    """Drive indices of train / val / test: test = the last drive, val = the one before, train =
+    the rest; with fewer than 3 drives the splits share."""
+    if drives >= 3:
+        return dict(train=list(range(drives - 2)), val=[drives - 2], test=[drives - 1])
+    if drives == 2:
+        return dict(train=[0], val=[0], test=[1])
+    return dict(train=[0], val=[0], test=[0])
+
+
+def _jam_drives(drives: int, seed: int) -> set[int]:
+    rng = np.random.default_rng([seed, 999_999])
+    jam = {d for d in range(drives) if rng.random() < 0.5}
+    jam |= {0, drives - 1}
+    return jam
+
+
+def generate(
+    out_dir: str | os.PathLike,
+    drives: int = DEFAULTS["drives"],
+    frames: int = DEFAULTS["frames"],
+    height: int = DEFAULTS["height"],
+    width: int = DEFAULTS["width"],
+    seed: int = DEFAULTS["seed"],
+    camera_height: float | Sequence[float] = DEFAULTS["camera_height"],
+    png: bool = DEFAULTS["png"],
+    jpeg_quality: int = 95,
+    workers: int | None = None,
+    attitude_deg: float = 0.0,
+) -> Path:
+    """Write the dataset under ``out_dir`` (``docs/synthetic.md``) and return its path.
+
+    Drives render in parallel in ``workers`` threads (default: min(drives, cpu count)); the
+    result does not depend on it. The marker file is written last.
+    """
+    root = Path(out_dir)
+    params = _params(drives, frames, height, width, seed, camera_height, png)
+    if not 0.0 <= attitude_deg <= 10.0:
+        raise ValueError(f"attitude_deg must be in [0, 10] degrees, got {attitude_deg}")
+    if attitude_deg > 0:  # only then: a level set keeps the marker (and cache) it always had
+        params["attitude_deg"] = float(attitude_deg)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / MARKER).unlink(missing_ok=True)
+    jam = _jam_drives(drives, seed)
+    calibs = {}
+    for d in range(min(2, drives)):
+        calibs[d] = date_calib(seed, d, height, width)
+        write_date_calib(root / date_name(d), calibs[d])
+    jobs = [
+        Drive(d, date_name(d % 2), drive_folder(d), params["camera_height"][d], frames, d in jam)
+        for d in range(drives)
+    ]
+    for j in jobs:
+        shutil.rmtree(root / j.folder, ignore_errors=True)
+    workers = min(drives, os.cpu_count() or 1) if workers is None else max(1, int(workers))
+
+    def render(j: Drive) -> dict:
+        return render_drive(root, j, calibs[j.index % 2], seed, png, jpeg_quality, attitude_deg)
+
+    if workers == 1:
+        infos = [render(j) for j in jobs]
+    else:
+        with cf.ThreadPoolExecutor(workers) as pool:
+            infos = list(pool.map(render, jobs))
+    split_dir = root / "splits" / SPLIT_NAME
+    split_dir.mkdir(parents=True, exist_ok=True)
+    for name, ds in split_drives(drives).items():
+        lines = []
+        for d in ds:
+            if name == "test":
+                lines += [f"{drive_folder(d)} {f} l" for f in range(frames)]
+            else:
+                lines += [
+                    f"{drive_folder(d)} {f} {s}" for f in range(1, frames - 1) for s in ("l", "r")
+                ]
+        (split_dir / f"{name}_files.txt").write_text("\n".join(lines) + "\n")
+    summary = dict(
+        params,
+        drives_info=[
+            dict(
+                folder=i["folder"],
+                jam=i["jam"],
+                camera_height=i["camera_height"],
+                camera_pitch_deg=i["camera_pitch_deg"],
+                camera_roll_deg=i["camera_roll_deg"],
+                ground_ratio_min=min(i["ground_ratio"]),
+                ground_ratio_max=max(i["ground_ratio"]),
+            )
+            for i in infos
+        ],
+    )
+    (root / MARKER).write_text(json.dumps(summary, indent=1))
+    return root
+
+
+def read_marker(root: str | os.PathLike) -> dict | None:
+    """The generation parameters recorded in ``root``, or None when absent/incomplete."""
+    p = Path(root) / MARKER
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None
+
+
+def ensure_dataset(root: str | os.PathLike, *, workers: int | None = None, **params) -> Path:
+    """:func:`generate` under ``root`` with ``params`` (keys of :data:`DEFAULTS`, the rest at
+    their defaults) unless a complete set made with these parameters is there already."""
+    unknown = sorted(set(params) - set(DEFAULTS))
+    if unknown:
+        raise TypeError(f"ensure_dataset() got unexpected keyword arguments {unknown}")
+    params = dict(DEFAULTS, **params)
+    if _matches(read_marker(root), _params(**params)):
+        return Path(root)
+    return generate(root, **params, workers=workers)
+
+
+def _matches(marker: dict | None, params: dict) -> bool:
+    return marker is not None and all(marker.get(k) == v for k, v in params.items())
+
+
+def prepare(root: str | os.PathLike, default: bool, log=None) -> Path:
+    """Make the set under ``root`` ready for training or evaluation.
+
+    The default set is generated where no complete set is. At the default location
+    (``default``: dnet_jax's own cache, no ``--data_path``) a set made with other parameters than
+    today's :data:`DEFAULTS` is replaced; a set at a user's ``--data_path`` never is.
+    """
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    marker = read_marker(root)
+    if marker is None:
+        log(f"generating the synthetic dataset under {root} ...")
+        return generate(root, **DEFAULTS)
+    if default and not _matches(marker, _params(**DEFAULTS)):
+        log(
+            f"the default synthetic set is now {DEFAULTS['drives']} drives (found "
+            f"{marker.get('drives')}): regenerating {root} ..."
+        )
+        return generate(root, **DEFAULTS)
+    return Path(root)

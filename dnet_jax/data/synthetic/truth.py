@@ -1,0 +1,40 @@
+"""Readers of the synthetic set's exact truth (keys in ``docs/synthetic.md``)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def truth_path(root: str | os.PathLike, folder: str, frame: int, side: str = "l") -> Path:
+    cam = {"l": 2, "r": 3}[side]
+    return Path(root) / folder / "truth" / f"image_0{cam}" / f"{int(frame):010d}.npz"
+
+
+def load_truth(
+    root: str | os.PathLike, folder: str, frame: int, side: str = "l"
+) -> dict[str, np.ndarray]:
+    """The truth of one frame of camera ``side`` (l = 02, r = 03): ``depth`` (H, W) float32
+    z-depth in metres (0 = sky), ``instance`` (H, W) int32 (0 = none), ``ground`` (H, W) bool,
+    ``pose`` (4, 4) camera-to-world, ``camera_height``, ``K`` (3, 3), ``ground_ratio``."""
+    p = truth_path(root, folder, frame, side)
+    if not p.is_file():
+        raise FileNotFoundError(f"synthetic truth {p} does not exist")
+    with np.load(p) as z:
+        return {k: z[k] for k in z.files}
+
+
+def object_mask_path(root: str | os.PathLike, folder: str, frame: int) -> Path:
+    return Path(root) / folder / "object_masks" / "image_02" / f"{int(frame):010d}.png"
+
+
+def load_object_mask(root: str | os.PathLike, folder: str, frame: int) -> np.ndarray:
+    """(H, W) int32 vehicle instance ids of the left image, 0 = none."""
+    p = object_mask_path(root, folder, frame)
+    m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise FileNotFoundError(f"object mask {p} does not exist or does not decode")
+    return m.astype(np.int32)

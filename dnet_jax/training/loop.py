@@ -1,0 +1,258 @@
+"""The training loop: sharded steps over the input pipeline, validation, logs, checkpoints.
+
+``run(cfg)`` trains according to ``cfg`` and resumes from ``<log_dir>/<model_name>/models``
+(step, optimiser state, RNG and data order restored). Multi-host: every process loads its own
+slice of each global batch; only process 0 writes checkpoints, logs and the weights export.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from dnet_jax import metrics
+from dnet_jax.config import Config
+from dnet_jax.data.pipeline import Loader
+from dnet_jax.geometry import disp_to_depth
+from dnet_jax.models.networks import Networks
+from dnet_jax.training.checkpoint import Checkpointer, CheckpointError, abstract_like
+from dnet_jax.training.distributed import initialize, process_local
+from dnet_jax.training.export import export_weights, exported_step
+from dnet_jax.training.run_log import RunLog
+from dnet_jax.training.start import (
+    TrainError,
+    build_datasets,
+    check_first_samples,
+    imagenet_weights_path,
+    initial_variables,
+)
+from dnet_jax.training.state import create_state, learning_rate_schedule, make_optimizer
+from dnet_jax.training.step import (
+    compile_eval_step,
+    compile_train_step,
+    make_mesh,
+    replicate,
+    shard_batch,
+)
+
+
+def check_log_dir(path: Path) -> None:
+    """Fail at start-up, naming the folder, when the log dir cannot be written."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write_probe_{os.getpid()}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise TrainError(f"--log_dir: cannot write to {path} ({e.strerror or e})") from e
+
+
+def validation_metrics(disp0: np.ndarray, depth_gt: np.ndarray, cfg: Config) -> dict:
+    """Monodepth2's training-time depth metrics: median-scaled, cropped, clamped to [1e-3, 80]."""
+    out = []
+    for j in range(depth_gt.shape[0]):
+        gt = np.asarray(depth_gt[j])
+        h, w = gt.shape
+        pred = cv2.resize(
+            np.asarray(disp0[j, ..., 0], np.float32), (w, h), interpolation=cv2.INTER_LINEAR
+        )
+        pred = np.asarray(disp_to_depth(pred, cfg.min_depth, cfg.max_depth)[1])
+        mask = metrics.valid_mask(gt, use_crop=True)
+        if mask.sum() < 10:
+            continue
+        g, p = gt[mask], pred[mask]
+        p = metrics.clip_depth(p * metrics.median_scale(g, p))
+        out.append(metrics.compute_errors(g, p))
+    if not out:
+        return {}
+    return {f"de/{k}": v for k, v in metrics.metrics_dict(np.mean(out, axis=0)).items()}
+
+
+def run(cfg: Config) -> dict:
+    """Train according to ``cfg``; returns a summary dict (final step, last loss, paths)."""
+    initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
+    pid, nproc = jax.process_index(), jax.process_count()
+    primary = pid == 0
+    log_path = cfg.log_path
+    if primary:
+        check_log_dir(log_path)
+    if cfg.batch_size % jax.device_count() or cfg.batch_size % nproc:
+        raise TrainError(
+            f"--batch_size {cfg.batch_size} must be divisible by the number of devices "
+            f"({jax.device_count()}) and of processes ({nproc})"
+        )
+    train_set, val_set = build_datasets(cfg)
+    check_first_samples(train_set, val_set)
+    local_bs = cfg.batch_size // nproc
+    steps_per_epoch = len(train_set) // cfg.batch_size
+    if steps_per_epoch == 0:
+        raise TrainError(
+            f"--batch_size {cfg.batch_size} is larger than the {len(train_set)} "
+            f"training samples of split {cfg.resolved_split}"
+        )
+    total_steps = cfg.steps or cfg.num_epochs * steps_per_epoch
+    imagenet = imagenet_weights_path(cfg)  # cached or downloaded now; offline: one line, no init
+
+    nets = Networks(cfg)
+    tx = make_optimizer(cfg, steps_per_epoch)
+    mesh = make_mesh()
+    variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed), imagenet)
+    state = replicate(create_state(variables, tx, cfg.seed), mesh)
+    ckpt = Checkpointer(log_path / "models", keep=cfg.keep_checkpoints)
+    restored = ckpt.restore_latest(abstract_like(state))
+    start = 0
+    if restored is not None:
+        state, meta, start = restored
+        state = replicate(state, mesh)  # restored as host numpy on every process
+        print(f"resuming from step {start} ({ckpt.directory})")
+    elif primary:
+        (log_path / "opt.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
+    step_fn = compile_train_step(nets, tx, mesh)
+    eval_fn = compile_eval_step(nets, mesh)
+    log = RunLog(log_path, enabled=primary)
+
+    def save(step, epoch):
+        try:
+            ckpt.save(
+                step,
+                state,
+                {
+                    "step": step,
+                    "epoch": epoch,
+                    "steps_per_epoch": steps_per_epoch,
+                    "config": cfg.to_dict(),
+                },
+            )
+            if primary:
+                export_weights(cfg, state, log_path / "weights")
+        except (CheckpointError, OSError) as e:
+            raise TrainError(str(e) + " (the previous checkpoint is kept)") from e
+
+    val_iter = None
+    last_loss = float("nan")
+    bar = tqdm(
+        total=total_steps,
+        initial=start,
+        disable=(not primary) or cfg.no_progress,
+        dynamic_ncols=True,
+        desc="train",
+    )
+    step = start
+    t_last, n_last = time.time(), 0
+    try:
+        while step < total_steps:
+            epoch = step // steps_per_epoch
+            loader = Loader(
+                train_set,
+                batch_size=local_bs,
+                shuffle=True,
+                seed=cfg.seed,
+                epoch=epoch,
+                num_workers=cfg.num_workers,
+                drop_last=True,
+                process_index=pid,
+                process_count=nproc,
+                start_step=step % steps_per_epoch,
+            )
+            for batch in loader:
+                if step >= total_steps:
+                    break
+                key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
+                gb = shard_batch(batch, mesh)
+                state, m = step_fn(state, gb, key)
+                step += 1
+                loss = float(m["loss"])
+                if not bool(m["finite"]):
+                    raise TrainError(
+                        f"non-finite loss ({loss}) at step {step}: the update was not "
+                        f"applied; the last good checkpoint under {ckpt.directory} is intact"
+                    )
+                last_loss = loss
+                n_last += cfg.batch_size
+                bar.update(1)
+                if step % 10 == 0 or step == total_steps:
+                    bar.set_postfix(
+                        loss=f"{loss:.4f}", sps=f"{n_last / max(time.time() - t_last, 1e-9):.1f}"
+                    )
+                if step % cfg.log_frequency == 0 or step == total_steps:
+                    sps = n_last / max(time.time() - t_last, 1e-9)
+                    t_last, n_last = time.time(), 0
+                    vals = {
+                        "loss": loss,
+                        "samples_per_sec": sps,
+                        "learning_rate": float(tx_lr(cfg, steps_per_epoch, step)),
+                    }
+                    for i, s in enumerate(cfg.scales):
+                        vals[f"loss/scale_{s}"] = float(m["per_scale"][i])
+                    for k in ("dgc_loss", "metric_scale"):
+                        if k in m:
+                            vals[k] = float(m[k])
+                    log.scalars("train", step, vals)
+                    if val_iter is None:
+                        val_iter = iter(_cycle(val_set, local_bs, cfg, pid, nproc))
+                    vb = next(val_iter)
+                    out = eval_fn(state, shard_batch(vb, mesh), key)
+                    disp0 = process_local(out["disp_0"])
+                    vvals = {"loss": float(out["loss"])}
+                    if "depth_gt" in vb and primary:
+                        vvals.update(
+                            validation_metrics(disp0[: len(vb["depth_gt"])], vb["depth_gt"], cfg)
+                        )
+                    log.scalars("val", step, vvals)
+                    automask = out.get("automask")
+                    log.images(
+                        "val",
+                        step,
+                        vb,
+                        disp0,
+                        None if automask is None else process_local(automask),
+                    )
+                    log.flush()
+                end_of_epoch = step % steps_per_epoch == 0
+                if (
+                    (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0)
+                    or (cfg.save_step_frequency and step % cfg.save_step_frequency == 0)
+                    or step == total_steps
+                ):
+                    save(step, step // steps_per_epoch)
+        if primary and exported_step(log_path / "weights") != step:
+            # e.g. killed between the checkpoint and the weights export: export what was restored
+            export_weights(cfg, state, log_path / "weights")
+    finally:
+        bar.close()
+        log.close()
+        ckpt.close()
+    return {
+        "step": step,
+        "loss": last_loss,
+        "log_path": str(log_path),
+        "checkpoints": str(log_path / "models"),
+    }
+
+
+def tx_lr(cfg: Config, steps_per_epoch: int, step: int) -> float:
+    return learning_rate_schedule(cfg, steps_per_epoch)(step)
+
+
+def _cycle(dataset, bs, cfg, pid, nproc):
+    epoch = 0
+    while True:
+        yield from Loader(
+            dataset,
+            batch_size=bs,
+            shuffle=True,
+            seed=cfg.seed + 1,
+            epoch=epoch,
+            num_workers=min(cfg.num_workers, 2),
+            drop_last=True,
+            process_index=pid,
+            process_count=nproc,
+        )
+        epoch += 1
