@@ -39,3 +39,12 @@ def intrinsics(
         K4[:3, :3] = K
         K = K4
     return K.astype(dtype)
+
+
+def normalised_intrinsics(K3: np.ndarray, height: float, width: float) -> np.ndarray:
+    """The inverse of :func:`intrinsics`: pixel K (3, 3) of an image of (height, width) →
+    ``K_norm`` as the (4, 4) homogeneous float32 form, row 0 / W and row 1 / H."""
+    K = np.eye(4)
+    K[0, :3] = K3[0] / width
+    K[1, :3] = K3[1] / height
+    return K.astype(np.float32)

@@ -5,7 +5,7 @@ configuration as a hashable, frozen :class:`LossConfig` (pass it as a static arg
 
 Per-pixel terms follow Monodepth2's ``compute_reprojection_loss`` / ``get_smooth_loss`` semantics:
 channel means, 3×3 mean-pooled SSIM over reflection-padded inputs, and identity-reprojection
-auto-masking with 1e-5 noise drawn from an explicit ``jax.random`` key.
+auto-masking with 1e-5 noise drawn from an explicit ``jax.random`` key. See docs/training.md.
 """
 
 from __future__ import annotations
@@ -139,25 +139,17 @@ def min_reprojection(
     """Per-pixel minimum reprojection with identity auto-masking (eq. L_p).
 
     ``L_p = min(PE(I_{t'}, I_t) + ε, PE(I_{t'→t}, I_t))`` over every source ``t'``, with
-    ``ε ~ N(0, 1e-5²)`` drawn from ``key``. Candidates are ordered identity first, then
-    reprojection, as Monodepth2 concatenates them.
-
-    With ``avg_reprojection`` the reprojection candidates are replaced by their mean (and so are the
-    identity candidates, as Monodepth2 does), then the minimum is taken over those two.
-    ``identity_errors=None`` disables auto-masking (no key needed). ``identity_on`` (a traced
-    bool, e.g. ``step >= N`` of the auto-mask warm-up) switches the identity candidates off when
-    False: they become +inf, so the result equals the one without auto-masking, in the same
-    compiled program.
+    ``ε ~ N(0, 1e-5²)`` drawn from ``key``; ``avg_reprojection`` first averages each group.
+    ``identity_on`` (traced bool) False sets the identity candidates to +inf. docs/training.md.
 
     Args:
       reprojection_errors: (B, H, W, n) PE of each warped source.
-      identity_errors: (B, H, W, m) PE of each unwarped source, or None.
+      identity_errors: (B, H, W, m) PE of each unwarped source, or None (no auto-masking, no key).
       key: ``jax.random`` key for the tie-breaking noise; required with identity errors.
     Returns:
       ``(min_error (B, H, W, 1), automask (B, H, W, 1) float32, index (B, H, W) int32)``:
-      ``automask`` is 1 where a reprojection candidate wins (the pixel is kept), 0 where an identity
-      candidate wins (static pixel); it is all ones without auto-masking. ``index`` points into the
-      concatenated candidates ``[identity…, reprojection…]``.
+      automask 1 where a reprojection wins, 0 where an identity wins (all ones without
+      auto-masking); ``index`` into ``[identity…, reprojection…]``.
     """
     reproj = reprojection_errors
     if avg_reprojection:
@@ -321,23 +313,10 @@ def _check_shapes(disps, colors, poses, cfg: LossConfig):
 def scale_pose_translations(poses, depth, scaled: Sequence[bool]):
     """PoseCNN's depth-scaled poses: each flagged source's translation times the mean inverse depth.
 
-    Monodepth2 / DNet build the posecnn pose of every scale from that scale's depth D_s:
+        m_b = mean_{H,W} 1 / D[b]            T'[b, j, :3, 3] = m_b · T[b, j, :3, 3]
 
-        m_b = mean_{H,W} 1 / D_s[b]                                   (per sample b)
-        T_s[b, j] = transformation_from_parameters(aa[b, j], m_b · t[b, j], invert_j)
-
-    ``transformation_from_parameters`` is ``[R | t]``, or ``[Rᵀ | −Rᵀ t]`` inverted: linear in t
-    either way, so T_s[b, j] is the unscaled pose T[b, j] with its translation column
-    ``T[:3, 3]`` multiplied by m_b, which is what this returns. m_b is not stopped: the loss
-    reaches the depth through the translation too.
-
-    Reference shapes: its PoseCNN returns translations (B, N−1, 1, 3), so ``translation[:, 0]`` is
-    (B, 1, 3), and ``mean_inv_depth[:, 0]`` is (B, 1, 1); PyTorch broadcasts the product to
-    (B, 1, 3), row b scaled by sample b's own mean, as here. With a (B, 3) translation, as this
-    package's pose nets return per source, the same product would broadcast to (B, B, 3)
-    (entry [b, c] = m_b t_c: every sample's translation under every sample's depth); the
-    reference's ``get_translation_matrix`` would then write B² translations into B matrices and
-    raise for B > 1. Here the factor is an explicit (B, F−1) array, one m_b per row.
+    Equal to rebuilding the pose from ``m_b · t`` (the translation is linear in t, inverted or
+    not). m_b is not stopped. Reference shapes and broadcasting: docs/training.md.
 
     Args:
       poses: (B, F−1, 4, 4) unscaled target->source poses, one per source.
@@ -393,53 +372,25 @@ def total_loss(
     automask_on=None,
     **overrides: Any,
 ):
-    """Multi-scale self-supervised loss.
+    """Multi-scale self-supervised loss; jit with ``config`` static. Derivation: docs/training.md.
 
-    DNet's form (default, eq. overall_loss_function_ours, μ = 1):
-      ``L = (1/N) Σ_s (v_s L_{p,s} + λ w_s L_{s,s})`` with ``v_s = w_s = 1/2^s``, N = len(scales);
-      scale s's disparity is converted to depth, the sources at scale s are warped with K at scale
-      s, and L_{p,s} is computed at (H/2^s, W/2^s) against the target at scale s. The paper writes
-      a plain sum; the 1/N is the reference trainer's (``total_loss /= self.num_scales``), kept so
-      that loss values and weights tuned against it (``--dgc_loss_weight``) carry over. Under Adam
-      the factor does not change the depth and pose updates.
-    Monodepth2's form (``full_res_multiscale=True``):
-      ``L = (1/N) Σ_s (L_{p,s} + λ L_{s,s} / 2^s)``, N = len(scales); every disparity is first
-      upsampled bilinearly (align_corners=False) to full resolution and L_{p,s} is computed there with
-      the scale-0 colours and K.
-    Both: L_{s,s} = :func:`smoothness` of scale s's own (sigmoid) disparity against the target
-    colour at scale s; λ = ``disparity_smoothness``.
+    DNet (default): ``L = (1/N) Σ_s (v_s L_{p,s} + λ w_s L_{s,s})``, ``v_s = w_s = 1/2^s``,
+    L_{p,s} at (H/2^s, W/2^s). Monodepth2 (``full_res_multiscale``):
+    ``L = (1/N) Σ_s (L_{p,s} + λ L_{s,s} / 2^s)``, L_{p,s} on disparity upsampled to (H, W).
+    N = len(scales), λ = ``disparity_smoothness``, L_{s,s} = :func:`smoothness` at scale s.
+    Inconsistent shapes raise ValueError at trace time, naming the argument.
 
     Args:
-      disps: per scale, aligned with ``config.scales`` (sequence, or ``{s: array}``): (B, H/2^s, W/2^s, 1)
-        sigmoid disparities.
-      colors: per scale, same layout: (B, F, H/2^s, W/2^s, 3) images in the order of ``frame_ids``
-        (index 0 the target, then each source; a stereo partner ``"s"`` is just another source).
-      poses: (B, F−1, 4, 4) target->source transforms, one per source in ``frame_ids[1:]`` order.
-        With ``scale_translation_by_inv_depth`` they are posecnn's unscaled poses, and scale s warps
-        with the translation times m_s, the per-sample mean of 1/D at the resolution it warps at
-        (scale s's own depth in DNet's form, the upsampled one in Monodepth2's: the same value,
-        as 1/D is affine in the disparity and bilinear ×2^s upsampling keeps its mean); see
-        :func:`scale_pose_translations`. A stereo source keeps its pose.
-      K: per scale (B, 3|4, 3|4) intrinsics in pixels of that scale, or one (B, 3|4, 3|4) array for
-        full resolution (H, W), from which scale s uses rows 0-1 divided by 2^s.
-      key: ``jax.random`` key for the auto-mask noise (each scale draws from its own split). May be
-        None only with ``disable_automasking``.
-      config: a :class:`LossConfig`; keyword ``overrides`` replace its fields.
-      automask_on: optional traced bool; False turns the identity candidates off for this call (the
-        auto-mask warm-up of training, see :func:`min_reprojection`). None: as ``config`` says.
+      disps, colors: per scale (sequence aligned with ``config.scales``, or ``{s: array}``):
+        (B, H/2^s, W/2^s, 1) sigmoid disparities; (B, F, H/2^s, W/2^s, 3) in ``frame_ids`` order.
+      poses: (B, F−1, 4, 4) target->source, one per source in ``frame_ids[1:]`` order.
+      K: per scale (B, 3|4, 3|4) in pixels of that scale, or one full-resolution array.
+      key: ``jax.random`` key for the auto-mask noise; None only with ``disable_automasking``.
+      config, overrides: a :class:`LossConfig`, and keyword replacements of its fields.
+      automask_on: optional traced bool; False turns the identity candidates off.
     Returns:
-      ``(loss, aux)``; ``loss`` a float32 scalar. ``aux`` holds (N,) arrays in scale order:
-      ``"photometric"`` (L_{p,s}), ``"smoothness"`` (L_{s,s}), ``"per_scale"`` (each scale's weighted
-      contribution to the sum, before the 1/N); ``"automask"`` (B, H, W, 1) float32 at
-      scale 0 (1 = a reprojection won; all ones without auto-masking; None if 0 is not in scales);
-      with ``return_warped``, ``"warped"`` (B, F−1, H, W, 3), the sources warped by scale 0's
-      disparity at full resolution.
-    Raises:
-      ValueError: naming the argument and the shapes expected, on inconsistent inputs (raised at
-      trace time: every check is on static shapes).
-
-    Jit with the config static, e.g. ``jax.jit(total_loss, static_argnames="config")`` or by closing
-    over it; ``frame_ids`` fixes F and the pose order only.
+      ``(loss, aux)``: float32 scalar; aux ``photometric``, ``smoothness``, ``per_scale`` (N,),
+      ``automask`` (B, H, W, 1) at scale 0, and ``warped`` (B, F−1, H, W, 3) with ``return_warped``.
     """
     cfg = config if config is not None else LossConfig()
     if overrides:

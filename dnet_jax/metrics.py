@@ -2,23 +2,13 @@
 
 For ground truth ``D*`` and prediction ``D`` over the ``n`` valid pixels of one frame:
 
-  abs_rel  = mean(|D* − D| / D*)
-  sq_rel   = mean((D* − D)² / D*)
-  rmse     = sqrt(mean((D* − D)²))
-  rmse_log = sqrt(mean((log D* − log D)²))
+  abs_rel  = mean(|D* − D| / D*)          sq_rel   = mean((D* − D)² / D*)
+  rmse     = sqrt(mean((D* − D)²))        rmse_log = sqrt(mean((log D* − log D)²))
   a_k      = mean(max(D*/D, D/D*) < 1.25^k),   k = 1, 2, 3
 
-Each frame's metrics are computed on its own and then averaged over frames (Monodepth2's
-``compute_errors`` then ``mean(0)``). The protocol around them (Monodepth2 / DNet evaluation):
-
-  * valid pixels: ``MIN_DEPTH < D* < MAX_DEPTH`` inside the Garg crop (``eigen`` split), or
-    ``D* > 0`` for the other KITTI splits;
-  * the crop is the fractions ``GARG_CROP_FRACTIONS`` of (H, H, W, W), truncated to integers;
-  * gt scaling: ``r = median(D*) / median(D)`` per frame over the valid pixels;
-  * the scaled prediction is clipped to ``[MIN_DEPTH, MAX_DEPTH]`` *after* scaling.
-
-Evaluation runs on the host, so the protocol functions are numpy. ``masked_errors`` is a
-``jax.numpy`` form with a mask argument (fixed shapes, jit-able) for validation during training.
+averaged over frames; gt scaling ``r = median(D*) / median(D)``, the scaled ``D`` clipped to
+``[MIN_DEPTH, MAX_DEPTH]``; crop ``GARG_CROP_FRACTIONS`` of (H, H, W, W). Numpy on the host;
+``masked_errors`` is the jittable ``jax.numpy`` form with a mask. Protocol: docs/evaluation.md.
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ def bench_size(height: int, width: int, batch: int, runs: int) -> dict:
     @jax.jit
     def heights_and_mask(d):
         d = d[:1]
-        P = jnp.stack(dgc._backproject_planes(d, jnp.linalg.inv(jnp.asarray(K))[None]), -1)
+        P = jnp.stack(dgc.backproject_planes(d, jnp.linalg.inv(jnp.asarray(K))[None]), -1)
         N = dgc.surface_normals(P)
         return dgc.camera_heights(N, P).reshape(1, -1), dgc.ground_mask(N, P).reshape(1, -1)
 

@@ -94,11 +94,3 @@ def odom_velo_to_image(calib_path: str | os.PathLike, cam: int = 2) -> np.ndarra
     Tr = np.eye(4)
     Tr[:3, :] = calib_matrix(calib, "Tr", (3, 4), calib_path)
     return calib_matrix(calib, f"P{cam}", (3, 4), calib_path) @ Tr
-
-
-def normalised_intrinsics(K3: np.ndarray, height: float, width: float) -> np.ndarray:
-    """Pixel K (3x3) of an image of ``height`` x ``width`` -> normalised (4, 4)."""
-    K = np.eye(4)
-    K[0, :3] = K3[0] / width
-    K[1, :3] = K3[1] / height
-    return K.astype(np.float32)

@@ -64,24 +64,19 @@ def fetch(
 ) -> Path:
     """Download ``url`` to ``dest``, checking the sha256 of the bytes against ``sha256``.
 
-    The bytes stream (1 MiB at a time, hashed as they come) into a temporary file in ``dest``'s
-    folder (``.<name>.*.part``), which is flushed, fsynced, checked and then atomically renamed
-    onto ``dest``; on any failure (or Ctrl-C) the temporary file is removed, so ``dest`` is
-    either absent, as it was, or complete and verified.
+    The bytes go to a temporary ``.<name>.*.part`` beside ``dest``, renamed onto it only once
+    complete and verified; on any failure it is removed. See docs/data.md.
 
     Args:
       url: ``http(s)://`` or ``file://`` URL.
       dest: the file to write; its folder is created.
-      sha256: the pin, a full hex digest or a prefix of at least 8 hex digits (torchvision
-        names its files ``<name>-<first 8 hex of the sha256>.pth``): the digest of the
-        downloaded bytes must start with it.
+      sha256: a full hex digest or a prefix of at least 8 hex digits the digest must start with.
       timeout: seconds for the connection and for each read.
       progress: show a tqdm bar (bytes, on stderr).
     Returns:
       ``dest`` as a Path.
     Raises:
-      DownloadError (an OSError): refused, DNS failure, timeout, HTTP error, or a body shorter
-        than its Content-Length.
+      DownloadError (an OSError): refused, DNS failure, timeout, HTTP error, short body.
       ChecksumError (a ValueError): the digest does not match the pin.
     """
     pin = _check_pin(sha256)

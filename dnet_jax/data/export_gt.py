@@ -1,19 +1,11 @@
 """Export ground-truth depth for a test split to ``gt_depths.npz`` (as Monodepth2 does).
 
-Run as ``python -m dnet_jax.export_gt``.
-
-For every line ``folder frame side`` of ``<splits_dir>/<split>/test_files.txt``:
-  * ``eigen``: the velodyne scan projected into camera 02 with ``generate_depth_map(..., cam=2,
-    vel_depth=True)`` at the drive's native size (Monodepth2's convention);
-  * ``eigen_benchmark``: the annotated map ``<folder>/proj_depth/groundtruth/image_02/%010d.png``
-    (uint16) divided by 256;
-  * any other split (e.g. ``synthetic``): the exact truth ``<folder>/truth/image_0X/%010d.npz``
-    of the line's camera when present, else the velodyne as for eigen.
-The file holds ``data``: a (N, H, W) float32 array when all maps share a size, otherwise an
-object array of N (H_i, W_i) maps (load with ``allow_pickle=True``). Synthetic truth adds
-``instances`` (vehicle instance ids), ``camera_height``, ``ground_ratio`` and ``K``, aligned
-with ``data``. Defaults: ``--splits_dir`` = ``DATA/splits``; ``--output`` =
-``<splits_dir>/<split>/gt_depths.npz``.
+Run as ``python -m dnet_jax.export_gt``. For every line ``folder frame side`` of
+``<splits_dir>/<split>/test_files.txt``: ``eigen`` projects the velodyne scan into camera 02
+(``generate_depth_map(..., cam=2, vel_depth=True)``); ``eigen_benchmark`` reads the annotated
+uint16 PNG / 256; other splits read ``truth/image_0X/%010d.npz`` when present, else as eigen.
+``data`` is (N, H, W) float32, or an object array of (H_i, W_i) maps; synthetic truth adds
+``instances``, ``camera_height``, ``ground_ratio`` and ``K``. Details: docs/data.md.
 """
 
 from __future__ import annotations

@@ -1,38 +1,12 @@
 """KITTI raw and odometry datasets (calibration: :mod:`~dnet_jax.data.calibration`, velodyne
 depth maps: :mod:`~dnet_jax.data.velodyne`, image files: :mod:`~dnet_jax.data.images`).
 
-Layout (as the official archives unzip; the synthetic dataset writes the same)::
-
-    <root>/<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt
-    <root>/<date>/<date>_drive_XXXX_sync/image_0{2,3}/data/%010d.{jpg,png}
-    <root>/<date>/<date>_drive_XXXX_sync/velodyne_points/data/%010d.bin
-    <root>/sequences/%02d/image_{2,3}/%06d.png, calib.txt          (odometry)
-
-A split line ``folder frame side`` (``side`` l = image_02, r = image_03) gives one sample made of
-the frames ``frame + i`` for every integer i of ``frame_ids`` and, for ``'s'``, the same frame
-from the other camera. Image extensions match case-insensitively and .jpg/.jpeg interchangeably.
-
-Sample dict (numpy; F = len(frame_ids), frames in frame_ids order; float32 unless noted):
-  ``color_aug`` (F, H, W, 3) jittered network input in [0, 1];
-  ``color_{s}`` (F, H/2^s, W/2^s, 3) unaugmented, resized by ``resize_filter`` (``area``: cv2
-  INTER_AREA from the raw frame; ``lanczos``: PIL's Lanczos chained over the scales, as the
-  reference);
-  ``K_{s}`` (4, 4) intrinsics in pixels of scale s, flip-adjusted (see ``pipeline``);
-  ``stereo_T`` (4, 4) (identity without 's');
-  ``depth_gt`` (Hg, Wg), 0 = no data, only with ``load_depth``; ``index`` int64.
-
-``depth_gt`` convention: a drive with a ``truth/`` folder (the synthetic dataset) gives its exact
-dense depth at the native size (sky = 0). Otherwise the velodyne scan is projected with
-:func:`~dnet_jax.data.velodyne.generate_depth_map` at the native size and resized nearest-neighbour to ``gt_shape``
-(default Monodepth2's 375x1242, so batches stack across dates). Flipped with the images.
-
-Missing files (checked once at construction by :meth:`KITTIDataset.check_files`): a split line
-whose target frame, stereo partner or depth file is absent raises one ``FileNotFoundError``
-giving the count and the first paths, or with ``skip_bad`` is dropped and counted in
-``dataset.report``. A line that only lacks a neighbour frame (−1/+1 at a sequence end) is
-always dropped, with a warning, and counted in ``report.missing_neighbours``.
-Corrupt or truncated images raise :class:`CorruptImageError` naming the file when loaded; with
-``skip_bad`` the :class:`~dnet_jax.data.pipeline.Loader` replaces such samples and counts them.
+A split line ``folder frame side`` (l = image_02, r = image_03) gives one sample of the frames
+``frame + i``, i in ``frame_ids`` (``'s'``: the other camera). Sample dict (numpy, F frames):
+``color_aug`` (F, H, W, 3), ``color_{s}`` (F, H/2^s, W/2^s, 3), ``K_{s}`` (4, 4),
+``stereo_T`` (4, 4), ``depth_gt`` (Hg, Wg) with ``load_depth`` (0 = no data), ``index`` int64.
+Missing files are checked once by :meth:`KITTIDataset.check_files` (raise, or drop with
+``skip_bad``). Directory layout, ``depth_gt`` sources, missing and corrupt files: docs/data.md.
 """
 
 from __future__ import annotations
@@ -47,9 +21,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from dnet_jax.camera import normalised_intrinsics
 from dnet_jax.data.calibration import (
     calib_matrix,
-    normalised_intrinsics,
     odom_velo_to_image,
     read_calib_file,
     velo_to_image,

@@ -1,28 +1,11 @@
 """Input pipeline: Monodepth2's per-sample transforms and a threaded, sharded, resumable loader.
 
-Numpy, cv2 and PIL only (the data side never imports JAX).
-
-Per-sample transforms (used by :mod:`dnet_jax.data.kitti`)
-  * :func:`resize_pyramid` -- the raw frame resized to ``(H/2^s, W/2^s)`` for every scale s, by
-    one of :data:`RESIZE_FILTERS`: ``area`` (:func:`area_pyramid`: cv2 INTER_AREA, each level
-    from the raw image) or ``lanczos`` (:func:`lanczos_pyramid`: PIL's antialiased Lanczos, each
-    level from the one above, as the reference's loader makes it).
-  * :func:`sample_jitter` / :func:`apply_jitter` -- torchvision-style colour jitter
-    (brightness, contrast, saturation 0.2, hue 0.1, the four in a random order), drawn once per
-    sample and applied with the same parameters to every frame of it.
-  * :func:`scaled_intrinsics` -- a normalised K scaled to pixels of each scale, then
-    flip-adjusted; :func:`stereo_transform` -- Monodepth2's ``stereo_T``.
-
-Flip convention. A horizontal flip maps column ``u`` to ``W−1−u`` (pixel centres at integers,
-the align_corners=True convention the geometry uses), so the flipped view's principal point is
-``c_x' = W_s − 1 − c_x`` at every scale s. Monodepth2 leaves K unchanged under flips, which is
-exact only for ``c_x = (W−1)/2``; with its ``c_x = 0.5·W`` the difference is one pixel. We apply
-the exact form so that warping a flipped image with flipped geometry equals flipping the warp.
-
-Loader. :class:`Loader` uses a thread pool (cv2 decoding and resizing release the GIL; threads
-avoid pickling ~10 MB samples between processes), keeps ``prefetch`` batches in flight, and is
-deterministic per ``(seed, epoch)``: the epoch order is a permutation drawn from
-``default_rng([seed, epoch])`` and sample i's augmentation from ``default_rng([seed, epoch, i])``.
+Numpy, cv2 and PIL only (the data side never imports JAX). Transforms: :func:`resize_pyramid`
+(``area`` | ``lanczos``, (H/2^s, W/2^s) per scale s), :func:`sample_jitter` /
+:func:`apply_jitter` (one colour jitter per sample), :func:`scaled_intrinsics` (K in pixels of
+each scale; a flip gives ``c_x' = W_s − 1 − c_x``), :func:`stereo_transform`. :class:`Loader`
+is a thread pool, deterministic per ``(seed, epoch)``: order from ``default_rng([seed, epoch])``,
+sample i's augmentation from ``default_rng([seed, epoch, i])``. Flip convention: docs/data.md.
 """
 
 from __future__ import annotations

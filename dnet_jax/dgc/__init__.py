@@ -32,7 +32,6 @@ from dnet_jax.dgc.validity import (
     describe_reason,
 )
 
-_backproject_planes = backproject_planes  # the name experiments/bench_dgc.py times
 
 __all__ = [
     "DEFAULT_MAX_TILT_DEG",

@@ -6,13 +6,9 @@
     out["depth_metric"], out["dgc"]                        # D_abs = f_t·D_rel, DGCResult
     out["depth_learned_metric"]                            # s·D_rel: a learned metric scale s
 
-``D_rel`` is Monodepth2's ``1 / (1/max + (1/min − 1/max)·σ)``; with ``K`` (3×3 or 4×4 in pixels of
-the input size) DGC gives ``f_t = h_R / h_M`` and ``D_abs = f_t · D_rel`` where ``dgc.valid``.
-A model trained with the DGC loss on its metric scale (``--dgc_loss_target scale``) carries s in
-its ``dnet_weights.json`` (``metric_scale``): ``depth_learned_metric`` is then metric without K.
-Compilation happens once per input shape; later calls of the same shape reuse it.
-:mod:`dnet_jax.inference.exported` serialises it with ``jax.export`` (StableHLO, weights embedded, DGC
-and metric depth included) and reads it back.
+``D_rel = 1 / (1/max + (1/min − 1/max)·σ)``; ``f_t = h_R / h_M`` from DGC with ``K`` in pixels
+of the input, used where ``dgc.valid``; s is the weights' ``metric_scale``. One compilation per
+input shape. :mod:`dnet_jax.inference.exported` serialises it with ``jax.export``.
 """
 
 from __future__ import annotations

@@ -1,26 +1,12 @@
 """Metric depth over a sequence: batched network, DGC per frame, the scale over time, outputs.
 
-For frames t = 0, 1, … (a video or a folder of images, in order) :func:`predict_sequence`
-
-1. runs the depth network on batches of ``batch_size`` frames (the last one padded, so one
-   compiled size serves the whole sequence) and gives D_rel at the network's size;
-2. runs DGC on the batch (``dgc.dgc_scale``, the paper's or the robust method) for the raw
-   per-frame scale f_t, its ``valid`` flag, ground ratio, and (robust) the camera pitch / roll;
-3. smooths the scale over time (``temporal="median"``: :mod:`dnet_jax.dgc.scale_filter`, a causal
-   running median of log f over ``window`` accepted frames with outlier rejection; ``"none"``:
-   each frame's own f_t);
-4. writes, per frame, ``<name>_disp.png`` and the depth at the input's size.
-
-With ``learned_scale`` (a model trained with the DGC loss on its metric scale) every frame takes
-that one scale instead of 3.
-
-Units never mix silently. A frame that has a scale (its own, or the filter's carried over a
-frame without one: ``carried=1`` in the CSV) is written in metres as ``<name>_depth.npy``. A
-frame with no scale at all (``temporal="none"`` and DGC invalid, or before the first valid
-frame) is written as Monodepth2's relative depth, ``<name>_depth_rel.npy``, with
-``units=relative`` in the CSV. ``scales.csv`` has one row per frame (:data:`CSV_FIELDS`);
-``video_path`` gets a side-by-side video: the input | the colour-mapped depth with a colour bar
-in metres (or "relative" on frames without a scale).
+For frames t = 0, 1, … :func:`predict_sequence` runs the depth network on batches of
+``batch_size`` frames (the last padded: one compiled size), DGC per frame (``dgc.dgc_scale``)
+for f_t, smooths it over time (``temporal="median"``: :mod:`dnet_jax.dgc.scale_filter`;
+``"none"``: f_t itself), or with ``learned_scale`` uses that one scale, and writes per frame
+``<name>_disp.png`` and ``D_abs = f_t · D_rel`` at the input's size as ``<name>_depth.npy``
+(metres), or ``<name>_depth_rel.npy`` for a frame with no scale; ``scales.csv`` has one row per
+frame (:data:`CSV_FIELDS`), and ``video_path`` a side-by-side video. Outputs: docs/inference.md.
 """
 
 from __future__ import annotations

@@ -1,27 +1,13 @@
 """Depth decoders: DNet's dense connected prediction (DCP) decoder and the Monodepth2 baseline.
 
-Both share the U-Net trunk of Monodepth2 (num_ch_dec = 16, 32, 64, 128, 256). For i = 4 … 0:
+Both on Monodepth2's U-Net trunk, features x_s (B, H/2^s, W/2^s, num_ch_dec[s]), s = 0..3:
 
-    x = ConvBlock_{i,0}(x)                        # reflection-pad 3x3 conv + ELU
-    x = concat(up2(x), f_{i-1})  (no skip at i=0) # nearest ×2 upsampling, encoder skip
-    x_i = ConvBlock_{i,1}(x)                      # (B, H/2^i, W/2^i, num_ch_dec[i])
+    baseline:  disp_s = σ(conv3x3(x_s))
+    DCP:       r_s = conv3x3_8(x_s),  c_3 = r_3,  c_s = concat(up2(c_{s+1}), r_s),
+               disp_s = σ(conv3x3(c_s))                  ((4 − s)·8 channels, coarse → fine)
 
-Baseline (Monodepth2): disp_s = σ(conv3x3(x_s)) for s = 0..3, each scale from its own features.
-
-DCP (DNet §III-A.2): each scale first reduces its features to 8 channels, r_s = conv3x3(x_s)
-(no activation), then predicts from the stack of its own and every coarser reduced map, nearest-
-upsampled to its resolution:
-
-    c_3 = r_3,    c_s = concat(up2(c_{s+1}), r_s)     ((4 − s)·8 channels)
-    disp_s = σ(conv3x3(c_s))
-
-i.e. channels run coarse → fine: [r_3, r_2, …, r_s] (nearest ×2 applied repeatedly equals nearest
-×2^k). This order is fixed by the reference checkpoint: the fixture's disparities match only so.
-
-Every 3x3 conv is conv_VALID(reflect_pad1(·)) as in the reference; :class:`ReflectConv3x3` evaluates
-it in equivalent forms that XLA:CPU runs faster (see :func:`reflect_conv3x3`; polyphase for an
-upsampled input, so up2(x) and the skip concatenation are never materialised).
-Flax names: ``upconv_{i}_{j}``, ``dispconv_{s}``, and for DCP ``dcpconv_{s}`` (the 8-channel r_s).
+Every 3x3 conv is conv_VALID(reflect_pad1(·)) (:func:`reflect_conv3x3`, :class:`ReflectConv3x3`).
+Flax names ``upconv_{i}_{j}``, ``dispconv_{s}``, ``dcpconv_{s}``. See docs/models.md.
 """
 
 from __future__ import annotations

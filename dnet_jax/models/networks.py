@@ -5,21 +5,10 @@
     {'params':      {'depth': {'encoder', 'decoder'}, 'pose': {...}[, 'metric': {'log_s'}]},
      'batch_stats': {'depth': {'encoder'},            'pose': {...}}}
 
-(``'metric'``: the learned metric scale s = exp(log_s), () float32, only with
-``Config.learns_metric_scale``; metric depth = s · D, see ``train_step.dgc_loss_term``)
-
-and ``forward`` maps a batch to disparities (scales 0..3) and target->source poses
-``T_{t→t'}`` (B, F−1, 4, 4) for the source frames in ``cfg.loader_frame_ids[1:]`` order:
-
-  * ``pairs``: the pose net sees ``(I_{t'}, I_t)`` for t' < 0 and ``(I_t, I_{t'})`` otherwise, and
-    the pose is inverted for t' < 0 (Monodepth2's convention);
-  * ``all``: it sees every temporal frame at once and predicts F−1 poses;
-  * ``'s'`` (stereo): the fixed ``stereo_T`` from the batch.
-
-For ``posecnn`` these are the unscaled T(axisangle, t); the loss multiplies their translations by
-each scale's mean inverse depth (``losses.scale_pose_translations``, set by
-``train_step.loss_config``). With ``all``, source j keeps its own, uninverted pose j; Monodepth2's
-posecnn branch instead rebuilds every source's pose from the first prediction, inverted for t' < 0.
+(``'metric'``: a learned metric scale s = exp(log_s)), and ``forward`` maps a batch to
+disparities (scales 0..3) and target->source poses ``T_{t→t'}`` (B, F−1, 4, 4) in
+``cfg.loader_frame_ids[1:]`` order (posecnn's with unscaled translations). Which frames the pose
+net sees, inversions and stereo: docs/training.md.
 """
 
 from __future__ import annotations

@@ -6,23 +6,8 @@ PoseDecoder, for F = ``num_frames_to_predict_for`` and the last encoder features
     y   = conv1x1_{6F}(ReLU(conv3x3_256(ReLU(conv3x3_256(concat_k s_k)))))
     p   = 0.01 · mean_{H,W}(y)  reshaped (B, F, 6);  axisangle = p[..., :3], translation = p[..., 3:]
 
-PoseCNN: seven stride-2 ReLU convs (16, 32, 64, 128, 256, 256, 256; kernels 7, 5, 3, …, 3), a 1x1
-conv to 6(N − 1), spatial mean, × 0.01.
-
-PoseNet wraps the three ``pose_model_type``s:
-
-* ``separate_resnet`` (default): its own ResnetEncoder(num_input_images=N) on the frames
-  concatenated on channels, then PoseDecoder(num_input_features=1, F=2 by default, as Monodepth2).
-  ``__call__(images (B,H,W,3N), train) -> (axisangle, translation)``.
-* ``shared``: no encoder; PoseDecoder(num_input_features=N) on the depth encoder's features of each
-  frame. ``__call__(features_of_each_frame, train)`` where the argument is a list over frames of
-  either the 5-feature list or the last feature map alone.
-* ``posecnn``: ``__call__(images (B,H,W,3N), train)``.
-
-Outputs are (B, F, 3) each. ``pose_model_input`` = ``pairs`` | ``all`` only chooses N
-(see :func:`num_pose_frames`); the training loop decides which frames it concatenates.
-Flax names: PoseDecoder ``squeeze``, ``pose_0``, ``pose_1``, ``pose_2`` (torch ``net.0..3``);
-PoseCNN ``conv_0..6``, ``pose_conv`` (torch ``net.0..6``, ``pose_conv``).
+PoseCNN: seven stride-2 ReLU convs, a 1x1 conv to 6(N − 1), spatial mean, × 0.01. PoseNet wraps
+``separate_resnet`` | ``shared`` | ``posecnn``, each giving (B, F, 3) twice. See docs/models.md.
 """
 
 from __future__ import annotations

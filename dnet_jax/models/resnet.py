@@ -1,21 +1,13 @@
 """ResNet encoder (He et al. 2016, torchvision layout) returning Monodepth2's five feature maps.
 
-Input ``x``: (B, H, W, 3·n) in [0, 1], n = ``num_input_images`` (n > 1 for the pose encoder, whose
-frames are concatenated on channels). It is normalised as (x − 0.45) / 0.225, then
+Input ``x``: (B, H, W, 3·n) in [0, 1], n = ``num_input_images``, normalised as (x − 0.45) / 0.225:
 
     f0 = ReLU(BN(conv7x7/2(x)))                         (B, H/2,  W/2,  64)
     f1 = layer1(maxpool3x3/2(f0))                       (B, H/4,  W/4,  c1)
     f2 = layer2(f1), f3 = layer3(f2), f4 = layer4(f3)   strides 8, 16, 32
 
-with (c0..c4) = :func:`num_ch_enc` (64, 64, 128, 256, 512) for ResNet-18/34, ×4 after f0 for 50+.
-All paddings are explicit, as in torch (``padding=k//2``), so stride-2 layers sample the same
-pixels as the reference; max-pool padding is −∞.
-
-BatchNorm uses batch statistics when ``train`` and running statistics otherwise
-(torch momentum 0.1 ≡ flax momentum 0.9, eps 1e-5).
-
-Flax names mirror torch's: ``conv1``, ``bn1``, ``layer{L}_{B}`` with ``conv{1,2[,3]}``, ``bn{..}``,
-``downsample_conv``, ``downsample_bn`` (torch ``layerL.B.downsample.{0,1}``).
+with (c0..c4) = :func:`num_ch_enc`. Paddings, BatchNorm and the Flax names (torch's):
+docs/models.md.
 """
 
 from __future__ import annotations

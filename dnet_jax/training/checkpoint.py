@@ -1,17 +1,11 @@
 """Training checkpoints: an orbax ``CheckpointManager`` under ``<log_dir>/<model_name>/models``.
 
-Each step directory holds the ``TrainState`` (``state``) and a JSON ``meta`` item (the config, the
-epoch, the data position). Orbax writes a step into a temporary directory and renames it only
-when complete, so a process killed mid-save leaves the previous checkpoints readable; restore
-walks back from the newest step until one loads, and says which it skipped.
-
-Crash safety of the bookkeeping around that rename:
-
-* retention (``keep``) never deletes a step in place: orbax first renames it into
-  ``<directory>/_deleted/`` (atomic), which is then emptied; a kill during that cleanup leaves
-  only garbage outside the step list, never a half-deleted step that still looks like one;
-* the temporary directories of saves that a kill interrupted are removed when the next
-  ``Checkpointer`` opens the directory, so repeated kills do not fill the disk.
+Each step directory holds the ``TrainState`` (``state``) and a JSON ``meta`` item (the config,
+the epoch, the data position). A step is written to a temporary directory and renamed when
+complete; restore walks back from the newest step until one loads, and says which it skipped.
+Retention renames a step into ``<directory>/_deleted/`` before deleting it, and the temporary
+directories of killed saves are removed when the next ``Checkpointer`` opens the directory.
+Crash safety: docs/training.md.
 """
 
 from __future__ import annotations

@@ -21,11 +21,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dnet_jax.evaluation import depth as ev
+from dnet_jax import dgc
 from dnet_jax.camera import intrinsics
 from dnet_jax.config import Config
 from dnet_jax.data import splits, synthetic
 from dnet_jax.data.pipeline import resize_pyramid
+from dnet_jax.evaluation import depth as ev
+from dnet_jax.evaluation.config import EvalConfig
 from dnet_jax.inference.predictor import make_predictor
 from dnet_jax.training.run_log import colormap_disparity
 
@@ -67,54 +69,76 @@ def scores(cfg: Config, weights: Path, out: Path) -> dict:
     }
 
 
-def _first_test_frame(cfg: Config) -> tuple[np.ndarray, float, str]:
+def _test_frames(cfg: Config) -> list[tuple[np.ndarray, float, str]]:
+    """The held-out drive's frames: (RGB uint8 (H, W, 3), camera height h_R, "folder frame")."""
     root = cfg.resolved_data_path
-    folder, frame, _ = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")[0].split()
     marker = synthetic.read_marker(root) or {}
     ext = ".png" if marker.get("png") else ".jpg"
-    path = root / folder / "image_02" / "data" / f"{int(frame):010d}{ext}"
-    bgr = cv2.imread(str(path))
-    if bgr is None:
-        raise FileNotFoundError(f"cannot read the test frame {path}")
     heights = {d["folder"]: d["camera_height"] for d in marker.get("drives_info", [])}
-    return bgr[..., ::-1], float(heights.get(folder, 1.65)), f"{folder} {frame}"
+    frames = []
+    for line in splits.read_split(cfg.resolved_splits_dir, "synthetic", "test"):
+        folder, frame, _ = line.split()
+        path = root / folder / "image_02" / "data" / f"{int(frame):010d}{ext}"
+        bgr = cv2.imread(str(path))
+        if bgr is None:
+            raise FileNotFoundError(f"cannot read the test frame {path}")
+        frames.append((bgr[..., ::-1], float(heights.get(folder, 1.65)), f"{folder} {frame}"))
+    return frames
 
 
 def images(cfg: Config, weights: Path, out: Path) -> dict:
-    """Write ``depth.png`` and ``depth_metric.png`` for the first test frame; returns paths and
-    the frame's DGC result."""
+    """Write ``depth.png`` (the first test frame above its disparity) and ``depth_metric.png``
+    (the depth in metres of the first test frame DGC gives a scale, else the first frame's
+    relative depth); returns their paths and that frame's DGC result."""
     import matplotlib  # a head-less backend set before pyplot loads, only when drawing
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rgb, cam_height, name = _first_test_frame(cfg)
-    h0, w0 = rgb.shape[:2]
-    x = resize_pyramid(rgb, cfg.height, cfg.width, 1, resize_filter="area")[0]
-    res = make_predictor(weights)(x, K=intrinsics(cfg.height, cfg.width), cam_height=cam_height)
-    valid = bool(res["dgc"].valid[0])
-    disp = cv2.resize(np.asarray(res["disp"])[0, ..., 0], (w0, h0), interpolation=cv2.INTER_LINEAR)
-    depth = np.asarray(res["depth_metric"] if valid else res["depth"])[0, ..., 0]
-    depth = cv2.resize(depth, (w0, h0), interpolation=cv2.INTER_LINEAR)
+    frames = _test_frames(cfg)
+    h0, w0 = frames[0][0].shape[:2]
+    x = np.stack(
+        [resize_pyramid(f[0], cfg.height, cfg.width, 1, resize_filter="area")[0] for f in frames]
+    )
+    res = make_predictor(weights)(x)
+    up = lambda a: cv2.resize(a, (w0, h0), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+    depth_rel = np.stack([up(d[..., 0]) for d in np.asarray(res["depth"])])
+    # DGC as the evaluation's DGC-scaled score takes it: at the input's size, its settings
+    settings = EvalConfig()
+    K = intrinsics(h0, w0)
+    g = dgc.dgc_scale(depth_rel, K, frames[0][1], s_max_deg=settings.s_max_deg,
+                      min_ground_ratio=settings.dgc_min_ground_ratio)  # fmt: skip
+    valid = np.asarray(g.valid)
+    i = int(np.argmax(valid)) if valid.any() else 0  # the first frame with a DGC scale
+    disp = up(np.asarray(res["disp"])[0, ..., 0])
+    scale, ratio = float(g.scale[i]), float(g.ground_ratio[i])
+    depth = depth_rel[i] * (scale if valid[i] else 1.0)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"depth_png": out / "depth.png", "depth_metric_png": out / "depth_metric.png"}
-    stacked = np.concatenate([rgb, (colormap_disparity(disp) * 255).astype(np.uint8)], axis=0)
+    stacked = np.concatenate([frames[0][0], (colormap_disparity(disp) * 255).astype(np.uint8)], 0)
     if not cv2.imwrite(str(paths["depth_png"]), stacked[..., ::-1]):
         raise OSError(f"cannot write {paths['depth_png']}")
     fig, ax = plt.subplots(figsize=(w0 / 80 + 1.5, h0 / 80 + 0.6), dpi=100)
     shown = ax.imshow(depth, cmap="magma_r", vmin=0, vmax=float(np.percentile(depth, 95)))
     ax.set_axis_off()
-    scale, ratio = float(res["dgc"].scale[0]), float(res["dgc"].ground_ratio[0])
+    name = frames[i][2]
     ax.set_title(
         f"{name}: DGC scale {scale:.2f}, ground {100 * ratio:.1f} %"
-        if valid
+        if valid[i]
         else f"{name}: relative depth (DGC invalid: ground {100 * ratio:.2f} %)",
         fontsize=8,
     )
-    fig.colorbar(shown, ax=ax, fraction=0.03).set_label("depth (m)" if valid else "relative depth")
+    label = "depth (m)" if valid[i] else "relative depth"
+    fig.colorbar(shown, ax=ax, fraction=0.03).set_label(label)
     fig.savefig(paths["depth_metric_png"], bbox_inches="tight")
     plt.close(fig)
-    return {**{k: str(v) for k, v in paths.items()}, "dgc_valid": valid, "dgc_scale": scale}
+    return {
+        **{k: str(v) for k, v in paths.items()},
+        "metric_frame": name,
+        "dgc_valid": bool(valid[i]),
+        "dgc_scale": scale,
+        "dgc_valid_frames": int(valid.sum()),
+    }
 
 
 def report(cfg: Config, log=print) -> dict:

@@ -2,31 +2,12 @@
 
 ``train_step(state, batch, key) -> (state, metrics)`` computes DNet's objective
 
-    L = Σ_s (v_s · L_p,s + λ · w_s · L_s,s)  [+ β · L_DGC(D_0)]
+    L = (1/N) Σ_s (v_s · L_p,s + λ · w_s · L_s,s)  [+ β · L_DGC(D_0)]
 
-(``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss`` on the scale-0 depth,
-β = ``--dgc_loss_weight``), differentiates it with respect to the depth and pose parameters, and
-applies one Adam update. BatchNorm uses batch statistics. With ``--pose_model_type posecnn`` the
-translation warping scale s is the predicted one times mean_{H,W}(1/D_s) per sample
-(:func:`loss_config`), so the depth also learns through the pose.
-
-Auto-mask warm-up: for steps < ``--automask_warmup_steps`` the identity candidates of auto-masking
-are off (``losses.min_reprojection(identity_on=...)``). Near zero motion they make the auto-masked
-minimum fall for a small pose in *any* direction, steepest for a sideways translation, and a pose
-net trained from scratch locks on it; without them only the true direction lowers the loss.
-
-With ``--pose_warmup_steps N`` the depth network's gradients are zeroed and its statistics and
-Adam state (moments and update count) kept for steps < N: only the pose network learns, and the
-depth's Adam starts fresh at step N.
-
-Data parallelism: ``compile_train_step`` jits the step over a 1-D ``jax.sharding.Mesh`` ('data').
-The batch is sharded on its leading axis and the state replicated, so XLA computes the loss over
-the *global* batch: gradients and BatchNorm batch statistics are averaged across devices (and
-hosts after ``jax.distributed.initialize``) exactly as one device would on the whole batch.
-
-NaN guard: when the loss or any gradient is not finite the update is skipped inside the step (the
-state stays the previous, good one) and ``metrics['finite']`` is False; the host loop stops with
-a message naming the step.
+(``losses.total_loss``; v_s = w_s = 1/2^s; L_DGC = ``dgc.dgc_scale_loss``, β =
+``--dgc_loss_weight``) and applies one Adam update, with the auto-mask and pose warm-ups, a NaN
+guard that skips the update, and ``compile_train_step`` jitting it over a 1-D ('data') mesh
+(batch sharded, state replicated: the loss is over the global batch). See docs/training.md.
 """
 
 from __future__ import annotations
@@ -70,11 +51,8 @@ def dgc_loss_term(cfg: Config, disp0, K0, log_s=None):
     """The DGC scale-consistency loss L_DGC of the scale-0 disparities (``--dgc_loss_*`` flags).
 
     With a learned metric scale (``log_s``, ``--dgc_loss_target scale``) the loss is taken on
-    s · sg(D): it trains s = exp(log_s) alone. The photometric and smoothness terms are invariant to
-    a joint rescaling of depth and translation, so s is the free gauge of the monocular objective:
-    the depth and pose networks follow the same path as without the loss, and since ∂L/∂log s =
-    mean over the gated frames of sign(log(s · h_est / h_R)), Adam drives log s to the median of
-    log(h_R / h_est) over the training frames, DGC's scale f_t = h_R / h_M pooled over the data.
+    s · sg(D) and trains s = exp(log_s) alone, driving log s to the median of log(h_R / h_est)
+    over the training frames (derivation: docs/training.md).
 
     Args:
       cfg: the run's Config (min/max depth, cam_height h_R, S_max, ground-ratio gate, scale_only,
@@ -143,7 +121,7 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     )
     if (
         nets.cfg.pose_warmup_steps > 0
-    ):  # depth frozen: zero gradients (Adam's moments stay 0), old stats
+    ):  # depth frozen: zero gradients (Adam's moments stay 0), stats kept
         frozen = state.step < nets.cfg.pose_warmup_steps
         grads = {
             **grads,

@@ -1,20 +1,11 @@
 """PyTorch state dicts (Monodepth2 / DNet / torchvision layout) → Flax variables, without torch.
 
-Mapping rules (flax leaf ← torch key):
-
-* conv ``kernel`` (kh, kw, I, O) ← ``weight`` (O, I, kh, kw) transposed; ``bias`` ← ``bias``;
-* BatchNorm ``scale``/``bias`` ← ``weight``/``bias`` and batch_stats ``mean``/``var`` ←
-  ``running_mean``/``running_var``; ``num_batches_tracked`` and ``fc.*`` are ignored;
-* encoder modules: ``layer{L}_{B}`` ← ``layerL.B``, ``downsample_conv``/``_bn`` ← ``downsample.0``/``.1``
-  (prefix ``encoder.`` in encoder.pth / pose_encoder.pth, none in torchvision ImageNet files);
-* depth decoder ``decoder.K`` in creation order: K = 2(4 − i) + j for ``upconv_{i}_{j}``; DCP:
-  ``dcpconv_s`` ← 10 + 2s, ``dispconv_s`` ← 11 + 2s; baseline ``dispconv_s`` ← 10 + s;
-* pose decoder ``squeeze, pose_0, pose_1, pose_2`` ← ``net.0..3``; PoseCNN ``conv_i`` ← ``net.i``.
-
-Every expected Flax leaf (from ``jax.eval_shape`` of the module's ``init``) must be found with the
-same shape, and every torch key must be used or ignorable, else ValueError naming the key and shapes.
-
-The command line is ``python -m dnet_jax.convert`` (:mod:`dnet_jax.convert`).
+Conv ``kernel`` (kh, kw, I, O) ← ``weight`` (O, I, kh, kw) transposed; BatchNorm ``scale``,
+``bias``, ``mean``, ``var`` ← ``weight``, ``bias``, ``running_mean``, ``running_var``; module
+names follow torch's (``layer{L}_{B}`` ← ``layerL.B``, decoder ``decoder.K`` in creation order,
+pose ``net.i``). Every expected Flax leaf must be found with its shape and every torch key used
+or ignorable, else ValueError naming the key. The whole mapping and the ImageNet cache:
+docs/weights.md. The command line is ``python -m dnet_jax.convert`` (:mod:`dnet_jax.convert`).
 """
 
 from __future__ import annotations
@@ -437,23 +428,15 @@ def fetch_imagenet_weights(
 
     The cache is ``cache_dir``, else ``$DNET_JAX_IMAGENET_CACHE``, else
     ``~/.cache/dnet_jax/imagenet``; the file comes from ``base_url``, else
-    ``$DNET_JAX_IMAGENET_URL``, else :data:`IMAGENET_BASE_URL` (``<base_url>/<file name>``).
-
-    Hash check: torchvision publishes only the first 8 hex digits of each file's sha256, in
-    its name (:data:`IMAGENET_FILES`); the sha256 of the downloaded bytes must start with them,
-    exactly as ``torch.hub``'s ``check_hash`` checks. The bytes go to a temporary file in the
-    cache folder that is renamed onto the final name only once it is complete and matches
-    (:func:`dnet_jax.data.download.fetch`), so no partial file is ever left. A cached file is
-    re-verified on every call (hashing 45-230 MB takes up to about a second); one that does not
-    match is deleted and downloaded again.
+    ``$DNET_JAX_IMAGENET_URL``, else :data:`IMAGENET_BASE_URL`. The sha256 of the bytes must
+    start with the 8 hex digits in the name (as ``torch.hub``'s ``check_hash``), checked on every
+    call; a cached file that fails is downloaded again. See docs/weights.md.
 
     Returns:
       The path of the verified file in the cache.
     Raises:
-      FileNotFoundError: one line naming the URL and the reason (connection refused, DNS
-        failure, timeout, HTTP error, hash mismatch) and saying how to proceed: a local file
-        with ``--imagenet_weights`` (or ``$DNET_JAX_IMAGENET_WEIGHTS``), or
-        ``--weights_init scratch``.
+      FileNotFoundError: one line naming the URL, the reason, and the ways on
+        (``--imagenet_weights`` / ``$DNET_JAX_IMAGENET_WEIGHTS``, ``--weights_init scratch``).
       ValueError: ``num_layers`` is not one of torchvision's ResNets.
     """
     if num_layers not in IMAGENET_FILES:

@@ -2,21 +2,13 @@
 
 The weights dict::
 
-    {
-      "depth": {"params": {"encoder": …, "decoder": …}, "batch_stats": {"encoder": …}},  # DepthNet vars
-      "pose":  PoseNet variables, or None when the source has no pose network,
-      "meta":  {"num_layers": 18, "dcp": True,            # DepthNet(num_layers, dcp)
-                "height": 192, "width": 640,              # training resolution (encoder.pth), may be None
-                "use_stereo": False,
-                "pose": None | {"pose_model_type", "num_layers", "num_input_frames",
-                                "num_frames_to_predict_for"},   # PoseNet(**meta["pose"])
-                "source": "<where it was read from>"},
-    }
+    {"depth": {"params": {"encoder", "decoder"}, "batch_stats": {"encoder"}},  # DepthNet vars
+     "pose":  PoseNet variables or None,
+     "meta":  {"num_layers", "dcp", "height", "width", "use_stereo", "pose", "source", ...}}
 
-On disk (:func:`save_weights`) a checkpoint is a directory with ``dnet_weights.json`` (``meta`` plus
-``format_version``) and orbax (StandardCheckpointer) sub-directories ``depth/`` and, if present,
-``pose/``. :func:`load_weights` reads such a directory, a folder of reference ``.pth`` files, or a
-training checkpoint (``<step>/state`` TrainState written by :mod:`dnet_jax.training.checkpoint`).
+:func:`save_weights` writes a directory with ``dnet_weights.json`` (meta) and orbax ``depth/``
+[, ``pose/``]; :func:`load_weights` also reads a ``.pth`` folder or a training checkpoint.
+The meta's fields and the on-disk format: docs/weights.md.
 """
 
 from __future__ import annotations

@@ -1,25 +1,12 @@
 """Read PyTorch ``.pth`` checkpoints with the standard library and numpy only.
 
-Two serialisations exist:
-
-* **legacy** (``torch.save`` before 1.6, or ``_use_new_zipfile_serialization=False``; the published
-  Monodepth2/DNet weights): five pickles back to back in one stream — magic number, protocol
-  version (1001), sys-info dict, the object itself, and the list of storage keys — followed, for each
-  key in that order, by an int64 element count and the storage's raw bytes.
-* **zip** (torch >= 1.6; torchvision's ImageNet weights): a zip archive ``<name>/data.pkl`` with the
-  object, ``<name>/data/<key>`` with each storage's raw bytes, and ``<name>/byteorder``.
-
-In both, tensors appear in the pickle as ``torch._utils._rebuild_tensor_v2(storage, offset, size,
-stride, ...)`` and storages as persistent ids ``('storage', <torch.XStorage>, key, location, numel
-[, view_metadata])``.
-
-Unpickling is restricted: only tensor rebuilds, storage types, ``collections.OrderedDict`` and the
-plain values pickle encodes natively (numbers, strings, lists, tuples, dicts, None, bools) are
-accepted. Any other global — ``os.system``, ``builtins.eval``, numpy reconstructors — is refused
-with :class:`UnsafeCheckpointError`, naming the global and the file, before anything is called.
-
-Public API: :func:`load` (object with tensors as ``np.ndarray``) and :func:`load_state_dict`
-(the same, checked to be a flat ``{str: array | value}`` mapping).
+Both serialisations: **legacy** (torch < 1.6; the published Monodepth2/DNet weights: pickles and
+raw storages in one stream) and **zip** (torch >= 1.6; torchvision's ImageNet weights). Tensors
+come from ``torch._utils._rebuild_tensor_v2`` calls on persistent-id storages. Unpickling is
+restricted to tensor rebuilds, storage types, ``collections.OrderedDict`` and plain values; any
+other global raises :class:`UnsafeCheckpointError` before it is called. Public API:
+:func:`load` (tensors as ``np.ndarray``) and :func:`load_state_dict` (a flat ``{str: array |
+value}``). Formats byte by byte: docs/weights.md.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ direction lowers DNet's loss: pixels the warp makes worse fall back on an identi
 cost, pixels it makes better count. A sideways translation lowers it most, and a pose net trained
 from scratch locks on it. Without the identity candidates the forward motion of the rendered
 camera lowers the loss most, and a motion the scene contradicts raises it. ``--automask_warmup_steps``
-trains the first steps that way (``tests/test_train_step.py`` checks the step's wiring).
+trains the first steps that way (``tests/training/test_train_step.py`` checks the step's wiring).
 """
 
 from __future__ import annotations
