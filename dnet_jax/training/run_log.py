@@ -11,13 +11,13 @@ import json
 import time
 from pathlib import Path
 
-import matplotlib
 import numpy as np
-from tensorboardX import SummaryWriter
 
 
 def colormap_disparity(disp: np.ndarray) -> np.ndarray:
     """(H, W) disparity -> (H, W, 3) magma RGB in [0, 1], normalised to its 95th percentile."""
+    import matplotlib  # only when an image is logged
+
     vmax = float(np.percentile(disp, 95)) or 1.0
     vmin = float(disp.min())
     x = np.clip((disp - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
@@ -31,6 +31,8 @@ class RunLog:
         self.writers = {}
         self._jsonl = None
         if enabled:
+            from tensorboardX import SummaryWriter  # only on the process that writes (0)
+
             self.writers = {m: SummaryWriter(str(self.log_path / m)) for m in ("train", "val")}
             self._jsonl = open(self.log_path / "metrics.jsonl", "a", buffering=1)
 
