@@ -36,14 +36,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0.0,
         help="each drive's camera rig pitched and rolled by a constant drawn in ± this (degrees)",
     )
+    ap.add_argument(
+        "--grade_pct",
+        type=float,
+        default=0.0,
+        help="each drive's road breaks, past its last frame, into a grade drawn in ± this (%%)",
+    )
     a = ap.parse_args(argv)
     ch = a.camera_height[0] if len(a.camera_height) == 1 else a.camera_height
     size = (a.drives, a.frames, a.height, a.width, a.seed, ch, a.png)
+    rig = dict(workers=a.workers, attitude_deg=a.attitude_deg, grade_pct=a.grade_pct)
     return run_or_exit_2(
-        lambda: print(
-            "wrote synthetic dataset to "
-            f"{generate(a.out, *size, workers=a.workers, attitude_deg=a.attitude_deg)}"
-        )
+        lambda: print(f"wrote synthetic dataset to {generate(a.out, *size, **rig)}")
     )
 
 

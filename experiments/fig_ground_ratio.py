@@ -6,7 +6,8 @@
 Per frame (from ``dnet_jax.evaluate --scaling dgc``'s ``per_frame.csv``): the DGC ground-point
 ratio ``r`` and the scale error ``e = (f_DGC − f_GT) / f_GT``, with ``f_GT`` the median ratio
 ``median(D*)/median(D)``. Writes ``fig_ground_ratio.png`` (scatter, log ratio axis, the paper's
-1.03 % line) and ``fig_ground_ratio.json``: the binned summary (per ratio bin ``[lo, hi)``, the
+1.03 % line), one panel per ``--dgc_method`` (default: paper and robust, side by side), and
+``fig_ground_ratio.json``: per method the binned summary (per ratio bin ``[lo, hi)``, the
 last closed: frames, frames with a DGC scale, median |e|, mean e), the same above / below 1.03 %,
 and the CSV it was computed from. Frames without a DGC scale (no ground) count in ``n`` only.
 """
@@ -69,27 +70,30 @@ def binned_summary(ratio: np.ndarray, err: np.ndarray, edges: Sequence[float]) -
     return out
 
 
-def plot(ratio: np.ndarray, err: np.ndarray, path: Path, title: str, threshold: float) -> Path:
-    """Scatter of the per-frame scale error (%) against the ground ratio (%), with the threshold line."""
+def plot(panels: dict, path: Path, title: str, threshold: float) -> Path:
+    """Per method (``panels``: ``{method: (ratio, err)}``) a scatter of the per-frame scale error
+    (%) against the ground ratio (%), with the threshold line; the panels side by side."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    ok = np.isfinite(err)
-    x = np.maximum(ratio[ok], 1e-4) * 100.0  # log axis: frames with ~no ground at the left edge
-    y = err[ok] * 100.0
-    fig = Figure(figsize=(6.4, 4.0), dpi=120)
+    fig = Figure(figsize=(5.2 * len(panels), 4.0), dpi=120)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    above = x > threshold * 100
-    ax.scatter(x[above], y[above], s=10, c="tab:blue", label=f"ground > {threshold:.2%}")
-    ax.scatter(x[~above], y[~above], s=10, c="tab:red", label=f"ground <= {threshold:.2%}")
-    ax.axvline(threshold * 100, color="k", ls="--", lw=1, label=f"{threshold:.2%} (paper)")
-    ax.axhline(0.0, color="0.5", lw=0.8)
-    ax.set_xscale("log")
-    ax.set_xlabel("ground point ratio (%)")
-    ax.set_ylabel("(DGC - GT) / GT scale (%)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
+    for k, (method, (ratio, err)) in enumerate(panels.items()):
+        ok = np.isfinite(err)
+        x = np.maximum(ratio[ok], 1e-4) * 100.0  # log axis: frames with ~no ground at the left
+        y = err[ok] * 100.0
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        above = x > threshold * 100
+        ax.scatter(x[above], y[above], s=10, c="tab:blue", label=f"ground > {threshold:.2%}")
+        ax.scatter(x[~above], y[~above], s=10, c="tab:red", label=f"ground <= {threshold:.2%}")
+        ax.axvline(threshold * 100, color="k", ls="--", lw=1, label=f"{threshold:.2%} (paper)")
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("ground point ratio (%)")
+        ax.set_ylabel("(DGC - GT) / GT scale (%)")
+        ax.set_title(f"{method} DGC", fontsize=9)
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -97,7 +101,7 @@ def plot(ratio: np.ndarray, err: np.ndarray, path: Path, title: str, threshold: 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = PE.script_parser(NAME, __doc__.splitlines()[0])
+    p = PE.script_parser(NAME, __doc__.splitlines()[0], side_by_side=True)
     PE.add_model_args(p)
     p.add_argument(
         "--bins",
@@ -107,46 +111,62 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def method_summary(ratio: np.ndarray, err: np.ndarray, edges, res: dict, thr: float) -> dict:
+    """One DGC method's binned summary, the same above / below ``thr``, and its evaluation."""
+    return {
+        "bins": binned_summary(ratio, err, edges),
+        "above_threshold": _stats(err[ratio > thr]),
+        "at_or_below_threshold": _stats(err[ratio <= thr]),
+        "all": _stats(err),
+        "per_frame_csv": res["csv"],
+        "evaluation": PE.summary(res),
+    }
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     edges = parse_bins(args.bins)
-    split, model, res = PE.run_dnet(args, ("dgc",), report_dgc=True)
-    res = res["dgc"]
-    rows = PE.read_per_frame(res["csv"])
-    ratio, err = scale_errors(rows)
+    runs = PE.dgc_runs(args)
+    split, model, res = PE.run_dnet(args, runs, report_dgc=True)
     thr = PT.GROUND_RATIO_THRESHOLD
-    png = plot(ratio, err, args.out_dir / f"{NAME}.png", f"DGC robustness: {split.describe()}", thr)
+    panels = {r.partition(":")[2]: scale_errors(PE.read_per_frame(res[r]["csv"])) for r in runs}
+    png = plot(panels, args.out_dir / f"{NAME}.png", f"DGC robustness: {split.describe()}", thr)
+    methods = {
+        m: method_summary(ratio, err, edges, res[f"dgc:{m}"], thr)
+        for m, (ratio, err) in panels.items()
+    }
     out = PE.record(
         NAME,
         split,
         model,
         threshold=thr,
         bin_rule="[lo, hi), last bin [lo, hi]; error = (dgc_scale - gt_scale) / gt_scale",
-        bins=binned_summary(ratio, err, edges),
-        above_threshold=_stats(err[ratio > thr]),
-        at_or_below_threshold=_stats(err[ratio <= thr]),
-        all=_stats(err),
-        per_frame_csv=res["csv"],
+        methods=methods,
         png=png,
-        evaluation=PE.summary(res),
         paper=f"{PT.PAPER_DATA}: DGC comparable to GT scaling above {thr:.2%} ground points (figure only)",
     )
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
-    print(f"Ground ratio vs DGC scale error on the {split.describe()} ({len(rows)} frames)")
-    print(
-        f"{'ratio bin':>17} | {'frames':>6} | {'with DGC':>8} | {'median |e|':>10} | {'mean e':>8}"
-    )
-    for b in out["bins"]:
-        med = "-" if b["median_abs_scale_error"] is None else f"{b['median_abs_scale_error']:10.4f}"
-        mean = "-" if b["mean_scale_error"] is None else f"{b['mean_scale_error']:8.4f}"
+    n = len(next(iter(panels.values()))[0])
+    print(f"Ground ratio vs DGC scale error on the {split.describe()} ({n} frames)")
+    for m, rec in methods.items():
         print(
-            f"[{b['lo']:6.4f}, {b['hi']:6.4f}) | {b['n']:6d} | {b['n_valid']:8d} | {med:>10} | {mean:>8}"
+            f"{m + ' DGC':>12} | {'ratio bin':>17} | {'frames':>6} | {'with DGC':>8} | "
+            f"{'median |e|':>10} | {'mean e':>8}"
         )
-    a = out["above_threshold"]
-    if a["median_abs_scale_error"] is not None:
-        print(
-            f"above {thr:.2%}: median |e| = {a['median_abs_scale_error']:.4f} over {a['n_valid']} frames"
-        )
+        for b in rec["bins"]:
+            med = b["median_abs_scale_error"]
+            med = "-" if med is None else f"{med:10.4f}"
+            mean = "-" if b["mean_scale_error"] is None else f"{b['mean_scale_error']:8.4f}"
+            print(
+                f"{'':>12} | [{b['lo']:6.4f}, {b['hi']:6.4f}) | {b['n']:6d} | {b['n_valid']:8d} "
+                f"| {med:>10} | {mean:>8}"
+            )
+        a = rec["above_threshold"]
+        if a["median_abs_scale_error"] is not None:
+            print(
+                f"{'':>12}   above {thr:.2%}: median |e| = {a['median_abs_scale_error']:.4f} "
+                f"over {a['n_valid']} frames"
+            )
     print(f"-> Wrote {png} and {path}")
     return 0
 

@@ -38,6 +38,7 @@ EXPERIMENTS = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights"
 DEFAULT_BASELINE_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights_baseline"
 SPLITS = ("synthetic", "eigen", "eigen_benchmark")
+DGC_METHODS = ("paper", "robust")
 
 
 class ExperimentError(ValueError):
@@ -70,6 +71,8 @@ class _SplitMethods:
                 if hasattr(args, f.name)
             }
         )
+        if isinstance(split.dgc_method, list):  # side by side: each run replaces it
+            split = dataclasses.replace(split, dgc_method=split.dgc_method[0])
         if not split.is_synthetic and not split.data_path:
             raise ExperimentError(
                 f"--eval_split {split.eval_split} needs --data_path (the KITTI raw root)"
@@ -124,10 +127,10 @@ class Model:
         )
 
 
-def script_parser(name: str, description: str) -> argparse.ArgumentParser:
+def script_parser(name: str, description: str, side_by_side=False) -> argparse.ArgumentParser:
     """A script's parser with the split flags; ``--out_dir`` defaults to ``results_dir(name)``."""
     p = argparse.ArgumentParser(description=description)
-    add_split_args(p, results_dir(name))
+    add_split_args(p, results_dir(name), side_by_side)
     return p
 
 
@@ -143,8 +146,11 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def add_split_args(p: argparse.ArgumentParser, out_default: Path) -> None:
-    """The split / protocol flags every experiment script takes (names as ``dnet_jax.evaluate``)."""
+def add_split_args(p: argparse.ArgumentParser, out_default: Path, side_by_side=False) -> None:
+    """The split / protocol flags every experiment script takes (names as ``dnet_jax.evaluate``).
+
+    ``side_by_side``: ``--dgc_method`` takes several methods (default both), for the scripts that
+    set them side by side (``dgc_runs``)."""
     p.add_argument(
         "--data_path",
         default="",
@@ -179,10 +185,11 @@ def add_split_args(p: argparse.ArgumentParser, out_default: Path) -> None:
     )
     p.add_argument(
         "--dgc_method",
-        default="paper",
-        choices=("paper", "robust"),
-        help="DGC's ground: the paper's normals within 5 degrees, or the robust fitted plane; "
-        "run a script once with each to set them side by side",
+        nargs="+" if side_by_side else None,
+        default=list(DGC_METHODS) if side_by_side else "paper",
+        choices=DGC_METHODS,
+        help="DGC's ground: the paper's normals within 5 degrees, or the robust fitted plane"
+        + (" (each given is run, side by side)" if side_by_side else ""),
     )
     p.add_argument("--post_process", action="store_true", help="flip post-processing")
     p.add_argument(
@@ -333,23 +340,30 @@ def run_model(
     eval_object: bool = False,
     report_dgc: bool = True,
 ) -> dict[str, dict]:
-    """Predict once, score under every scaling: ``{scaling: evaluate result}``.
+    """Predict once, score under every scaling: ``{scaling: evaluate result}``. A scaling
+    ``dgc:M`` is DGC with method M (``dgc_runs``).
 
     The disparities live in a temporary folder unless ``split.save_pred_disps``."""
     tag = "_object" if eval_object else ""
     with tempfile.TemporaryDirectory() as tmp:
         disps = predict(split, model, out_dir if split.save_pred_disps else Path(tmp))
-        return {
-            s: score(
-                split,
+        out = {}
+        for s in scalings:
+            scaling, _, method = s.partition(":")
+            out[s] = score(
+                dataclasses.replace(split, dgc_method=method) if method else split,
                 disps,
-                s,
-                out_dir / f"eval_{model.label}_{s}{tag}",
+                scaling,
+                out_dir / f"eval_{model.label}_{s.replace(':', '_')}{tag}",
                 eval_object=eval_object,
-                report_dgc=report_dgc or s == "dgc",
+                report_dgc=report_dgc or scaling == "dgc",
             )
-            for s in scalings
-        }
+        return out
+
+
+def dgc_runs(args: argparse.Namespace) -> tuple[str, ...]:
+    """The scalings ``dgc:M`` of a side-by-side script's ``--dgc_method`` list."""
+    return tuple(f"dgc:{m}" for m in dict.fromkeys(args.dgc_method))
 
 
 def run_dnet(

@@ -6,7 +6,8 @@
 Scores the model's disparities with ``--scaling gt`` and ``--scaling dgc`` and compares the
 per-frame metrics of the same frame: DGC is better when its error is strictly lower (abs_rel,
 sq_rel, rmse, rmse_log) or its accuracy strictly higher (δ thresholds). Fractions are over the
-frames scored under both; ties are counted apart. Also listed: the same over frames with ground
+frames scored under both; ties are counted apart. Each ``--dgc_method`` given (default: paper
+and robust) is a row of its own. Also listed: the same over frames with ground
 ratio > 1.03 %, and the ``--examples`` frames where DGC gains most in abs_rel (the paper's
 "scenes where DGC performs better", with their ground ratios). Writes ``table_dgc_better.json``.
 """
@@ -24,6 +25,7 @@ from experiments import paper_tables as PT
 
 NAME = "table_dgc_better"
 LOWER_IS_BETTER = ("abs_rel", "sq_rel", "rmse", "rmse_log")
+GATED = "ground_over_threshold"
 
 
 def dgc_better_fractions(
@@ -75,59 +77,62 @@ def best_examples(gt_records, dgc_records, k: int) -> list[dict]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = PE.script_parser(NAME, __doc__.splitlines()[0])
+    p = PE.script_parser(NAME, __doc__.splitlines()[0], side_by_side=True)
     PE.add_model_args(p)
     p.add_argument("--examples", type=int, default=4, help="frames to list where DGC gains most")
     return p
 
 
+def method_record(gt: Sequence[dict], dgc: Sequence[dict], res: dict, examples: int) -> dict:
+    """One DGC method's fractions on all frames and on those over the ground-ratio threshold,
+    its best examples and its evaluation summary."""
+    sel = [i for i, r in enumerate(dgc) if r["ground_ratio"] > PT.GROUND_RATIO_THRESHOLD]
+    return {
+        "all_frames": dgc_better_fractions(gt, dgc),
+        GATED: dgc_better_fractions([gt[i] for i in sel], [dgc[i] for i in sel]),
+        "examples": best_examples(gt, dgc, examples),
+        "DGC": PE.summary(res),
+    }
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    split, model, res = PE.run_dnet(args)
-    gt, dgc = res["gt"]["per_frame"], res["dgc"]["per_frame"]
-    thr = PT.GROUND_RATIO_THRESHOLD
-    sel = [i for i, r in enumerate(dgc) if r["ground_ratio"] > thr]
-    fr_all = dgc_better_fractions(gt, dgc)
-    fr_sel = dgc_better_fractions([gt[i] for i in sel], [dgc[i] for i in sel])
-    examples = best_examples(gt, dgc, args.examples)
+    runs = PE.dgc_runs(args)
+    split, model, res = PE.run_dnet(args, ("gt", *runs))
+    gt = res["gt"]["per_frame"]
+    methods = {
+        r.partition(":")[2]: method_record(gt, res[r]["per_frame"], res[r], args.examples)
+        for r in runs
+    }
     out = PE.record(
         NAME,
         split,
         model,
         rule="DGC better: strictly lower error / strictly higher accuracy on the same frame",
         paper={"data": PT.PAPER_DATA, "fraction": PT.DGC_BETTER},
-        ours={
-            "all_frames": fr_all,
-            "ground_over_threshold": fr_sel,
-            "examples": examples,
-            **PE.gt_dgc_summaries(res),
-        },
+        ours={"GT": PE.summary(res["gt"]), **methods},
     )
     path = PE.write_json(args.out_dir / f"{NAME}.json", out)
-    tag = split.eval_split
+    thr = PT.GROUND_RATIO_THRESHOLD
     cols = LOWER_IS_BETTER + ("a1",)
+    rows = [("paper, KITTI", PT.DGC_BETTER)]
+    for m, rec in methods.items():
+        for label, key in ((split.eval_split, "all_frames"), (f"ground > {thr:.2%}", GATED)):
+            fr = rec[key]
+            rows.append(
+                (
+                    f"{m} DGC, {label} ({fr['abs_rel']['n']} fr)",
+                    {c: fr[c]["fraction"] for c in cols},
+                )
+            )
     print(f"Frames where DGC beats GT scaling ({split.describe()}; model: {model.source})")
-    print(
-        PT.format_table(
-            [
-                ("paper, KITTI", PT.DGC_BETTER),
-                (
-                    f"ours, {tag} ({fr_all['abs_rel']['n']} fr)",
-                    {m: fr_all[m]["fraction"] for m in cols},
-                ),
-                (
-                    f"ours, ground > {thr:.2%} ({fr_sel['abs_rel']['n']} fr)",
-                    {m: fr_sel[m]["fraction"] for m in cols},
-                ),
-            ],
-            columns=cols,
-        )
-    )
-    for e in examples:
-        print(
-            f"  frame {e['frame']} ({e['name']}, ground {e['ground_ratio']:.2%}): abs_rel GT "
-            f"{e['GT']['abs_rel']:.3f} -> DGC {e['DGC']['abs_rel']:.3f}"
-        )
+    print(PT.format_table(rows, columns=cols))
+    for m, rec in methods.items():
+        for e in rec["examples"]:
+            print(
+                f"  {m}: frame {e['frame']} ({e['name']}, ground {e['ground_ratio']:.2%}): "
+                f"abs_rel GT {e['GT']['abs_rel']:.3f} -> DGC {e['DGC']['abs_rel']:.3f}"
+            )
     print(f"-> Wrote {path}")
     return 0
 

@@ -23,6 +23,10 @@ _FIT_ROUNDS = 3
 _BAND0 = 0.05  # first inlier band, relative to h
 _MIN_BAND = 0.003
 DEFAULT_MAX_TILT_DEG = 10.0
+# The ground is the lowest surface: a plane with more than MAX_BELOW of its inliers' count of
+# points farther than (1 + BELOW_BAND) h beyond it (under it) is not the road (a car's bonnet).
+BELOW_BAND = 0.15
+MAX_BELOW = 0.25
 
 
 class PlaneFit(NamedTuple):
@@ -34,6 +38,7 @@ class PlaneFit(NamedTuple):
     tilt_deg: jax.Array  # (B,) angle between N_g and (0, 1, 0)
     pitch_deg: jax.Array  # (B,) atan2(N_z, N_y)
     roll_deg: jax.Array  # (B,) asin(−N_x)
+    below_ratio: jax.Array  # (B,) fraction of the image's points with N·P > (1 + BELOW_BAND) h
 
 
 def subsample_stride(h: int, w: int) -> int:
@@ -186,6 +191,7 @@ def fit_ground_plane(X, Y, Z, ok, max_tilt_deg: float = DEFAULT_MAX_TILT_DEG) ->
     inl = ok_full & (jnp.abs(res) <= (band * height)[:, None])
     cnt = jnp.sum(inl, axis=1)
     height = jnp.sum(jnp.where(inl, h_px, 0.0), axis=1) / jnp.maximum(cnt, 1)
+    below = ok_full & (h_px > (1.0 + BELOW_BAND) * height[:, None])
     ny = jnp.clip(normal[:, 1], -1.0, 1.0)
     return PlaneFit(
         normal=normal,
@@ -194,7 +200,14 @@ def fit_ground_plane(X, Y, Z, ok, max_tilt_deg: float = DEFAULT_MAX_TILT_DEG) ->
         tilt_deg=jnp.degrees(jnp.arccos(ny)),
         pitch_deg=jnp.degrees(jnp.arctan2(normal[:, 2], normal[:, 1])),
         roll_deg=jnp.degrees(jnp.arcsin(jnp.clip(-normal[:, 0], -1.0, 1.0))),
+        below_ratio=jnp.mean(below.astype(X.dtype), axis=1),
     )
+
+
+def implausible(fit: PlaneFit, ratio, max_tilt_deg: float):
+    """(B,) bool: the fitted plane is not a road: its normal is more than ``max_tilt_deg`` from
+    (0, 1, 0), or more than ``MAX_BELOW`` × its inlier ``ratio`` of the points lie under it."""
+    return (fit.tilt_deg > max_tilt_deg) | (fit.below_ratio > MAX_BELOW * ratio)
 
 
 def check_max_tilt(max_tilt_deg, fn: str) -> float:

@@ -14,7 +14,12 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from dnet_jax.dgc.ground_plane import DEFAULT_MAX_TILT_DEG, check_max_tilt, fit_ground_plane
+from dnet_jax.dgc.ground_plane import (
+    DEFAULT_MAX_TILT_DEG,
+    check_max_tilt,
+    fit_ground_plane,
+    implausible,
+)
 from dnet_jax.dgc.normals import backproject_planes, normals_planes, safe_rsqrt, usable_points
 from dnet_jax.dgc.scale import cos_threshold
 from dnet_jax.dgc.selection import weighted_quantile
@@ -116,7 +121,7 @@ def _robust_loss_batch(depth, K3, h_real, min_ratio, kind, scale_only, max_tilt_
     h_est = jnp.sum(inl * heights, axis=(1, 2)) / jnp.maximum(cnt, 1.0)
     ratio = jnp.mean(inl, axis=(1, 2))
     valid = lax.stop_gradient(
-        (reason == 0) & (ratio >= min_ratio) & (h_est > 0) & (fit.tilt_deg <= max_tilt_deg)
+        (reason == 0) & (ratio >= min_ratio) & (h_est > 0) & ~implausible(fit, ratio, max_tilt_deg)
     )
     return _height_loss(h_est, h_real, ratio, valid, kind)
 

@@ -16,7 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from dnet_jax.dgc.ground_plane import DEFAULT_MAX_TILT_DEG, check_max_tilt, fit_ground_plane
+from dnet_jax.dgc.ground_plane import (
+    DEFAULT_MAX_TILT_DEG,
+    check_max_tilt,
+    fit_ground_plane,
+    implausible,
+)
 from dnet_jax.dgc.normals import (
     NORMAL_EPS,
     backproject_planes,
@@ -233,7 +238,7 @@ def _dgc_robust_batch(depth, K3, h_real, min_ratio, max_tilt_deg, return_normals
     reason = (
         reason
         | jnp.where(few, REASON_FEW_GROUND, 0)
-        | jnp.where(fit.tilt_deg > max_tilt_deg, REASON_IMPLAUSIBLE_PLANE, 0)
+        | jnp.where(implausible(fit, ratio, max_tilt_deg), REASON_IMPLAUSIBLE_PLANE, 0)
     ).astype(jnp.int32)
     valid, scale = _scale_of(h_real, fit.height, reason)
     normals = jnp.stack(normals_planes(X, Y, Z), axis=-1) if return_normals else None

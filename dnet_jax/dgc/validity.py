@@ -20,13 +20,14 @@ REASON_FEW_GROUND = 1  # ground ratio under min_ground_ratio (including no groun
 REASON_BAD_DEPTH = 2  # some depth is NaN, ±inf or <= 0
 REASON_BAD_CAM_HEIGHT = 4  # h_R is not finite or <= 0 (only reachable under jit: see dgc_scale)
 REASON_BAD_K = 8  # K is singular or not finite
-REASON_IMPLAUSIBLE_PLANE = 16  # robust method: fitted ground normal beyond max_tilt_deg
+REASON_IMPLAUSIBLE_PLANE = 16  # robust method: normal beyond max_tilt_deg, or points under it
 REASONS = {
     REASON_FEW_GROUND: "ground-point ratio under min_ground_ratio (or no ground points)",
     REASON_BAD_DEPTH: "depth has NaN, inf or non-positive values",
     REASON_BAD_CAM_HEIGHT: "camera height is not finite or not positive",
     REASON_BAD_K: "intrinsics K are singular or not finite",
-    REASON_IMPLAUSIBLE_PLANE: "fitted ground plane tilted beyond max_tilt_deg",
+    REASON_IMPLAUSIBLE_PLANE: "fitted ground plane tilted beyond max_tilt_deg, or not the "
+    "lowest surface (many points under it)",
 }
 
 

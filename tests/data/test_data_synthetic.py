@@ -299,3 +299,32 @@ def test_attitude_pitches_and_rolls_the_rig(root, synthetic_set):
     assert checked >= FRAMES
     level = S.load_truth(root, _drive(0), 0)
     assert level["depth"].shape == S.load_truth(tilted, _drive(0), 0)["depth"].shape
+
+
+def test_grade_breaks_the_road_ahead(root, synthetic_set):
+    """``grade_pct``: every ground pixel, back-projected with the truth depth and pose, lies on
+    the road y_w = −g · max(0, z_w − z_b) of its drive's ``(z_b, g)`` (drawn by ``rig.grade``),
+    some of them past the break, and the camera height above the level piece is unchanged."""
+    assert "grade_pct" not in S.read_marker(root)
+    sloped = synthetic_set(seed=3, frames=FRAMES, height=H, width=W, grade_pct=8.0)
+    marker = S.read_marker(sloped)
+    assert marker["grade_pct"] == 8.0
+    past = 0
+    for d, info in enumerate(marker["drives_info"]):
+        z_b, g = info["grade_break_z"], info["road_grade_pct"] / 100.0
+        assert abs(g) <= 0.08 and g != 0
+        last = S.load_truth(sloped, _drive(d), FRAMES - 1)
+        assert 3.0 <= z_b - last["pose"][2, 3] <= 15.0 + 0.06  # the rig's camera offset
+        for f in range(FRAMES):
+            t = S.load_truth(sloped, _drive(d), f)
+            K, pose = t["K"][:3, :3], t["pose"]
+            v, u = np.nonzero(t["ground"])
+            z = t["depth"][v, u].astype(np.float64)
+            P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 0)
+            Pw = pose[:3, :3] @ P + pose[:3, 3:4]
+            road = np.where(Pw[2] > z_b, -g * (Pw[2] - z_b), 0.0)
+            err = np.abs(Pw[1] - road) / np.maximum(1.0, z / 10.0)  # float32 depth
+            assert err.max(initial=0.0) < 2e-3, (d, f, err.max())
+            past += int((Pw[2] > z_b + 1).sum())
+            assert abs(float(t["camera_height"]) + pose[1, 3]) < 1e-9
+    assert past > 100  # the graded piece is in view, not only the level one

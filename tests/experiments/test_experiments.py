@@ -32,7 +32,8 @@ def syn(tmp_path_factory):
     root = tmp_path_factory.mktemp("syn")
     synthetic.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
-    truth = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1]))["depth"] for ln in lines]
+    frames = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
+    truth = [t["depth"] for t in frames]
     rng = np.random.default_rng(0)
     c = rng.uniform(0.2, 5.0, len(truth))
     v = np.arange(64, dtype=np.float64)[:, None] / 63.0
@@ -43,7 +44,8 @@ def syn(tmp_path_factory):
         disps.append(1.0 / pred)
     path = root / "disps.npy"
     np.save(path, np.stack(disps).astype(np.float32))
-    return {"root": root, "disps": path, "n": len(lines), "scale": c}
+    road = np.array([float(t["ground_ratio"]) for t in frames])
+    return {"root": root, "disps": path, "n": len(lines), "scale": c, "road": road}
 
 
 def _rows(csv_path):
@@ -77,49 +79,59 @@ def test_dgc_method_robust_reaches_the_scripts(syn, tmp_path):
 
 
 def test_fig_ground_ratio_writes_png_and_json_consistent_with_csv(syn, tmp_path, capsys):
+    """Both DGC methods side by side (the default), each summary recomputed from its own CSV."""
     out = tmp_path / "fig"
     rc = _run(fig_ground_ratio.main, syn, out, ext_disp_to_eval=syn["disps"])
     assert rc == 0
-    assert "Wrote" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "Wrote" in printed and "paper DGC" in printed and "robust DGC" in printed
     png = out / "fig_ground_ratio.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     summary = json.loads((out / "fig_ground_ratio.json").read_text())
-    rows = _rows(summary["per_frame_csv"])
-    assert len(rows) == syn["n"]
-
-    # recompute the bins from the CSV, independently: bin index by searchsorted, median by statistics
-    ratio = np.array([float(r["ground_ratio"]) for r in rows])
-    err = [
-        abs(float(r["dgc_scale"]) - float(r["gt_scale"])) / float(r["gt_scale"])
-        if r["dgc_scale"]
-        else None
-        for r in rows
-    ]
-    edges = [summary["bins"][0]["lo"]] + [b["hi"] for b in summary["bins"]]
-    assert edges[1] == pytest.approx(0.0103)
-    idx = np.minimum(np.searchsorted(edges, ratio, side="right") - 1, len(edges) - 2)
-    assert sum(b["n"] for b in summary["bins"]) == len(rows)
-    for k, b in enumerate(summary["bins"]):
-        mine = [e for e, i in zip(err, idx) if i == k]
-        valid = [e for e in mine if e is not None]
-        assert b["n"] == len(mine) and b["n_valid"] == len(valid), (k, b)
-        if valid:
-            assert b["median_abs_scale_error"] == pytest.approx(statistics.median(valid), rel=1e-9)
-        else:
-            assert b["median_abs_scale_error"] is None
-    above = [e for e, r in zip(err, ratio) if r > 0.0103 and e is not None]
-    assert summary["above_threshold"]["median_abs_scale_error"] == pytest.approx(
-        statistics.median(above), rel=1e-9
-    )
-
-    # and the numbers mean something: the GT scale is the prediction's 1/c, and DGC is right on
-    # untilted frames with enough ground, wrong on the tilted ones
-    gt_scale = np.array([float(r["gt_scale"]) for r in rows])
-    np.testing.assert_allclose(gt_scale[::2], 1.0 / syn["scale"][::2], rtol=1e-3)
-    e = np.array([np.nan if x is None else x for x in err])
-    good = (np.arange(len(rows)) % 2 == 0) & (ratio > 0.0103)
-    assert good.sum() >= 2 and np.all(e[good] < 0.01), e
-    assert np.nanmax(e[1::2]) > 0.02
+    assert sorted(summary["methods"]) == ["paper", "robust"]
+    csvs = {m: rec["per_frame_csv"] for m, rec in summary["methods"].items()}
+    assert len(set(csvs.values())) == 2
+    for method, rec in summary["methods"].items():
+        rows = _rows(rec["per_frame_csv"])
+        assert len(rows) == syn["n"]
+        # recompute the bins from the CSV, independently: searchsorted bins, statistics.median
+        ratio = np.array([float(r["ground_ratio"]) for r in rows])
+        err = [
+            abs(float(r["dgc_scale"]) - float(r["gt_scale"])) / float(r["gt_scale"])
+            if r["dgc_scale"]
+            else None
+            for r in rows
+        ]
+        edges = [rec["bins"][0]["lo"]] + [b["hi"] for b in rec["bins"]]
+        assert edges[1] == pytest.approx(0.0103)
+        idx = np.minimum(np.searchsorted(edges, ratio, side="right") - 1, len(edges) - 2)
+        assert sum(b["n"] for b in rec["bins"]) == len(rows)
+        for k, b in enumerate(rec["bins"]):
+            mine = [e for e, i in zip(err, idx) if i == k]
+            valid = [e for e in mine if e is not None]
+            assert b["n"] == len(mine) and b["n_valid"] == len(valid), (method, k, b)
+            if valid:
+                assert b["median_abs_scale_error"] == pytest.approx(
+                    statistics.median(valid), rel=1e-9
+                )
+            else:
+                assert b["median_abs_scale_error"] is None
+        above = [e for e, r in zip(err, ratio) if r > 0.0103 and e is not None]
+        assert rec["above_threshold"]["median_abs_scale_error"] == pytest.approx(
+            statistics.median(above), rel=1e-9
+        )
+        # and the numbers mean something: the GT scale is the prediction's 1/c, and DGC is
+        # right on untilted frames with enough road in view, wrong on the tilted ones; where
+        # the truth has no road at all the robust method gives no scale (the paper's can take
+        # the cars' bonnets for a road)
+        gt_scale = np.array([float(r["gt_scale"]) for r in rows])
+        np.testing.assert_allclose(gt_scale[::2], 1.0 / syn["scale"][::2], rtol=1e-3)
+        e = np.array([np.nan if x is None else x for x in err])
+        good = (np.arange(len(rows)) % 2 == 0) & (syn["road"] > 0.0103)
+        assert good.sum() >= 2 and np.all(e[good] < 0.01), (method, e)
+        assert np.nanmax(e[1::2]) > 0.02, method
+        no_road = syn["road"] == 0
+        assert no_road.any() and (method == "paper" or np.all(np.isnan(e[no_road]))), e
 
 
 def test_dgc_better_fractions_match_per_frame_csvs(syn, tmp_path):
@@ -127,15 +139,20 @@ def test_dgc_better_fractions_match_per_frame_csvs(syn, tmp_path):
     assert _run(table_dgc_better.main, syn, out, ext_disp_to_eval=syn["disps"]) == 0
     summary = json.loads((out / "table_dgc_better.json").read_text())
     gt = _rows(summary["ours"]["GT"]["per_frame_csv"])
-    dgc = _rows(summary["ours"]["DGC"]["per_frame_csv"])
-    for m, lower in (("abs_rel", True), ("rmse", True), ("a1", False)):
-        wins = sum(
-            (float(d[m]) < float(g[m])) if lower else (float(d[m]) > float(g[m]))
-            for g, d in zip(gt, dgc)
-        )
-        got = summary["ours"]["all_frames"][m]
-        assert got["better"] == wins and got["n"] == len(gt)
-        assert got["fraction"] == pytest.approx(wins / len(gt))
+    for method in ("paper", "robust"):  # both, side by side (the default)
+        dgc = _rows(summary["ours"][method]["DGC"]["per_frame_csv"])
+        for m, lower in (("abs_rel", True), ("rmse", True), ("a1", False)):
+            wins = sum(
+                (float(d[m]) < float(g[m])) if lower else (float(d[m]) > float(g[m]))
+                for g, d in zip(gt, dgc)
+            )
+            got = summary["ours"][method]["all_frames"][m]
+            assert got["better"] == wins and got["n"] == len(gt)
+            assert got["fraction"] == pytest.approx(wins / len(gt))
+    assert (
+        summary["ours"]["paper"]["DGC"]["per_frame_csv"]
+        != summary["ours"]["robust"]["DGC"]["per_frame_csv"]
+    )
     assert summary["paper"]["fraction"]["abs_rel"] == 0.452
 
 

@@ -78,6 +78,7 @@ def generate(
     jpeg_quality: int = 95,
     workers: int | None = None,
     attitude_deg: float = 0.0,
+    grade_pct: float = 0.0,
 ) -> Path:
     """Write the dataset under ``out_dir`` (``docs/synthetic.md``) and return its path.
 
@@ -88,8 +89,12 @@ def generate(
     params = _params(drives, frames, height, width, seed, camera_height, png)
     if not 0.0 <= attitude_deg <= 10.0:
         raise ValueError(f"attitude_deg must be in [0, 10] degrees, got {attitude_deg}")
-    if attitude_deg > 0:  # only then: a level set keeps the marker (and cache) it always had
-        params["attitude_deg"] = float(attitude_deg)
+    if not 0.0 <= grade_pct <= 15.0:
+        raise ValueError(f"grade_pct must be in [0, 15] %, got {grade_pct}")
+    # only when set: a level set keeps the marker (and cache) it always had
+    for name, v in (("attitude_deg", attitude_deg), ("grade_pct", grade_pct)):
+        if v > 0:
+            params[name] = float(v)
     root.mkdir(parents=True, exist_ok=True)
     (root / MARKER).unlink(missing_ok=True)
     jam = _jam_drives(drives, seed)
@@ -106,7 +111,8 @@ def generate(
     workers = min(drives, os.cpu_count() or 1) if workers is None else max(1, int(workers))
 
     def render(j: Drive) -> dict:
-        return render_drive(root, j, calibs[j.index % 2], seed, png, jpeg_quality, attitude_deg)
+        c = calibs[j.index % 2]
+        return render_drive(root, j, c, seed, png, jpeg_quality, attitude_deg, grade_pct)
 
     if workers == 1:
         infos = [render(j) for j in jobs]
@@ -136,6 +142,7 @@ def generate(
                 camera_roll_deg=i["camera_roll_deg"],
                 ground_ratio_min=min(i["ground_ratio"]),
                 ground_ratio_max=max(i["ground_ratio"]),
+                **{k: i[k] for k in ("road_grade_pct", "grade_break_z") if k in i},
             )
             for i in infos
         ],

@@ -17,6 +17,7 @@ from dnet_jax.data.synthetic.rig import (
     LIDAR_MAX_RANGE,
     DateCalib,
     attitude,
+    grade,
     lidar_dirs,
     rot_x,
     rot_z,
@@ -64,11 +65,13 @@ def render_drive(
     png: bool,
     jpeg_quality: int,
     attitude_deg: float = 0.0,
+    grade_pct: float = 0.0,
 ) -> dict:
     """Write one drive; returns its summary (ground ratios etc). With ``attitude_deg`` the
     whole rig (cameras and lidar) is pitched by p about its X axis and rolled by r about its Z
     axis (``attitude``): the road's normal in the camera frame is ``R_x(p) R_z(r) (0, 1, 0)``,
-    the convention of ``dnet_jax.dgc.ground_plane``."""
+    the convention of ``dnet_jax.dgc.ground_plane``. With ``grade_pct`` the road ahead of the
+    drive breaks into a grade (``rig.grade``); the rig stays on the level piece."""
     rng = np.random.default_rng([seed, drive.index])
     h, w = calib.height, calib.width
     road_half = rng.uniform(5.5, 7.5)
@@ -80,6 +83,10 @@ def render_drive(
         poses = [(p, R @ A.T) for p, R in poses]
     z_end = poses[-1][0][2]
     scene = make_scene(rng, -40.0, z_end + 160.0, drive.jam, lane_x, road_half)
+    z_b, g = grade(seed, drive.index, grade_pct, z_end)
+    if g:
+        scene.grade = (z_b, g)
+        scene.boxes = scene.on_ground(scene.boxes)
     if scene.jam is not None:
         scene.jam["centre"] = float(rng.uniform(0.35, 0.65) * (drive.frames - 1))
         scene.jam["width"] = float(max(2.0, drive.frames * rng.uniform(0.12, 0.2)))
@@ -167,5 +174,7 @@ def render_drive(
         ground_ratio=ratios,
         road_half_width=road_half,
     )
+    if g:
+        info.update(road_grade_pct=100.0 * g, grade_break_z=z_b)
     (base / "truth" / "drive.json").write_text(json.dumps(info, indent=1))
     return info

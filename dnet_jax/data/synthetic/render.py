@@ -45,6 +45,13 @@ def cast(
     shape = dx.shape
     inv = [1.0 / np.where(np.abs(a) < 1e-12, 1e-12, a) for a in (dx, dy, dz)]
     t = np.where(dy > 1e-12, -origin[1] * inv[1], np.inf)
+    if scene.grade is not None:  # the level piece ends at z_b; the graded plane takes over
+        z_b, g = scene.grade
+        with np.errstate(invalid="ignore"):
+            t = np.where(origin[2] + t * dz < z_b, t, np.inf)
+            den = dy + g * dz
+            t2 = -(origin[1] + g * (origin[2] - z_b)) / np.where(np.abs(den) < 1e-12, 1e-12, den)
+            t = np.where((t2 > 1e-6) & (origin[2] + t2 * dz >= z_b) & (t2 < t), t2, t)
     mat = np.where(np.isfinite(t), np.int8(GROUND), np.int8(SKY)).astype(np.int8)
     ref = np.full(shape, -1, np.int64)
     w = scene.walls
@@ -62,7 +69,8 @@ def cast(
         inside = (seg >= 0) & (seg < len(b) - 1)
         seg = np.clip(seg, 0, len(b) - 2) + w.seg_start[p]
         tcur = t[sl]
-        ok = facing[sl] & (tw < tcur) & inside & (y <= 0) & (y >= -w.heights[seg])
+        y_g = scene.ground_y(z)
+        ok = facing[sl] & (tw < tcur) & inside & (y <= y_g) & (y >= y_g - w.heights[seg])
         tcur[ok] = tw[ok]
         mat[sl][ok] = WALL
         ref[sl][ok] = seg[ok]
@@ -222,7 +230,8 @@ def shade(
             hh, ww = hits.t.shape
             occl = np.ones((hh, ww))
             Px2, Pz2, g2 = Px.reshape(hh, ww), Pz.reshape(hh, ww), (mat == GROUND).reshape(hh, ww)
-            for k in np.nonzero((boxes.inst > 0) & (boxes.hi[:, 1] > -0.2))[0]:
+            base = boxes.hi[:, 1] - scene.ground_y(0.5 * (boxes.lo[:, 2] + boxes.hi[:, 2]))
+            for k in np.nonzero((boxes.inst > 0) & (base > -0.2))[0]:
                 if rects[k] is None:
                     continue
                 r0, r1, c0, c1 = rects[k]
@@ -249,7 +258,8 @@ def shade(
             tex = scene.wall_tex[ti]
             sm = seg[m]
             col = (Pz[wl[m]] + w.offsets[sm]) * tex.ppm - 0.5
-            row = np.clip(-Py[wl[m]] * tex.ppm - 0.5, 0, tex.mips[0].shape[0] - 1)
+            up = scene.ground_y(Pz[wl[m]]) - Py[wl[m]]  # height above the road
+            row = np.clip(up * tex.ppm - 0.5, 0, tex.mips[0].shape[0] - 1)
             rgb[wl[m]] = tex.sample(col, row, fp[m]) * w.tints[sm] * lam[m, None]
     bx = np.nonzero(mat == BOX)[0]
     if bx.size:

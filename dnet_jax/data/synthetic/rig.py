@@ -56,6 +56,17 @@ def attitude(seed: int, drive_index: int, attitude_deg: float) -> tuple[float, f
     return float(p), float(r)
 
 
+def grade(seed: int, drive_index: int, grade_pct: float, z_end: float) -> tuple[float, float]:
+    """A drive's road break ``(z_b, g)`` (``Scene.ground_y``): the road is level under the rig
+    and climbs (g > 0) or falls with a grade g uniform in ±``grade_pct`` % from z_b, 3-15 m
+    past the last frame's rig (its own random stream). ``grade_pct`` 0: ``(inf, 0)``."""
+    if grade_pct <= 0:
+        return float("inf"), 0.0
+    rng = np.random.default_rng([seed, drive_index, 8])
+    g = rng.uniform(-grade_pct, grade_pct) / 100.0
+    return float(z_end + rng.uniform(3.0, 15.0)), float(g)
+
+
 def _rodrigues(v: np.ndarray) -> np.ndarray:
     R, _ = cv2.Rodrigues(np.asarray(v, dtype=np.float64).reshape(3, 1))
     return R

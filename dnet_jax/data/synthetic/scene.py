@@ -76,6 +76,24 @@ class Scene:
     clouds: np.ndarray
     jam: dict | None
     instances: list[dict] = field(default_factory=list)
+    grade: tuple[float, float] | None = None  # (z_b, g) of ``ground_y``; None: a level road
+
+    def ground_y(self, z: np.ndarray) -> np.ndarray:
+        """The road's world height at ``z`` (y down): y_g(z) = −g · max(0, z − z_b), level up
+        to the break z_b, then a grade g (g > 0 climbs). Same shape as ``z``."""
+        z = np.asarray(z, dtype=np.float64)
+        if self.grade is None:
+            return np.zeros_like(z)
+        z_b, g = self.grade
+        return -g * np.maximum(0.0, z - z_b)
+
+    def on_ground(self, boxes: Boxes) -> Boxes:
+        """``boxes`` raised (or lowered) by ``ground_y`` at their centre z, so that they stand
+        on the road (axis-aligned: on a grade a box's ends float or sink by g · length / 2)."""
+        if self.grade is None or len(boxes.lo) == 0:
+            return boxes
+        dy = self.ground_y(0.5 * (boxes.lo[:, 2] + boxes.hi[:, 2]))[:, None] * np.array([0, 1, 0])
+        return Boxes(boxes.lo + dy, boxes.hi + dy, boxes.inst, boxes.albedo, boxes.mat)
 
     def dynamic_boxes(self, rig_z: float, frame: int) -> Boxes | None:
         """The jam's truck and van at this frame (they drive with the camera)."""
@@ -91,7 +109,7 @@ class Scene:
             lo = v["lo"] + np.array([0, 0, z0])
             hi = v["hi"] + np.array([0, 0, z0])
             parts.append(Boxes(lo, hi, v["inst"], v["albedo"], v["mat"]))
-        return Boxes.concat(parts)
+        return self.on_ground(Boxes.concat(parts))
 
 
 def _car(
