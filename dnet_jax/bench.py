@@ -37,7 +37,16 @@ def parser() -> argparse.ArgumentParser:
         "--train_batch", type=int, default=0, help="train batch (default 4 CPU / 12 GPU; quick 2)"
     )
     ap.add_argument(
-        "--dgc_loss_weight", type=float, default=0.1, help="DGC loss weight of the 'with DGC' run"
+        "--infer_batches",
+        type=int,
+        nargs="+",
+        help="inference batch sizes (default 1 8, and 64 on a GPU)",
+    )
+    ap.add_argument(
+        "--dgc_loss_weight",
+        type=float,
+        default=0.1,
+        help="DGC loss weight of the 'with DGC' run (0: none)",
     )
     ap.add_argument("--workers", type=int, default=0, help="loader threads (default: cpu count)")
     ap.add_argument("--only", nargs="+", choices=list(SECTIONS), help="run only these sections")
@@ -58,13 +67,13 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    for flag, ok in (
-        ("train_batch", args.train_batch >= 0),
-        ("workers", args.workers >= 0),
-        ("dgc_loss_weight", args.dgc_loss_weight > 0),
+    for flag, ok, need in (
+        ("train_batch", args.train_batch >= 0, ">= 0 (0 = default)"),
+        ("workers", args.workers >= 0, ">= 0 (0 = default)"),
+        ("dgc_loss_weight", args.dgc_loss_weight >= 0, ">= 0 (0 = no run with DGC)"),
+        ("infer_batches", min(args.infer_batches or [1]) > 0, "> 0"),
     ):
         if not ok:
-            need = "> 0" if flag == "dgc_loss_weight" else ">= 0 (0 = default)"
             print(f"error: --{flag} {getattr(args, flag)} must be {need}", file=sys.stderr)
             return 2
     try:

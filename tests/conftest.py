@@ -51,6 +51,7 @@ LONG_MODULES = (
     "test_reliability_disk.py",
     "test_inference.py",
     "test_bench.py",
+    "test_gpu_check.py",
 )
 
 
