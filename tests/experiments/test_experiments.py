@@ -294,3 +294,24 @@ def test_scripts_run_as_modules_from_the_repository_root():
     )
     assert r.returncode == 0, r.stderr
     assert "--ext_disp_to_eval" in r.stdout and "--eval_split" in r.stdout
+
+
+def test_iree_bf16_export_writes_both_programs(tmp_path):
+    """``experiments.iree_bf16 export`` (the jax half; IREE is not needed): the f32 and bf16
+    StableHLO programs, whose convolutions take f32 and bf16 operands, the arguments they
+    keep, and jax's own disparities of the image, bf16 near f32 on these random weights'
+    scale of [0, 1]."""
+    from experiments import iree_bf16
+
+    res = iree_bf16.export(tmp_path, 64, 64, repeats=1, weights_folder="")
+    f32, bf16 = (tmp_path / f"depth_{v}.mlir" for v in ("f32", "bf16"))
+    conv = "stablehlo.convolution"
+    assert conv in f32.read_text() and conv in bf16.read_text()
+    assert "xbf16>" not in f32.read_text() and "xbf16>" in bf16.read_text()
+    n = len(np.load(tmp_path / "weights.npz").files) + 1  # the image, then the weights
+    for v in ("f32", "bf16"):
+        kept = json.loads((tmp_path / f"kept_{v}.json").read_text())
+        assert kept[0] == 0 and kept == sorted(set(kept)) and kept[-1] < n and len(kept) < n
+        disp = np.load(tmp_path / f"disp_jax_{v}.npy")
+        assert disp.shape == (1, 64, 64, 1) and np.all((disp >= 0) & (disp <= 1))
+    assert 0 < res["variants"]["bf16"]["jax_max_abs_vs_f32"] < 1
