@@ -15,24 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from experiments.wall_clock import timed
+
 VARIANTS = ("f32", "bf16")
-
-
-def _times(fn, repeats: int) -> dict:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t) * 1e3)
-    return {"median_ms": round(statistics.median(ts), 2), "min_ms": round(min(ts), 2)}
 
 
 def export(out: Path, height: int, width: int, repeats: int, weights_folder: str) -> dict:
@@ -71,7 +62,7 @@ def export(out: Path, height: int, width: int, repeats: int, weights_folder: str
         (out / f"depth_{v}.mlir").write_text(exp.mlir_module())
         kept = sorted(exp.module_kept_var_idx)  # arguments the module still takes
         (out / f"kept_{v}.json").write_text(json.dumps(kept))
-        t = _times(lambda: f(image, *leaves).block_until_ready(), repeats)
+        t = timed(lambda: f(image, *leaves).block_until_ready(), repeats)
         res["variants"][v] = {"jax": t}
     f32 = np.load(out / "disp_jax_f32.npy")
     res["variants"]["bf16"]["jax_max_abs_vs_f32"] = float(
@@ -105,7 +96,7 @@ def run(d: Path, repeats: int, extra: list[str]) -> dict:
         kept = json.loads((d / f"kept_{v}.json").read_text())
         args = [[image, *leaves][i] for i in kept]
         out = np.asarray(main(*args).to_host())
-        rec = {"compile_s": round(compile_s, 1), **_times(lambda: main(*args).to_host(), repeats)}
+        rec = {"compile_s": round(compile_s, 1), **timed(lambda: main(*args).to_host(), repeats)}
         rec["max_abs_vs_jax_f32"] = float(np.abs(out.reshape(f32.shape) - f32).max())
         res["variants"][v] = rec
     return res

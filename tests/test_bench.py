@@ -4,6 +4,7 @@ and the CLI's one-JSON-object contract."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -166,6 +167,26 @@ def test_peer_that_cannot_run_is_one_line(python, tmp_path):
     r = run_bench(tmp_path, "--quick", "--only", "dgc", "--peer", python)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.startswith("error: --peer") and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_peer_measured_in_the_same_run(tmp_path):
+    """``bench --peer`` with a real torch interpreter (``DNET_JAX_PEER_PYTHON``), at CI sizes:
+    the peer's DGC figures come first in the same JSON, and each ratio is the peer's time over
+    ours, recomputed here."""
+    python = os.environ.get("DNET_JAX_PEER_PYTHON", "")
+    if not python:
+        pytest.skip(
+            "no torch interpreter given (set DNET_JAX_PEER_PYTHON to a torch venv's python)"
+        )
+    r = run_bench(tmp_path, "--quick", "--only", "dgc", "--peer", python)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)
+    assert list(res).index("peer") < list(res).index("dgc")
+    ratios = res["peer_ratios"]
+    assert ratios and all(k.startswith("dgc_") for k in ratios)
+    for size, mine in res["dgc"].items():
+        theirs = res["peer"]["dgc"][size]["median_ms"]
+        assert ratios[f"dgc_{size}_speedup"] == pytest.approx(theirs / mine["median_ms"], rel=0.01)
 
 
 def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):

@@ -19,30 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
-import time
 
 import torch
 import torch.nn.functional as F
 
 from experiments.torch_peer import dnet_torch
 from experiments.torch_peer.bench_train_step import K_NORMALISED, make_batch
-
-
-def timed(fn, repeats: int, warmup: int = 2) -> dict:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t) * 1e3)
-    return {
-        "median_ms": round(statistics.median(ts), 3),
-        "min_ms": round(min(ts), 3),
-        "runs": repeats,
-    }
+from experiments.wall_clock import timed
 
 
 def K_of(h: int, w: int) -> torch.Tensor:
