@@ -266,14 +266,21 @@ def test_cli(tmp_path):
     )
 
 
+def _rig_variant(root, synthetic_set, name: str, value: float):
+    """The set made with ``name=value`` and its marker, which records it where the level set's
+    (``root``) does not."""
+    assert name not in S.read_marker(root)
+    varied = synthetic_set(seed=3, frames=FRAMES, height=H, width=W, **{name: value})
+    marker = S.read_marker(varied)
+    assert marker[name] == value
+    return varied, marker
+
+
 def test_attitude_pitches_and_rolls_the_rig(root, synthetic_set):
     """``attitude_deg``: the road's normal in the camera frame is R_x(p) R_z(r) (0, 1, 0) for the
     drive's (p, r) (the trajectory adds its own small pitch, never roll); the same scene is
     rendered otherwise, and a level set records no attitude in its marker."""
-    assert "attitude_deg" not in S.read_marker(root)
-    tilted = synthetic_set(seed=3, frames=FRAMES, height=H, width=W, attitude_deg=4.0)
-    marker = S.read_marker(tilted)
-    assert marker["attitude_deg"] == 4.0
+    tilted, marker = _rig_variant(root, synthetic_set, "attitude_deg", 4.0)
     checked = 0
     for d, info in enumerate(marker["drives_info"]):
         p, r = info["camera_pitch_deg"], info["camera_roll_deg"]
@@ -305,10 +312,7 @@ def test_grade_breaks_the_road_ahead(root, synthetic_set):
     """``grade_pct``: every ground pixel, back-projected with the truth depth and pose, lies on
     the road y_w = −g · max(0, z_w − z_b) of its drive's ``(z_b, g)`` (drawn by ``rig.grade``),
     some of them past the break, and the camera height above the level piece is unchanged."""
-    assert "grade_pct" not in S.read_marker(root)
-    sloped = synthetic_set(seed=3, frames=FRAMES, height=H, width=W, grade_pct=8.0)
-    marker = S.read_marker(sloped)
-    assert marker["grade_pct"] == 8.0
+    sloped, marker = _rig_variant(root, synthetic_set, "grade_pct", 8.0)
     past = 0
     for d, info in enumerate(marker["drives_info"]):
         z_b, g = info["grade_break_z"], info["road_grade_pct"] / 100.0
