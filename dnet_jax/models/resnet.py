@@ -13,6 +13,7 @@ docs/models.md.
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from dnet_jax.models.torch_init import resnet_conv_kernel
@@ -58,21 +59,70 @@ def _bn(train: bool, name: str) -> nn.BatchNorm:
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
+def _pool_taps(x: jnp.ndarray):
+    """The nine strided slices of x padded by −∞ that torch's MaxPool2d(3, 2, padding=1) takes the
+    maximum of: ``[((u, v), x_pad[:, u::2, v::2])]`` (each (B, ⌈H/2⌉, ⌈W/2⌉, C)), and x_pad's shape."""
+    b, h, w, c = x.shape
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    taps = [
+        ((u, v), xp[:, u : u + 2 * ho - 1 : 2, v : v + 2 * wo - 1 : 2, :])
+        for u in range(3)
+        for v in range(3)
+    ]
+    return taps, xp.shape
+
+
+def _pool_forward(x: jnp.ndarray):
+    """y = max over the taps, and t* = the first tap that attains it (int8, scan order u, v)."""
+    taps, _ = _pool_taps(x)
+    y, t_star = taps[0][1], jnp.zeros(taps[0][1].shape, jnp.int8)
+    for t, (_, s) in enumerate(taps[1:], 1):
+        larger = s > y
+        y = jnp.where(larger, s, y)
+        t_star = jnp.where(larger, jnp.int8(t), t_star)
+    return y, t_star
+
+
+@jax.custom_vjp
 def max_pool_3x3_s2(x: jnp.ndarray) -> jnp.ndarray:
     """torch MaxPool2d(3, stride=2, padding=1): y[i,j] = max_{u,v<3} x_pad[2i+u, 2j+v], x_pad padded by −∞.
 
     Written as the maximum of nine strided slices, which XLA:CPU fuses into one loop (faster than
     reduce_window). (B,H,W,C) → (B, ⌈H/2⌉, ⌈W/2⌉, C).
+
+    Backward, as torch's: the cotangent ȳ[i,j] goes to the first position of its window that holds
+    the maximum, t*[i,j]:  x̄_pad[2i+u, 2j+v] = Σ_{i,j} ȳ[i,j]·[t*[i,j] = (u,v)].  Only t* (int8) is
+    kept from the forward pass, so the backward pass reads ȳ and t* and never re-evaluates x (XLA
+    would otherwise fuse x's producer, BatchNorm and ReLU, into each of the nine comparisons).
     """
-    b, h, w, c = x.shape
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
-    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
-    out = None
-    for u in range(3):
-        for v in range(3):
-            s = xp[:, u : u + 2 * ho - 1 : 2, v : v + 2 * wo - 1 : 2, :]
-            out = s if out is None else jnp.maximum(out, s)
-    return out
+    return _pool_forward(x)[0]
+
+
+def _max_pool_fwd(x):
+    y, t_star = _pool_forward(x)
+    return y, (t_star, x.shape)
+
+
+def _max_pool_bwd(res, y_bar):
+    t_star, shape = res
+    taps, (_, hp, wp, _) = _pool_taps(jnp.zeros(shape, y_bar.dtype))
+    _, ho, wo, _ = y_bar.shape
+    zero = jnp.zeros((), y_bar.dtype)
+    x_bar = None
+    for t, ((u, v), _) in enumerate(taps):
+        routed = jnp.where(t_star == t, y_bar, zero)
+        # place ȳ[i, j] at x_pad[2i+u, 2j+v]: low pad u, interior 1, high pad to x_pad's size
+        placed = jax.lax.pad(
+            routed,
+            zero,
+            ((0, 0, 0), (u, hp - u - 2 * ho + 1, 1), (v, wp - v - 2 * wo + 1, 1), (0, 0, 0)),
+        )
+        x_bar = placed if x_bar is None else x_bar + placed
+    return (x_bar[:, 1:-1, 1:-1, :],)
+
+
+max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
 def _shortcut(x, out: int, stride: int, train: bool):

@@ -290,3 +290,29 @@ def test_max_pool_matches_numpy():
             ]
         )[None]
         np.testing.assert_array_equal(np.asarray(max_pool_3x3_s2(jnp.asarray(x))), want)
+
+
+def test_max_pool_gradient_goes_to_the_first_maximum_of_each_window():
+    """torch's MaxPool2d backward, written as a loop: ȳ[i,j] goes to the first position in scan
+    order of window (i, j) that holds its maximum; tied windows (a block of equal values, as ReLU
+    zeros give) get it exactly once."""
+    from dnet_jax.models.resnet import max_pool_3x3_s2
+
+    for h, w in ((7, 10), (8, 9)):
+        rng = np.random.default_rng(h)
+        x = rng.normal(size=(2, h, w, 3)).astype(np.float32)
+        x[0, :4, :5, 0] = 0.0  # ties across whole windows
+        x[1, 2:4, 3:6, 2] = 1.5
+        xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
+        ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+        y_bar = rng.normal(size=(2, ho, wo, 3)).astype(np.float32)
+        want = np.zeros_like(xp)
+        for n in range(2):
+            for c in range(3):
+                for i in range(ho):
+                    for j in range(wo):
+                        win = xp[n, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3, c]
+                        u, v = np.unravel_index(np.argmax(win), win.shape)  # first maximum
+                        want[n, 2 * i + u, 2 * j + v, c] += y_bar[n, i, j, c]
+        got = jax.grad(lambda x: jnp.sum(max_pool_3x3_s2(x) * y_bar))(jnp.asarray(x))
+        np.testing.assert_allclose(np.asarray(got), want[:, 1:-1, 1:-1], rtol=0, atol=1e-6)
