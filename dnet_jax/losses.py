@@ -93,22 +93,32 @@ def _box3_reflect_bwd(_, g):
 box3_reflect.defvjp(_box3_reflect_fwd, _box3_reflect_bwd)
 
 
-def ssim(x, y):
+def local_means(y):
+    """``[μy, E[y²]]``: the 3×3 reflection-padded means of a target image and of its square,
+    (B, H, W, C) -> (B, H, W, 2C). One target's statistics serve every image compared with it."""
+    return box3_reflect(jnp.concatenate([y, y * y], axis=-1))
+
+
+def ssim(x, y, y_means=None):
     """SSIM dissimilarity ``clamp((1 − SSIM(x, y)) / 2, 0, 1)`` per pixel and channel.
 
     ``μ`` and ``σ`` are 3×3 means (stride 1) of the reflection-padded images:
     ``SSIM = (2 μx μy + C1)(2 σxy + C2) / ((μx² + μy² + C1)(σx² + σy² + C2))``,
     with ``C1 = 0.01²``, ``C2 = 0.03²``, ``σx² = E[x²] − μx²`` and ``σxy = E[xy] − μx μy``.
 
+    The means of x (``μx``, ``E[x²]``, ``E[xy]``) and of y (:func:`local_means`) are pooled in two
+    passes, so a backward pass with respect to x alone never runs through y's.
+
     Args:
       x, y: (B, H, W, C) images, H and W ≥ 2.
+      y_means: optional ``local_means(y)``, computed once for a target shared by several x.
     Returns:
       (B, H, W, C) loss in [0, 1].
     """
     c = x.shape[-1]
-    # One pooling pass over the five statistics stacked on the channel axis (smaller XLA graph).
-    stats = box3_reflect(jnp.concatenate([x, y, x * x, y * y, x * y], axis=-1))
-    mu_x, mu_y, e_xx, e_yy, e_xy = (stats[..., i * c : (i + 1) * c] for i in range(5))
+    mu_y, e_yy = jnp.split(local_means(y) if y_means is None else y_means, 2, axis=-1)
+    stats = box3_reflect(jnp.concatenate([x, x * x, x * y], axis=-1))
+    mu_x, e_xx, e_xy = (stats[..., i * c : (i + 1) * c] for i in range(3))
     sigma_x = e_xx - mu_x * mu_x
     sigma_y = e_yy - mu_y * mu_y
     sigma_xy = e_xy - mu_x * mu_y
@@ -117,20 +127,24 @@ def ssim(x, y):
     return jnp.clip((1.0 - num / den) / 2.0, 0.0, 1.0)
 
 
-def photometric_error(pred, target, no_ssim: bool = False, alpha: float = 0.85):
+def photometric_error(
+    pred, target, no_ssim: bool = False, alpha: float = 0.85, target_means=None
+):
     """Photometric error ``PE = α·mean_c (1 − SSIM)/2 + (1 − α)·mean_c |pred − target|`` (eq. PE).
 
     With ``no_ssim`` the error is ``mean_c |pred − target|`` alone.
 
     Args:
       pred, target: (B, H, W, C).
+      target_means: optional ``local_means(target)`` (see :func:`ssim`).
     Returns:
       (B, H, W, 1).
     """
     l1 = jnp.mean(jnp.abs(pred - target), axis=-1, keepdims=True)
     if no_ssim:
         return l1
-    return alpha * jnp.mean(ssim(pred, target), axis=-1, keepdims=True) + (1.0 - alpha) * l1
+    dissimilarity = ssim(pred, target, target_means)
+    return alpha * jnp.mean(dissimilarity, axis=-1, keepdims=True) + (1.0 - alpha) * l1
 
 
 def min_reprojection(
@@ -347,15 +361,16 @@ def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=No
     warped = jax.vmap(inverse_warp, in_axes=(1, None, 1, None, None), out_axes=1)(
         sources, depth, poses, K, inv_K
     )
+    # the target's local means are pooled once and shared by every warped and unwarped source
+    means = None if cfg.no_ssim else local_means(target)
     pe = jax.vmap(
-        lambda a: photometric_error(a, target, cfg.no_ssim, cfg.alpha), in_axes=1, out_axes=-1
+        lambda a: photometric_error(a, target, cfg.no_ssim, cfg.alpha, means),
+        in_axes=1,
+        out_axes=-1,
     )
-    n = sources.shape[1]
-    if cfg.disable_automasking:
-        reproj, identity = pe(warped)[..., 0, :], None
-    else:  # one PE pass over [warped…, unwarped…]
-        both = pe(jnp.concatenate([warped, sources], axis=1))[..., 0, :]
-        reproj, identity = both[..., :n], both[..., n:]
+    reproj = pe(warped)[..., 0, :]
+    # the unwarped sources' errors hold no parameter: no backward pass runs through them
+    identity = None if cfg.disable_automasking else jax.lax.stop_gradient(pe(sources)[..., 0, :])
     min_error, automask, _ = min_reprojection(
         reproj, identity, key, cfg.avg_reprojection, automask_on
     )
