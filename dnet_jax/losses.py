@@ -127,9 +127,7 @@ def ssim(x, y, y_means=None):
     return jnp.clip((1.0 - num / den) / 2.0, 0.0, 1.0)
 
 
-def photometric_error(
-    pred, target, no_ssim: bool = False, alpha: float = 0.85, target_means=None
-):
+def photometric_error(pred, target, no_ssim: bool = False, alpha: float = 0.85, target_means=None):
     """Photometric error ``PE = α·mean_c (1 − SSIM)/2 + (1 − α)·mean_c |pred − target|`` (eq. PE).
 
     With ``no_ssim`` the error is ``mean_c |pred − target|`` alone.

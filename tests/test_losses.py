@@ -4,6 +4,7 @@ multi-scale total against closed forms."""
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -87,6 +88,31 @@ def test_ssim_matches_numpy_windowed_statistics(seed):
     x = images(rng)
     y = np.clip(x + rng.normal(0, 0.2, x.shape), 0, 1).astype(np.float32)
     np.testing.assert_allclose(np.asarray(_ssim(x, y)), ssim_np(x, y), atol=2e-5)
+
+
+def test_ssim_gradient_with_shared_target_means_matches_numpy_differences():
+    """∂/∂x Σ g·SSIM(x, y) with the target's local means pooled apart (and shared, as the loss
+    does for every source) equals central differences of the float64 numpy SSIM."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0.3, 0.7, (1, 5, 6, 2))
+    y = np.clip(x + rng.normal(0, 0.1, x.shape), 0.05, 0.95)
+    g = rng.normal(size=x.shape)
+    means = L.local_means(jnp.asarray(y, jnp.float32))
+    got = jax.grad(lambda a: jnp.sum(L.ssim(a, jnp.asarray(y, jnp.float32), means) * g))(
+        jnp.asarray(x, jnp.float32)
+    )
+    want = np.zeros_like(x)
+    eps = 1e-6
+    for i in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[i] = eps
+        want[i] = (np.sum(ssim_np(x + e, y) * g) - np.sum(ssim_np(x - e, y) * g)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-3 * np.abs(want).max())
+    np.testing.assert_allclose(
+        np.asarray(L.ssim(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), means)),
+        ssim_np(x, y),
+        atol=2e-5,
+    )
 
 
 @pytest.mark.parametrize("h,w", [(2, 3), (3, 4), (4, 5), (5, 2), (9, 13)])
