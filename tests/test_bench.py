@@ -155,6 +155,11 @@ def test_peer_ratios_are_measured_against_the_peer():
         "dgc_375x1242_speedup": 140.0,
         "train_step_speedup": 0.75,  # 0.9 against 1.2 samples/s: slower
     }
+    res["peer_after"] = {"train_step": {"samples_per_s": 0.6}}  # the peer slowed by load
+    ratios = peer_ratios(res)
+    assert ratios["train_step_speedup"] == 1.0  # against the mean rate, (1.2 + 0.6) / 2
+    assert ratios["train_step_speedup_vs_peer_before"] == 0.75
+    assert ratios["train_step_speedup_vs_peer_after"] == 1.5
 
 
 @pytest.mark.parametrize("python", ["/nonexistent/python", sys.executable])
@@ -171,22 +176,32 @@ def test_peer_that_cannot_run_is_one_line(python, tmp_path):
 
 def test_peer_measured_in_the_same_run(tmp_path):
     """``bench --peer`` with a real torch interpreter (``DNET_JAX_PEER_PYTHON``), at CI sizes:
-    the peer's DGC figures come first in the same JSON, and each ratio is the peer's time over
-    ours, recomputed here."""
+    the peer's DGC and train figures come first in the same JSON, its train step again after
+    ours, and each ratio is the peer's time over ours, recomputed here."""
     python = os.environ.get("DNET_JAX_PEER_PYTHON", "")
     if not python:
         pytest.skip(
             "no torch interpreter given (set DNET_JAX_PEER_PYTHON to a torch venv's python)"
         )
-    r = run_bench(tmp_path, "--quick", "--only", "dgc", "--peer", python)
+    r = run_bench(tmp_path, "--quick", "--only", "dgc", "train", "--peer", python)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
-    assert list(res).index("peer") < list(res).index("dgc")
+    keys = list(res)
+    assert keys.index("peer") < keys.index("dgc") < keys.index("train_step")
+    assert keys.index("train_step") < keys.index("peer_after")  # the peer's step brackets ours
     ratios = res["peer_ratios"]
-    assert ratios and all(k.startswith("dgc_") for k in ratios)
+    assert {k for k in ratios if not k.startswith("dgc_")} == {
+        "train_step_speedup",
+        "train_step_speedup_vs_peer_before",
+        "train_step_speedup_vs_peer_after",
+    }
     for size, mine in res["dgc"].items():
         theirs = res["peer"]["dgc"][size]["median_ms"]
         assert ratios[f"dgc_{size}_speedup"] == pytest.approx(theirs / mine["median_ms"], rel=0.01)
+    ours = res["train_step"]["runs"]["dgc_loss_weight=0"]["samples_per_s"]
+    before = res["peer"]["train_step"]["samples_per_s"]
+    after = res["peer_after"]["train_step"]["samples_per_s"]
+    assert ratios["train_step_speedup"] == pytest.approx(2 * ours / (before + after), rel=0.01)
 
 
 def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):

@@ -101,6 +101,8 @@ def run(args) -> dict:
             tuple(p["dgc_loss_weights"]),
             args.precision,
         )
+        if args.peer:  # the peer's step again, so that the ratio brackets the load's drift
+            res["peer_after"] = {"train_step": run_peer(args.peer, p, {"train"})["train_step"]}
     if "pipeline" in sections:
         ds = pipeline_dataset(*p["train_hw"], args.cache, frames=p["pipeline_frames"])
         tb = tb or TrainBench(*p["train_hw"], p["train_batch"], 0.0, args.precision)
