@@ -59,25 +59,22 @@ def _bn(train: bool, name: str) -> nn.BatchNorm:
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
-def _pool_taps(x: jnp.ndarray):
-    """The nine strided slices of x padded by −∞ that torch's MaxPool2d(3, 2, padding=1) takes the
-    maximum of: ``[((u, v), x_pad[:, u::2, v::2])]`` (each (B, ⌈H/2⌉, ⌈W/2⌉, C)), and x_pad's shape."""
-    b, h, w, c = x.shape
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
-    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
-    taps = [
-        ((u, v), xp[:, u : u + 2 * ho - 1 : 2, v : v + 2 * wo - 1 : 2, :])
-        for u in range(3)
-        for v in range(3)
-    ]
-    return taps, xp.shape
+# The window offsets (u, v) of MaxPool2d(3, 2, padding=1), in torch's scan order.
+_POOL_TAPS = tuple((u, v) for u in range(3) for v in range(3))
 
 
 def _pool_forward(x: jnp.ndarray):
-    """y = max over the taps, and t* = the first tap that attains it (int8, scan order u, v)."""
-    taps, _ = _pool_taps(x)
-    y, t_star = taps[0][1], jnp.zeros(taps[0][1].shape, jnp.int8)
-    for t, (_, s) in enumerate(taps[1:], 1):
+    """y = max over the nine strided slices x_pad[:, u::2, v::2] of x padded by −∞, and t* = the
+    first tap (index into ``_POOL_TAPS``, int8) that attains it; each (B, ⌈H/2⌉, ⌈W/2⌉, C)."""
+    _, h, w, _ = x.shape
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    y = t_star = None
+    for t, (u, v) in enumerate(_POOL_TAPS):
+        s = xp[:, u : u + 2 * ho - 1 : 2, v : v + 2 * wo - 1 : 2, :]
+        if y is None:
+            y, t_star = s, jnp.zeros(s.shape, jnp.int8)
+            continue
         larger = s > y
         y = jnp.where(larger, s, y)
         t_star = jnp.where(larger, jnp.int8(t), t_star)
@@ -105,18 +102,17 @@ def _max_pool_fwd(x):
 
 
 def _max_pool_bwd(res, y_bar):
-    t_star, shape = res
-    taps, (_, hp, wp, _) = _pool_taps(jnp.zeros(shape, y_bar.dtype))
+    t_star, (_, h, w, _) = res
     _, ho, wo, _ = y_bar.shape
     zero = jnp.zeros((), y_bar.dtype)
     x_bar = None
-    for t, ((u, v), _) in enumerate(taps):
+    for t, (u, v) in enumerate(_POOL_TAPS):
         routed = jnp.where(t_star == t, y_bar, zero)
-        # place ȳ[i, j] at x_pad[2i+u, 2j+v]: low pad u, interior 1, high pad to x_pad's size
+        # place ȳ[i, j] at x_pad[2i+u, 2j+v]: low pad u, interior 1, high pad to x_pad's (h+2, w+2)
         placed = jax.lax.pad(
             routed,
             zero,
-            ((0, 0, 0), (u, hp - u - 2 * ho + 1, 1), (v, wp - v - 2 * wo + 1, 1), (0, 0, 0)),
+            ((0, 0, 0), (u, h + 3 - u - 2 * ho, 1), (v, w + 3 - v - 2 * wo, 1), (0, 0, 0)),
         )
         x_bar = placed if x_bar is None else x_bar + placed
     return (x_bar[:, 1:-1, 1:-1, :],)
