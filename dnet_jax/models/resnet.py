@@ -16,6 +16,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from dnet_jax.models.batch_norm import BatchNorm
 from dnet_jax.models.torch_init import resnet_conv_kernel
 
 __all__ = ["ResnetEncoder", "num_ch_enc", "max_pool_3x3_s2", "BLOCKS", "BOTTLENECK"]
@@ -55,8 +56,8 @@ def conv_kxk(features: int, k: int, stride: int = 1, name: str | None = None, **
                    name=name, **init)  # fmt: skip
 
 
-def _bn(train: bool, name: str) -> nn.BatchNorm:
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+def _bn(train: bool, name: str) -> BatchNorm:
+    return BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
 # The window offsets (u, v) of MaxPool2d(3, 2, padding=1), in torch's scan order.
