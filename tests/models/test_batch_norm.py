@@ -116,7 +116,11 @@ def test_gradients_equal_autodiff_of_flax_batch_norm(x, dtype):
     np.testing.assert_array_equal(y, y_ref)
     np.testing.assert_array_equal(upd["batch_stats"]["var"], upd_ref["batch_stats"]["var"])
     tol = 1e-5 if dtype == jnp.float32 else 2e-2
-    for ours, theirs in [(gx, gx_ref), (gp["scale"], gp_ref["scale"]), (gp["bias"], gp_ref["bias"])]:
+    for ours, theirs in [
+        (gx, gx_ref),
+        (gp["scale"], gp_ref["scale"]),
+        (gp["bias"], gp_ref["bias"]),
+    ]:
         ours, theirs = np.asarray(ours, np.float32), np.asarray(theirs, np.float32)
         np.testing.assert_allclose(ours, theirs, rtol=tol, atol=tol * np.abs(theirs).max())
 
