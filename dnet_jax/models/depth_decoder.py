@@ -12,9 +12,11 @@ Flax names ``upconv_{i}_{j}``, ``dispconv_{s}``, ``dcpconv_{s}``. See docs/model
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -31,6 +33,7 @@ __all__ = [
     "reflect_conv3x3",
     "upsampled_reflect_conv3x3",
     "conv3x3_by_taps",
+    "shifted_tap_sum",
 ]
 
 NUM_CH_DEC = (16, 32, 64, 128, 256)
@@ -51,22 +54,73 @@ def _conv(x, k, padding):
     )
 
 
-def conv3x3_by_taps(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
-    """VALID 3x3 convolution as one matmul then nine shifted sums.
+def _tap_sum(x, w, taps, h: int, wd: int) -> jnp.ndarray:
+    z = jnp.einsum("bhwc,ct->bhwt", x, w)
+    out = {}
+    for t, (g, du, dv) in enumerate(taps):
+        s = z[:, du : du + h, dv : dv + wd, t]
+        out[g] = s if g not in out else out[g] + s
+    return jnp.stack([out[g] for g in sorted(out)])
 
-    z[b, i, j, (u, v, o)] = Σ_c x[b, i, j, c] k[u, v, c, o]  and  y[b, i, j, o] = Σ_{u,v} z[b, i+u, j+v, (u, v, o)];
-    (B, H+2, W+2, C) → (B, H, W, O). Same result as ``lax.conv`` but one dense (C × 9·O) matmul, which
-    XLA:CPU runs far faster than its convolution when O is tiny (the 1-channel disparity heads).
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def shifted_tap_sum(x, w, taps, h: int, wd: int) -> jnp.ndarray:
+    """Y_g[b, i, j] = Σ_{t ∈ g} z[b, i + du_t, j + dv_t, t],  z = x · w  (one dense matmul).
+
+    x (B, Hp, Wp, C), w (C, T), ``taps`` T triples (g_t, du_t, dv_t) → Y (G, B, h, wd). A
+    convolution with one output channel, as nine (or, per output phase, four) shifted taps of a
+    C × T matmul: XLA:CPU runs this far faster than its convolution when the output is 1 channel.
+
+    Backward, with Z̄_t = ȳ_{g_t} shifted to (du_t, dv_t) in an (Hp, Wp) frame of zeros, (T,B,Hp,Wp):
+
+        w̄[c, t] = Σ_{b,p} Z̄_t[b, p] · x[b, p, c]   (one matmul, Z̄ read in its own layout)
+        x̄[b, p, c] = Σ_t Z̄_t[b, p] · w[c, t]      (one elementwise pass)
+
+    Autodiff of the forward instead transposes z̄ for the matmul, a strided copy of T·B·Hp·Wp.
+    """
+    return _tap_sum(x, w, taps, h, wd)
+
+
+def _tap_sum_fwd(x, w, taps, h, wd):
+    return _tap_sum(x, w, taps, h, wd), (x, w)
+
+
+def _tap_sum_bwd(taps, h, wd, res, y_bar):
+    x, w = res
+    _, hp, wp, _ = x.shape
+    y_bar = jax.lax.optimization_barrier(y_bar)  # read by T pads: one buffer (see cotangent.py)
+    z_bar = jnp.stack(
+        [jnp.pad(y_bar[g], ((0, 0), (du, hp - h - du), (dv, wp - wd - dv))) for g, du, dv in taps]
+    )
+    w_bar = jnp.einsum("tbhw,bhwc->ct", z_bar, x)
+    x_bar = sum(z_bar[t][..., None] * w[:, t] for t in range(len(taps)))
+    return x_bar.astype(x.dtype), w_bar.astype(w.dtype)
+
+
+shifted_tap_sum.defvjp(_tap_sum_fwd, _tap_sum_bwd)
+
+_TAPS_3X3 = tuple((0, u, v) for u in range(3) for v in range(3))
+# (a, p, c, q) → output phase 2a + c, offset (a + p, c + q); order of _phase_kernels' flattening
+_TAPS_PHASE = tuple(
+    (2 * a + c, a + p, c + q)
+    for a in range(2)
+    for p in range(2)
+    for c in range(2)
+    for q in range(2)
+)
+
+
+def conv3x3_by_taps(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
+    """VALID 3x3 convolution to one channel as :func:`shifted_tap_sum` over the nine taps:
+
+    y[b, i, j] = Σ_{u,v} z[b, i+u, j+v, (u, v)],  z[b, i, j, (u, v)] = Σ_c x[b, i, j, c] k[u, v, c];
+    (B, H+2, W+2, C), (3, 3, C, 1) → (B, H, W, 1). Same result as ``lax.conv``.
     """
     b, hp, wp, c = x.shape
-    o = kernel.shape[-1]
-    z = jnp.einsum("bhwc,cn->bhwn", x, kernel.transpose(2, 0, 1, 3).reshape(c, 9 * o))
-    z = z.reshape(b, hp, wp, 3, 3, o)
-    h, w = hp - 2, wp - 2
-    # the cotangent feeds nine shifted pads in the backward pass: read it once (see cotangent.py)
-    return materialize_cotangent(
-        sum(z[:, u : u + h, v : v + w, u, v, :] for u in range(3) for v in range(3))
-    )
+    if kernel.shape[-1] != 1:
+        raise ValueError(f"conv3x3_by_taps has one output channel, got kernel {kernel.shape}")
+    w = kernel.transpose(2, 0, 1, 3).reshape(c, 9)
+    return shifted_tap_sum(x, w, _TAPS_3X3, hp - 2, wp - 2)[0][..., None]
 
 
 def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
@@ -115,20 +169,11 @@ def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
     o = k.shape[-1]
     kp = _phase_kernels(k)  # (2,2,2,2,C,O)
     xe = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
-    if o == 1:  # taps form (see conv3x3_by_taps)
-        zt = jnp.einsum("bhwi,in->bhwn", xe, jnp.moveaxis(kp, 4, 0).reshape(c, 16 * o))
-        zt = zt.reshape(b, h + 2, w + 2, 2, 2, 2, 2, o)
-        rows = [
-            [
-                sum(
-                    zt[:, a + p : a + p + h, cc + q : cc + q + w, a, p, cc, q]
-                    for p in range(2)
-                    for q in range(2)
-                )
-                for cc in range(2)
-            ]
-            for a in range(2)
-        ]
+    if o == 1:  # taps form (see shifted_tap_sum): phases Y_{2a+c} = y[2i+a, 2j+c]
+        w16 = jnp.moveaxis(kp, 4, 0).reshape(c, 16)
+        y = shifted_tap_sum(xe, w16, _TAPS_PHASE, h, w)  # (4, B, H, W)
+        y = y.reshape(2, 2, b, h, w).transpose(2, 3, 0, 4, 1)  # (B, H, 2, W, 2)
+        return y.reshape(b, 2 * h, 2 * w, 1)
     elif h * w >= 1024:  # one convolution with the four phase kernels side by side, then slice
         k4 = jnp.concatenate(
             [kp[a, :, cc] for a in range(2) for cc in range(2)], axis=-1

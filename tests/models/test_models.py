@@ -276,6 +276,33 @@ def test_polyphase_upsampled_conv_matches_direct(shape, out):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("upsampled", [False, True])
+def test_one_channel_tap_convs_have_the_direct_convolutions_gradient(upsampled):
+    """The 1-channel heads' written-out backward (``shifted_tap_sum``) against autodiff of
+    lax.conv over reflect_pad(x) (and of x repeated ×2 first, for the upsampled form)."""
+    from dnet_jax.models.depth_decoder import reflect_conv3x3, upsampled_reflect_conv3x3
+
+    rng = np.random.default_rng(11 + upsampled)
+    x = jnp.asarray(rng.normal(size=(2, 5, 7, 3)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 3, 1)), jnp.float32)
+
+    def direct(x, k):
+        if upsampled:
+            x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+        xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
+        return jax.lax.conv_general_dilated(
+            xp, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+
+    fn = upsampled_reflect_conv3x3 if upsampled else reflect_conv3x3
+    y, vjp = jax.vjp(fn, x, k)
+    y_ref, vjp_ref = jax.vjp(direct, x, k)
+    g = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
+    for got, want in zip(jax.jit(vjp)(g), vjp_ref(g)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * float(jnp.abs(want).max()))
+
+
 def test_max_pool_matches_numpy():
     from dnet_jax.models.resnet import max_pool_3x3_s2
 
