@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -155,11 +156,36 @@ def test_peer_ratios_are_measured_against_the_peer():
         "dgc_375x1242_speedup": 140.0,
         "train_step_speedup": 0.75,  # 0.9 against 1.2 samples/s: slower
     }
-    res["peer_after"] = {"train_step": {"samples_per_s": 0.6}}  # the peer slowed by load
+    res["train_alternated"] = {"speedup_median": 1.1}  # the steps alternated, round by round
     ratios = peer_ratios(res)
-    assert ratios["train_step_speedup"] == 1.0  # against the mean rate, (1.2 + 0.6) / 2
-    assert ratios["train_step_speedup_vs_peer_before"] == 0.75
-    assert ratios["train_step_speedup_vs_peer_after"] == 1.5
+    assert ratios["train_step_speedup"] == 1.1
+    assert ratios["train_step_speedup_first"] == 0.75
+
+
+class _FakeBench:
+    """A ``TrainBench`` stand-in whose step takes the next of the given durations."""
+
+    def __init__(self, seconds):
+        self.seconds = iter(seconds)
+
+    def step(self, gb):
+        time.sleep(next(self.seconds))
+        return jnp.zeros(())
+
+
+def test_alternated_rounds_take_each_rounds_ratio_then_the_median():
+    """Each round: the peer once, then warm-up + 2 of our steps; the load 'drifts' between
+    rounds (both sides slower in round 2), which the per-round ratio cancels."""
+    from dnet_jax.benchmarks.train_step import alternated_with_peer
+
+    ours = [0.0, 0.05, 0.05] + [0.0, 0.15, 0.15] + [0.0, 0.05, 0.05]
+    peer = iter([100.0, 300.0, 150.0])  # ms: ratios 2, 2, 3
+    rec = alternated_with_peer(_FakeBench(ours), {}, lambda: next(peer), rounds=3, repeats=2)
+    assert [r["peer_median_ms"] for r in rec["rounds"]] == [100.0, 300.0, 150.0]
+    speedups = [r["speedup"] for r in rec["rounds"]]
+    for got, want in zip(speedups, [2.0, 2.0, 3.0]):
+        assert got == pytest.approx(want, rel=0.2)  # sleep overshoots by a little
+    assert rec["speedup_median"] == sorted(speedups)[1]
 
 
 @pytest.mark.parametrize("python", ["/nonexistent/python", sys.executable])
@@ -176,8 +202,8 @@ def test_peer_that_cannot_run_is_one_line(python, tmp_path):
 
 def test_peer_measured_in_the_same_run(tmp_path):
     """``bench --peer`` with a real torch interpreter (``DNET_JAX_PEER_PYTHON``), at CI sizes:
-    the peer's DGC and train figures come first in the same JSON, its train step again after
-    ours, and each ratio is the peer's time over ours, recomputed here."""
+    the peer's DGC and train figures come first in the same JSON, then the two train steps
+    alternated, and each ratio is the peer's time over ours, recomputed here."""
     python = os.environ.get("DNET_JAX_PEER_PYTHON", "")
     if not python:
         pytest.skip(
@@ -188,20 +214,24 @@ def test_peer_measured_in_the_same_run(tmp_path):
     res = json.loads(r.stdout)
     keys = list(res)
     assert keys.index("peer") < keys.index("dgc") < keys.index("train_step")
-    assert keys.index("train_step") < keys.index("peer_after")  # the peer's step brackets ours
+    assert keys.index("train_step") < keys.index("train_alternated")
     ratios = res["peer_ratios"]
     assert {k for k in ratios if not k.startswith("dgc_")} == {
         "train_step_speedup",
-        "train_step_speedup_vs_peer_before",
-        "train_step_speedup_vs_peer_after",
+        "train_step_speedup_first",
     }
     for size, mine in res["dgc"].items():
         theirs = res["peer"]["dgc"][size]["median_ms"]
         assert ratios[f"dgc_{size}_speedup"] == pytest.approx(theirs / mine["median_ms"], rel=0.01)
     ours = res["train_step"]["runs"]["dgc_loss_weight=0"]["samples_per_s"]
-    before = res["peer"]["train_step"]["samples_per_s"]
-    after = res["peer_after"]["train_step"]["samples_per_s"]
-    assert ratios["train_step_speedup"] == pytest.approx(2 * ours / (before + after), rel=0.01)
+    first = res["peer"]["train_step"]["samples_per_s"]
+    assert ratios["train_step_speedup_first"] == pytest.approx(ours / first, rel=0.01)
+    rounds = res["train_alternated"]["rounds"]
+    assert len(rounds) == res["config"]["train_rounds"]
+    each = sorted(r["peer_median_ms"] / r["median_ms"] for r in rounds)
+    assert ratios["train_step_speedup"] == pytest.approx(
+        (each[(len(each) - 1) // 2] + each[len(each) // 2]) / 2, rel=0.01
+    )
 
 
 def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):

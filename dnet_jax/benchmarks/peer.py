@@ -70,9 +70,10 @@ def run_peer(python: str, p: dict, sections: set, timeout_s: float = 3600.0) -> 
 def peer_ratios(res: dict) -> dict:
     """dnet_jax against the peer, measured in this run: > 1 means dnet_jax is faster.
 
-    The train step is timed for minutes, long enough for this machine's load to drift; the peer's
-    step is measured before and after dnet_jax's (``peer_after``), and the ratio is taken against
-    the mean of its two rates (each side's ratio is given too)."""
+    The train step is timed for minutes, long enough for this machine's load to drift. Where the
+    two steps were alternated (``train_alternated``), ``train_step_speedup`` is the median of the
+    rounds' ratios and ``train_step_speedup_first`` the ratio of the first, separate measurements
+    (the peer's at the start of the run); otherwise it is the latter."""
     peer, out = res["peer"], {}
     prec = res["config"]["precision"]
     for b, rec in res.get("depth_inference", {}).get("batches", {}).items():
@@ -84,13 +85,12 @@ def peer_ratios(res: dict) -> dict:
             out[f"dgc_{size}_speedup"] = round(peer["dgc"][size]["median_ms"] / rec["median_ms"], 2)
     runs = res.get("train_step", {}).get("runs", {})
     if "dgc_loss_weight=0" in runs and "train_step" in peer:
-        ours = runs["dgc_loss_weight=0"]["samples_per_s"]
-        before = peer["train_step"]["samples_per_s"]
-        after = res.get("peer_after", {}).get("train_step", {}).get("samples_per_s")
-        if after is None:
-            out["train_step_speedup"] = round(ours / before, 3)
-        else:  # the peer bracketing dnet_jax's step: against the mean of its two rates
-            out["train_step_speedup"] = round(ours / ((before + after) / 2), 3)
-            out["train_step_speedup_vs_peer_before"] = round(ours / before, 3)
-            out["train_step_speedup_vs_peer_after"] = round(ours / after, 3)
+        first = round(
+            runs["dgc_loss_weight=0"]["samples_per_s"] / peer["train_step"]["samples_per_s"], 3
+        )
+        if "train_alternated" in res:
+            out["train_step_speedup"] = res["train_alternated"]["speedup_median"]
+            out["train_step_speedup_first"] = first
+        else:
+            out["train_step_speedup"] = first
     return out

@@ -19,7 +19,12 @@ from dnet_jax.benchmarks.layout import layout_comparison, loss_path_census
 from dnet_jax.benchmarks.machine import load_average, machine_info, matmul_peak
 from dnet_jax.benchmarks.peer import PeerError, peer_ratios, run_peer
 from dnet_jax.benchmarks.predict_video import predict_throughput
-from dnet_jax.benchmarks.train_step import TrainBench, train_step_bench
+from dnet_jax.benchmarks.train_step import (
+    TrainBench,
+    alternated_with_peer,
+    synthetic_batch,
+    train_step_bench,
+)
 
 SECTIONS = ("matmul", "inference", "layout", "dgc", "predict", "train", "pipeline")
 PEER_MEASURES = {"inference", "dgc", "train"}
@@ -55,6 +60,7 @@ def plan(args) -> dict:
         "train_hw": (96, 320) if q else (192, 640),
         "train_batch": args.train_batch or (12 if gpu else (2 if q else 4)),
         "train_repeats": 3 if q else 8,
+        "train_rounds": 2 if q else 3,
         "dgc_loss_weights": [0.0] + ([args.dgc_loss_weight] if args.dgc_loss_weight else []),
         "loss_census_hw": (64, 192) if q else (192, 640),
         "pipeline_workers": args.workers or os.cpu_count() or 1,
@@ -101,8 +107,14 @@ def run(args) -> dict:
             tuple(p["dgc_loss_weights"]),
             args.precision,
         )
-        if args.peer:  # the peer's step again, so that the ratio brackets the load's drift
-            res["peer_after"] = {"train_step": run_peer(args.peer, p, {"train"})["train_step"]}
+        if args.peer:  # the two steps alternated, round by round, under the same load
+            res["train_alternated"] = alternated_with_peer(
+                tb,
+                tb.shard(synthetic_batch(p["train_batch"], *p["train_hw"])),
+                lambda: run_peer(args.peer, p, {"train"})["train_step"]["median_ms"],
+                p["train_rounds"],
+                p["train_repeats"],
+            )
     if "pipeline" in sections:
         ds = pipeline_dataset(*p["train_hw"], args.cache, frames=p["pipeline_frames"])
         tb = tb or TrainBench(*p["train_hw"], p["train_batch"], 0.0, args.precision)

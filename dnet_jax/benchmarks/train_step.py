@@ -3,6 +3,8 @@ cached batch, with and without the DGC loss, and the compiled memory analysis of
 
 from __future__ import annotations
 
+import statistics
+
 import cv2
 import jax
 import numpy as np
@@ -120,3 +122,31 @@ def train_step_bench(
             out["hlo_train_step"] = hlo_census(tb.compiled.as_text())
             first = tb
     return out, first
+
+
+def alternated_with_peer(bench: TrainBench, gb: dict, peer_step, rounds: int, repeats: int) -> dict:
+    """dnet_jax's compiled step and the peer's, alternated round by round on the same load.
+
+    Each round times ``peer_step()`` (the peer's median ms over its own repeats, in its own
+    process) and then ``repeats`` steps of ``bench`` on ``gb``. Per round the speedup is the
+    peer's median over ours (> 1: dnet_jax faster); ``speedup_median`` is their median. On a
+    shared machine the load drifts over minutes, so figures taken at different times can differ
+    by more than the effect measured; alternating puts both sides in every stretch of it.
+    """
+    out = []
+    for _ in range(rounds):
+        theirs = float(peer_step())
+        ours = timed(lambda: bench.step(gb), repeats, warmup=1)
+        out.append(
+            {
+                "peer_median_ms": round(theirs, 3),
+                "median_ms": ours["median_ms"],
+                "cpu_ms": ours["cpu_ms"],
+                "speedup": round(theirs / ours["median_ms"], 3),
+            }
+        )
+    return {
+        "rounds": out,
+        "repeats": repeats,
+        "speedup_median": round(statistics.median(r["speedup"] for r in out), 3),
+    }
