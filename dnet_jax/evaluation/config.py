@@ -225,4 +225,9 @@ def check_pose_config(cfg: PoseEvalConfig) -> None:
 def run_command(prog: str, run: Callable[[Any], Any], cfg: SplitConfig) -> int:
     """``run(cfg)``: exit status 0, or 2 with a bad input (ValueError, OSError: EvalError and the
     data modules' one-line errors) said in one line ``<prog>: error: …`` on stderr."""
-    return run_or_exit_2(lambda: run(cfg) and 0, prog=prog)  # the run's result is not a status
+
+    def status() -> int:
+        run(cfg)  # its result (the metrics) is not an exit status
+        return 0
+
+    return run_or_exit_2(status, prog=prog)
