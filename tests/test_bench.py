@@ -86,12 +86,12 @@ def test_road_depth_puts_the_ground_165m_below():
     assert y.size and np.allclose(y, 1.65, rtol=0.03)
 
 
-def run_bench(tmp_path, *args):
+def run_bench(tmp_path, *args, **env):
     """``python -m dnet_jax.bench ARGS`` in a subprocess with its own compile cache."""
     return subprocess.run(
         [sys.executable, "-m", "dnet_jax.bench", *args],
         cwd=REPO,
-        env=env_with_cache(tmp_path / "xla"),
+        env=env_with_cache(tmp_path / "xla", **env),
         capture_output=True,
         text=True,
         timeout=600,
@@ -99,10 +99,11 @@ def run_bench(tmp_path, *args):
 
 
 def test_cli_quick_dgc_prints_one_json_object(tmp_path):
-    r = run_bench(tmp_path, "--quick", "--only", "dgc")
+    r = run_bench(tmp_path, "--quick", "--only", "dgc", MALLOC_ARENA_MAX="2")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
     assert res["machine"]["jax"] == jax.__version__ and res["machine"]["device_kind"]
+    assert res["machine"]["allocator_env"]["MALLOC_ARENA_MAX"] == "2"
     assert res["config"]["quick"] is True
     for size in ("375x1242", "192x640"):
         for key in ("dgc", "dgc_robust"):

@@ -29,8 +29,22 @@ def load_average() -> list[float]:
     return [round(v, 2) for v in os.getloadavg()]
 
 
+def allocator_env(environ=None) -> dict:
+    """The environment variables that change the host allocator (glibc's ``MALLOC_*``,
+    ``GLIBC_TUNABLES``, ``LD_PRELOAD``) as ``environ`` (default ``os.environ``) has them. They
+    move the train step's time on CPU (see the README's speed section), and the peer's
+    subprocess inherits them."""
+    environ = os.environ if environ is None else environ
+    return {
+        k: v
+        for k, v in sorted(environ.items())
+        if k.startswith("MALLOC_") or k in ("GLIBC_TUNABLES", "LD_PRELOAD")
+    }
+
+
 def machine_info() -> dict:
-    """Backend, device kind and count, jax version, CPU model, cores, XLA_FLAGS, load average."""
+    """Backend, device kind and count, jax version, CPU model, cores, XLA_FLAGS, the host
+    allocator's variables as set (``allocator_env``), load average."""
     d = jax.devices()[0]
     return {
         "backend": jax.default_backend(),
@@ -40,6 +54,7 @@ def machine_info() -> dict:
         "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "allocator_env": allocator_env(),
         "load_average_before": load_average(),
     }
 
