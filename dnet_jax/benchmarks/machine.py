@@ -29,15 +29,13 @@ def load_average() -> list[float]:
     return [round(v, 2) for v in os.getloadavg()]
 
 
-def allocator_env(environ=None) -> dict:
+def allocator_env() -> dict:
     """The environment variables that change the host allocator (glibc's ``MALLOC_*``,
-    ``GLIBC_TUNABLES``, ``LD_PRELOAD``) as ``environ`` (default ``os.environ``) has them. They
-    move the train step's time on CPU (see the README's speed section), and the peer's
-    subprocess inherits them."""
-    environ = os.environ if environ is None else environ
+    ``GLIBC_TUNABLES``, ``LD_PRELOAD``) as set. They move the train step's time on CPU (see the
+    README's speed section), and the peer's subprocess inherits them."""
     return {
         k: v
-        for k, v in sorted(environ.items())
+        for k, v in sorted(os.environ.items())
         if k.startswith("MALLOC_") or k in ("GLIBC_TUNABLES", "LD_PRELOAD")
     }
 
