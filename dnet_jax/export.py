@@ -2,10 +2,13 @@
 
     python -m dnet_jax.export --load_weights_folder W --out model.stablehlo \\
         [--height 192 --width 640] [--dgc_method robust] [--platforms cpu,cuda] [--batch 0]
+        [--relative_only | --learned_metric]
 
 The artefact (:mod:`dnet_jax.inference.exported`) holds the network, disp → depth, DGC and the metric
 depth: ``load_exported(open(F, "rb").read())(images, K, cam_height)``. ``--batch 0`` (the
-default) exports a symbolic batch dimension; ``--relative_only`` exports images → (disp, D_rel).
+default) exports a symbolic batch dimension; ``--relative_only`` exports images → (disp, D_rel);
+``--learned_metric`` exports images → (disp, D_rel, s · D_rel) with the weights' learned metric
+scale s (no K or camera height needed).
 """
 
 from __future__ import annotations
@@ -35,6 +38,11 @@ def _parser():
     p.add_argument("--max_depth", type=float, default=100.0)
     p.add_argument("--platforms", default="cpu,cuda", help="comma-separated: cpu, cuda, rocm, tpu")
     p.add_argument("--relative_only", action="store_true", help="images -> (disp, D_rel) only")
+    p.add_argument(
+        "--learned_metric",
+        action="store_true",
+        help="images -> (disp, D_rel, s*D_rel) with the weights' learned metric scale s",
+    )
     return p
 
 
@@ -46,6 +54,8 @@ def main(argv=None) -> int:
 def _export(args) -> None:
     if args.batch < 0:
         raise ValueError(f"--batch {args.batch} must be >= 0 (0: symbolic)")
+    if args.relative_only and args.learned_metric:
+        raise ValueError("--relative_only and --learned_metric are exclusive: choose one")
     weights = load_weights_checked(args.load_weights_folder)
     meta = weights.get("meta", {})
     height = args.height or meta.get("height") or 192
@@ -57,18 +67,27 @@ def _export(args) -> None:
         s_max_deg=args.s_max_deg,
         dgc_method=args.dgc_method,
     )
+    if args.learned_metric and predictor.metric_scale is None:
+        raise ValueError(
+            f"--learned_metric: {args.load_weights_folder} has no learned metric scale "
+            "(train with --dgc_loss_target scale)"
+        )
     blob = export_predictor(
         predictor,
         args.batch or None,
         height,
         width,
-        metric=not args.relative_only,
+        metric=not (args.relative_only or args.learned_metric),
+        learned_metric=args.learned_metric,
         platforms=[s.strip() for s in args.platforms.split(",") if s.strip()],
     )
     out = Path(args.out).expanduser()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(blob)
-    kind = "relative" if args.relative_only else f"metric ({args.dgc_method} DGC)"
+    if args.learned_metric:
+        kind = f"metric (learned scale {predictor.metric_scale:.4g})"
+    else:
+        kind = "relative" if args.relative_only else f"metric ({args.dgc_method} DGC)"
     print(f"wrote {out} ({len(blob)} bytes): {kind}, {height}x{width}, platforms {args.platforms}")
 
 

@@ -151,6 +151,7 @@ class PoseEvalConfig(SplitConfig):
     batch_size: int = 8
     dgc_min_ground_ratio: float = 0.0103
     dgc: bool = False
+    no_metric_scale: bool = False
     track_length: int = TRACK_LENGTH
 
     HELP: ClassVar[dict[str, str]] = {
@@ -171,6 +172,8 @@ class PoseEvalConfig(SplitConfig):
         "dgc_intrinsics": "new: K for DGC: 'average' (Monodepth2's) or 'calib' (the sequence's "
         "calibration)",
         "dgc_min_ground_ratio": "new: frames under this ground ratio take the median DGC scale",
+        "no_metric_scale": "new: without --dgc, do not report the metric ATE of the model's "
+        "learned metric scale",
         "track_length": "new: snippet length in frames (Monodepth2: 5)",
         "out_dir": "new: folder for poses.npy and pose_metrics.json",
         "quiet": "new: print only the result lines",

@@ -107,10 +107,17 @@ def evaluate_pose(cfg: PoseEvalConfig, log: Callable[[str], None] | None = None)
     )
     runs = consecutive_runs(pairs)
     scales, dgc_summary = _dgc_summary(dgc_out) if dgc_out is not None else (None, None)
+    source = "dgc" if scales is not None else None
+    learned = weights["meta"].get("metric_scale")
+    if scales is None and learned and not cfg.no_metric_scale:
+        log(f"   Metric ATE with the model's learned metric scale {learned:.4g}")
+        scales, source = np.full(len(pairs), float(learned)), "learned"
     result = evaluate_trajectory(pred_local, gt_local, runs, scales, cfg.track_length)
     result.update(
         num_pairs=len(pairs),
         num_runs=len(runs),
+        metric_scale_source=source,
+        learned_metric_scale=learned,
         dgc=dgc_summary,
         eval_split=cfg.eval_split,
         settings=dict(

@@ -97,13 +97,15 @@ def write_pose_results(result: dict, poses: np.ndarray, out_dir: Path) -> tuple[
 
 
 def print_pose_results(result: dict, log: Callable[[str], None] = print) -> None:
-    """Monodepth2's ``Trajectory error`` line, and the metric one when DGC scaled the poses."""
+    """Monodepth2's ``Trajectory error`` line, and the metric one when DGC or the model's learned
+    metric scale scaled the translations."""
     a = result["ate_aligned"]
     log("\n   Trajectory error: {:0.3f}, std: {:0.3f}\n".format(a["mean"], a["std"]))
     if result["ate_metric"] is not None:
         m = result["ate_metric"]
+        by = "learned" if result.get("metric_scale_source") == "learned" else "DGC"
         log(
-            "   Metric trajectory error (DGC scale, no alignment): {:0.3f}, std: {:0.3f}\n".format(
-                m["mean"], m["std"]
+            "   Metric trajectory error ({} scale, no alignment): {:0.3f}, std: {:0.3f}\n".format(
+                by, m["mean"], m["std"]
             )
         )

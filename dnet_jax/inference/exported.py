@@ -7,6 +7,8 @@
   the network, disp → depth, DGC (``Predictor.dgc_method``: paper or robust) and the metric
   depth in one call; invalid frames have ``f_t = 1`` and ``valid = False``;
 * ``metric=False``: ``images -> (disp, D_rel)``;
+* ``learned_metric=True``: ``images -> (disp, D_rel, D_abs = s · D_rel)`` with the weights'
+  learned metric scale s (``Predictor.metric_scale``, trained with ``--dgc_loss_target scale``);
 
 for the ``platforms`` given (``"cpu"``, ``"cuda"``), with a symbolic batch dimension ``b``
 unless ``batch`` fixes it. ``load_exported`` returns a callable that checks the platform and
@@ -33,10 +35,15 @@ def export_predictor(
     width: int,
     *,
     metric: bool = False,
+    learned_metric: bool = False,
     platforms: Sequence[str] = ("cpu",),
 ) -> bytes:
     """The StableHLO bytes of the function of the module docstring (``batch=None``: symbolic)."""
     check_size(height, width)
+    if learned_metric and metric:
+        raise ValueError("choose one metric depth: DGC's (metric) or the learned scale's")
+    if learned_metric and predictor.metric_scale is None:
+        raise ValueError("the weights have no learned metric scale (meta 'metric_scale')")
     bad = [p for p in platforms if p not in PLATFORMS]
     if bad or not platforms:
         raise ValueError(f"platforms must be among {PLATFORMS}, got {list(platforms)}")
@@ -56,6 +63,14 @@ def export_predictor(
             jax.ShapeDtypeStruct((b, 3, 3), jnp.float32),
             jax.ShapeDtypeStruct((b,), jnp.float32),
         )
+    elif learned_metric:
+        s = np.float32(predictor.metric_scale)
+
+        def fn(images):
+            disp, depth = predictor._relative_impl(variables, images)
+            return disp, depth, depth * s
+
+        args = (images,)
     else:
 
         def fn(images):
@@ -76,6 +91,7 @@ class ExportedPredictor:
             raise ValueError(f"not a dnet_jax export artefact ({type(e).__name__})") from None
         self.platforms = tuple(self.exported.platforms)
         self.metric = len(self.exported.in_avals) == 3
+        self.learned_metric = not self.metric and len(self.exported.out_avals) == 3
         shape = self.exported.in_avals[0].shape
         self.batch = shape[0] if isinstance(shape[0], int) else None
         self.height, self.width = int(shape[1]), int(shape[2])
@@ -97,7 +113,9 @@ class ExportedPredictor:
             raise ValueError(f"the artefact has batch {self.batch}, got {images.shape[0]} images")
         if not self.metric:
             if K is not None:
-                raise ValueError("this artefact is relative-only (exported without metric)")
+                raise ValueError(
+                    "this artefact takes images only (relative, or the learned metric scale's)"
+                )
             return (images,)
         if K is None:
             raise ValueError("this artefact gives metric depth: pass K and cam_height")
@@ -117,5 +135,5 @@ class ExportedPredictor:
 
 def load_exported(blob: bytes) -> ExportedPredictor:
     """Deserialise ``export_predictor`` output into a checked callable: ``f(images)`` for a
-    relative artefact, ``f(images, K, cam_height)`` for a metric one."""
+    relative or learned-metric artefact, ``f(images, K, cam_height)`` for a DGC-metric one."""
     return ExportedPredictor(blob)

@@ -11,9 +11,10 @@ POSE_META = {
 }
 
 
-def save_random_weights(path, with_pose: bool = False) -> dict:
+def save_random_weights(path, with_pose: bool = False, metric_scale: float | None = None) -> dict:
     """Random DepthNet(18, dcp) weights (and a two-frame separate_resnet PoseNet) for 64x192
-    saved at ``path``; returns the depth variables."""
+    saved at ``path``, with a learned ``metric_scale`` in the meta if given; returns the depth
+    variables."""
     import jax.numpy as jnp
 
     from dnet_jax.models import DepthNet, PoseNet, random_variables
@@ -27,6 +28,8 @@ def save_random_weights(path, with_pose: bool = False) -> dict:
             PoseNet("separate_resnet", 18, 2, 2), jnp.zeros((1, 64, 64, 6)), rng
         )
     meta = {"num_layers": 18, "dcp": True, "height": 64, "width": 192, "use_stereo": False}
+    if metric_scale is not None:
+        meta["metric_scale"] = metric_scale
     save_weights(
         path,
         {"depth": depth, "pose": pose, "meta": {**meta, "pose": POSE_META if with_pose else None}},

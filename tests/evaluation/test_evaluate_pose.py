@@ -209,6 +209,46 @@ def test_cli_synthetic_with_dgc(syn_and_weights, tmp_path, capsys):
     assert res["ate_aligned"]["mean"] == pytest.approx(np.mean(ates), rel=1e-4)
 
 
+def test_cli_learned_metric_scale_scales_translations(
+    syn_and_weights, random_weights_saver, tmp_path, capsys
+):
+    """Weights with a learned metric scale s: without --dgc the metric ATE is that of s·t,
+    recomputed here from the saved poses and the truth; --no_metric_scale drops it."""
+    root, _ = syn_and_weights
+    s = 2.5
+    weights = tmp_path / "w_metric"
+    random_weights_saver(weights, with_pose=True, metric_scale=s)
+    args = ["--load_weights_folder", str(weights), "--data_path", str(root)]
+    args += ["--eval_split", "synthetic", "--batch_size", "4", "--quiet"]
+    out = tmp_path / "o"
+    assert evaluate_pose.main(args + ["--out_dir", str(out)]) == 0
+    assert "Metric trajectory error (learned scale" in capsys.readouterr().out
+    res = json.loads((out / "pose_metrics.json").read_text())
+    assert res["metric_scale_source"] == "learned" and res["learned_metric_scale"] == s
+    from dnet_jax.data import synthetic
+
+    folder = (root / "splits" / "synthetic" / "test_files.txt").read_text().split()[0]
+    G = np.stack([synthetic.load_truth(root, folder, f)["pose"] for f in range(6)])
+    poses = np.load(out / "poses.npy").astype(np.float64)
+    scaled = poses.copy()
+    scaled[:, :3, 3] *= s
+    ates = [
+        _ate_numpy(_positions(T.local_poses(G)[i : i + 4]), _positions(scaled[i : i + 4]), False)
+        for i in range(5)
+    ]
+    assert res["ate_metric"]["mean"] == pytest.approx(np.mean(ates), rel=1e-4)
+    unscaled = [
+        _ate_numpy(_positions(T.local_poses(G)[i : i + 4]), _positions(poses[i : i + 4]), False)
+        for i in range(5)
+    ]
+    assert abs(np.mean(unscaled) - np.mean(ates)) > 1e-3  # the scale moved the metric ATE
+
+    out2 = tmp_path / "o2"
+    assert evaluate_pose.main(args + ["--out_dir", str(out2), "--no_metric_scale"]) == 0
+    res2 = json.loads((out2 / "pose_metrics.json").read_text())
+    assert res2["ate_metric"] is None and res2["metric_scale_source"] is None
+
+
 def test_cli_bad_input_one_line_exit_2(syn_and_weights, tmp_path):
     root, _ = syn_and_weights
     p = subprocess.run(

@@ -83,3 +83,30 @@ def test_cli_writes_an_artefact_that_loads(weights, tmp_path, capsys):
     rc = export.main(argv + ["--width", str(W), "--platforms", "vulkan"])
     err = capsys.readouterr().err
     assert rc == 2 and "platforms must be among" in err and err.count("\n") == 1
+
+
+def test_learned_metric_artefact_is_s_times_relative_depth(weights, tmp_path, capsys):
+    s = 3.25
+    learned = {**weights, "meta": {**weights["meta"], "metric_scale": s}}
+    ckpt = save_weights(tmp_path / "w", learned)
+    out = tmp_path / "m.stablehlo"
+    argv = ["--load_weights_folder", str(ckpt), "--out", str(out), "--height", str(H)]
+    assert export.main(argv + ["--width", str(W), "--platforms", "cpu", "--learned_metric"]) == 0
+    fn = dnet_jax.load_exported(out.read_bytes())
+    assert fn.learned_metric and not fn.metric and fn.batch is None
+    img = np.random.default_rng(2).random((2, H, W, 3)).astype(np.float32)
+    disp, depth, metric = (np.asarray(a) for a in fn(img))
+    ref = dnet_jax.make_predictor(weights)(img)
+    np.testing.assert_allclose(disp, np.asarray(ref["disp"]), atol=1e-5)
+    np.testing.assert_allclose(depth, np.asarray(ref["depth"]), rtol=1e-5)
+    np.testing.assert_allclose(metric, s * np.asarray(ref["depth"]), rtol=1e-5)
+    with pytest.raises(ValueError, match="images only"):
+        fn(img, intrinsics(H, W), 1.65)
+    # weights without a learned scale, and the exclusive flags: one line, exit 2
+    plain = save_weights(tmp_path / "plain", weights)
+    bad = ["--load_weights_folder", str(plain), "--out", str(out), "--learned_metric"]
+    assert export.main(bad) == 2
+    err = capsys.readouterr().err
+    assert "has no learned metric scale" in err and str(plain) in err and err.count("\n") == 1
+    assert export.main(argv + ["--learned_metric", "--relative_only"]) == 2
+    assert "exclusive" in capsys.readouterr().err
