@@ -18,6 +18,7 @@ import sys
 
 from dnet_jax.benchmarks.peer import PeerError
 from dnet_jax.benchmarks.suite import SECTIONS, run
+from dnet_jax.ops import conv
 
 
 def parser() -> argparse.ArgumentParser:
@@ -32,6 +33,12 @@ def parser() -> argparse.ArgumentParser:
         default="f32",
         choices=["f32", "bf16"],
         help="compute precision of inference and train step (bf16: GPU)",
+    )
+    ap.add_argument(
+        "--conv_backend",
+        default="xla",
+        choices=["xla", "onednn"],
+        help="convolutions by XLA or by oneDNN (CPU; pip install 'dnet_jax[onednn]')",
     )
     ap.add_argument(
         "--train_batch", type=int, default=0, help="train batch (default 4 CPU / 12 GPU; quick 2)"
@@ -76,6 +83,11 @@ def main(argv=None) -> int:
         if not ok:
             print(f"error: --{flag} {getattr(args, flag)} must be {need}", file=sys.stderr)
             return 2
+    try:
+        conv.set_backend(args.conv_backend)
+    except RuntimeError as e:
+        print(f"error: --conv_backend: {e}", file=sys.stderr)
+        return 2
     try:
         res = run(args)
     except PeerError as e:

@@ -211,6 +211,11 @@ class Config:
         "new: compute precision (bf16: bf16 compute, f32 params and loss)",
         choices=["f32", "bf16"],
     )
+    conv_backend: str = _f(
+        "xla",
+        "new: convolutions by XLA or by oneDNN (CPU, one device; pip install 'dnet_jax[onednn]')",
+        choices=["xla", "onednn"],
+    )
     # --- loading, logging, workers ------------------------------------------------------------
     load_weights_folder: str = _f("", "orbax checkpoint or folder of reference .pth files to load")
     models_to_load: tuple = _f(MODEL_PARTS, "models to load", nargs="+")

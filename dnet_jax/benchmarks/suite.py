@@ -47,6 +47,7 @@ def plan(args) -> dict:
     return {
         "quick": q,
         "precision": args.precision,
+        "conv_backend": getattr(args, "conv_backend", "xla"),
         "matmul_n": 1024 if q else 2048,
         "matmul_repeats": 5 if q else 10,
         "inference_hw": (192, 640),

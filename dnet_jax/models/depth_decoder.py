@@ -18,11 +18,11 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from dnet_jax.cotangent import materialize_cotangent
 from dnet_jax.layers import reflect_pad1
 from dnet_jax.models.torch_init import torch_conv_bias, torch_conv_kernel
+from dnet_jax.ops.conv import conv2d, get_backend
 
 __all__ = [
     "DepthDecoder",
@@ -49,9 +49,7 @@ def upsample_nearest2x(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def _conv(x, k, padding):
-    return lax.conv_general_dilated(
-        x, k, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
+    return conv2d(x, k, (1, 1), padding)
 
 
 def _tap_sum(x, w, taps, h: int, wd: int) -> jnp.ndarray:
@@ -129,12 +127,12 @@ def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
     1-channel outputs use :func:`conv3x3_by_taps`. Otherwise, for maps of 256+ pixels, the padded
     input is convolved with a further zero padding of 1 and the border of the result dropped: the same
     numbers, but XLA:CPU's fast convolution path takes it, while a VALID convolution of the pre-padded
-    copy runs several times slower there.
+    copy runs several times slower there (oneDNN takes the VALID form as it is).
     """
     b, h, w, c = x.shape
     if k.shape[-1] == 1:
         return conv3x3_by_taps(reflect_pad1(x), k)
-    if h * w >= 256:
+    if h * w >= 256 and get_backend() == "xla":
         return _conv(reflect_pad1(x), k, ((1, 1), (1, 1)))[:, 1:-1, 1:-1]
     return _conv(reflect_pad1(x), k, "VALID")
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from dnet_jax.models.batch_norm import BatchNorm
+from dnet_jax.ops.conv import conv_general_dilated
 from dnet_jax.models.torch_init import resnet_conv_kernel
 
 __all__ = ["ResnetEncoder", "num_ch_enc", "max_pool_3x3_s2", "BLOCKS", "BOTTLENECK"]
@@ -53,7 +54,7 @@ def conv_kxk(features: int, k: int, stride: int = 1, name: str | None = None, **
     init = init or dict(use_bias=False, kernel_init=resnet_conv_kernel)
     p = k // 2
     return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
-                   name=name, **init)  # fmt: skip
+                   conv_general_dilated=conv_general_dilated, name=name, **init)  # fmt: skip
 
 
 def _bn(train: bool, name: str) -> BatchNorm:

@@ -7,6 +7,7 @@ slice of each global batch; only process 0 writes checkpoints, logs and the weig
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -22,6 +23,7 @@ from dnet_jax.config import Config
 from dnet_jax.data.pipeline import Loader
 from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models.networks import Networks
+from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import Checkpointer, CheckpointError, abstract_like
 from dnet_jax.training.distributed import initialize, process_local
 from dnet_jax.training.export import export_weights, exported_step
@@ -75,9 +77,32 @@ def validation_metrics(disp0: np.ndarray, depth_gt: np.ndarray, cfg: Config) -> 
     return {f"de/{k}": v for k, v in metrics.metrics_dict(np.mean(out, axis=0)).items()}
 
 
+@contextlib.contextmanager
+def conv_backend(name: str):
+    """``--conv_backend`` for the steps traced inside; oneDNN needs one CPU device."""
+    if name == "onednn" and jax.device_count() > 1:
+        raise TrainError(
+            f"--conv_backend onednn runs on one CPU device, not on {jax.device_count()} devices"
+        )
+    old = conv.get_backend()
+    try:
+        conv.set_backend(name)
+    except RuntimeError as e:
+        raise TrainError(f"--conv_backend: {e}") from None
+    try:
+        yield
+    finally:
+        conv.set_backend(old)
+
+
 def run(cfg: Config) -> dict:
     """Train according to ``cfg``; returns a summary dict (final step, last loss, paths)."""
     initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
+    with conv_backend(cfg.conv_backend):
+        return _run(cfg)
+
+
+def _run(cfg: Config) -> dict:
     pid, nproc = jax.process_index(), jax.process_count()
     primary = pid == 0
     log_path = cfg.log_path

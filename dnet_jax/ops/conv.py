@@ -1,0 +1,166 @@
+"""The networks' 2-D convolution, by XLA (default) or by oneDNN through FFI custom calls.
+
+    y[n, i, j, o] = Σ_{p,q,c} x[n, s_h·i + p − pt, s_w·j + q − pl, c] · w[p, q, c, o]
+
+x (N, H, W, C) NHWC, w (KH, KW, C, O) HWIO, y (N, Ho, Wo, O), zero padding (pt, pb), (pl, pr).
+With the ``onednn`` backend a float32 convolution without dilation or groups is three custom
+calls, whose VJP is the pair of oneDNN backward primitives:
+
+    x̄ = conv_backward_data(ȳ, w),   w̄[p, q, c, o] = Σ_{n,i,j} x[n, s_h·i + p − pt, …, c] · ȳ[n, i, j, o]
+
+Anything else (other dtypes, dilation, groups) stays on ``lax.conv_general_dilated``. The backend
+is read when a function is traced, so set it (:func:`set_backend`, :func:`backend`) before the
+first call of a jitted function that contains convolutions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from dnet_jax.ops import onednn
+
+BACKENDS = ("xla", "onednn")
+_DN = ("NHWC", "HWIO", "NHWC")
+_state = {"backend": "xla"}
+
+
+def onednn_threads() -> int:
+    """OpenMP threads per oneDNN call (``$DNET_ONEDNN_THREADS``, default 1). XLA runs independent
+    ops on its own threads, one per core, and calls oneDNN from them."""
+    return int(os.environ.get("DNET_ONEDNN_THREADS", "1"))
+
+
+def set_backend(name: str) -> None:
+    """Selects the convolution backend for functions traced from now on; ``onednn`` must load."""
+    if name not in BACKENDS:
+        raise ValueError(f"conv backend must be one of {BACKENDS}, got {name!r}")
+    if name == "onednn":
+        reason = onednn.unavailable()
+        if reason is not None:
+            raise RuntimeError(f"conv backend onednn is unavailable: {reason}")
+        if jax.default_backend() != "cpu":
+            raise RuntimeError(
+                f"conv backend onednn runs on the CPU only; the default backend is "
+                f"{jax.default_backend()}"
+            )
+    _state["backend"] = name
+
+
+def get_backend() -> str:
+    return _state["backend"]
+
+
+@contextlib.contextmanager
+def backend(name: str):
+    """``with backend("onednn"): ...`` traces convolutions with that backend, then restores."""
+    old = get_backend()
+    set_backend(name)
+    try:
+        yield
+    finally:
+        _state["backend"] = old
+
+
+def _attrs(strides, pads) -> dict:
+    (pt, pb), (pl, pr) = pads
+    vals = dict(sh=strides[0], sw=strides[1], pt=pt, pb=pb, pl=pl, pr=pr)
+    vals["threads"] = onednn_threads()
+    return {k: np.int64(v) for k, v in vals.items()}
+
+
+def _out_hw(h: int, w: int, k: tuple, strides, pads) -> tuple[int, int]:
+    (pt, pb), (pl, pr) = pads
+    return (h + pt + pb - k[0]) // strides[0] + 1, (w + pl + pr - k[1]) // strides[1] + 1
+
+
+def _call(target: str, shape, *args, strides, pads):
+    out = jax.ShapeDtypeStruct(tuple(shape), jnp.float32)
+    fn = jax.ffi.ffi_call(target, out, vmap_method="sequential")
+    return fn(*args, **_attrs(strides, pads))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def onednn_conv2d(x, w, strides: tuple, pads: tuple):
+    """oneDNN's y = conv(x, w); (N,H,W,C) f32, (KH,KW,C,O) f32 → (N,Ho,Wo,O) f32."""
+    ho, wo = _out_hw(x.shape[1], x.shape[2], w.shape[:2], strides, pads)
+    shape = (x.shape[0], ho, wo, w.shape[3])
+    return _call("dnet_onednn_conv_forward", shape, x, w, strides=strides, pads=pads)
+
+
+def _onednn_fwd(x, w, strides, pads):
+    return onednn_conv2d(x, w, strides, pads), (x, w)
+
+
+def _onednn_bwd(strides, pads, res, y_bar):
+    x, w = res
+    kw = dict(strides=strides, pads=pads)
+    x_bar = _call("dnet_onednn_conv_backward_data", x.shape, y_bar, w, **kw)
+    w_bar = _call("dnet_onednn_conv_backward_weights", w.shape, x, y_bar, **kw)
+    return x_bar, w_bar
+
+
+onednn_conv2d.defvjp(_onednn_fwd, _onednn_bwd)
+
+
+def _explicit_pads(x, w, strides, padding) -> tuple:
+    if isinstance(padding, str):
+        padding = lax.padtype_to_pads(x.shape[1:3], w.shape[:2], strides, padding)
+    return tuple((int(lo), int(hi)) for lo, hi in padding)
+
+
+def conv2d(x, w, strides: Sequence[int], padding) -> jnp.ndarray:
+    """NHWC × HWIO → NHWC convolution by the current backend; ``padding`` as for lax."""
+    strides = tuple(int(s) for s in strides)
+    if get_backend() == "onednn" and x.dtype == jnp.float32 and w.dtype == jnp.float32:
+        return onednn_conv2d(x, w, strides, _explicit_pads(x, w, strides, padding))
+    return lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=_DN)
+
+
+def conv_general_dilated(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count: int = 1,
+    batch_group_count: int = 1,
+    precision=None,
+    preferred_element_type=None,
+):
+    """``lax.conv_general_dilated``'s signature (``nn.Conv(conv_general_dilated=...)``): the 2-D
+    NHWC/HWIO cases without dilation or groups go to :func:`conv2d`, the rest to lax."""
+    plain = (
+        lhs.ndim == 4
+        and all(d == 1 for d in (lhs_dilation or (1, 1)))
+        and all(d == 1 for d in (rhs_dilation or (1, 1)))
+        and feature_group_count == 1
+        and batch_group_count == 1
+        and preferred_element_type is None
+        and lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers)
+        == lax.conv_dimension_numbers(lhs.shape, rhs.shape, _DN)
+    )
+    if plain and get_backend() == "onednn":
+        return conv2d(lhs, rhs, window_strides, padding)
+    return lax.conv_general_dilated(
+        lhs,
+        rhs,
+        window_strides,
+        padding,
+        lhs_dilation,
+        rhs_dilation,
+        dimension_numbers,
+        feature_group_count,
+        batch_group_count,
+        precision,
+        preferred_element_type,
+    )
