@@ -5,6 +5,7 @@ skipped without them, except under ``CI=true`` (``.ci/run`` installs the extra).
 
 from __future__ import annotations
 
+import json
 import os
 
 import jax
@@ -16,6 +17,7 @@ from dnet_jax.models import DepthNet, PoseNet
 from dnet_jax.ops import conv, onednn
 from dnet_jax.train import main as train_main
 from dnet_jax.weights import from_torch
+from _train_helpers import run_module, subprocess_env, tiny_train_args
 from models.test_models import random_variables
 
 
@@ -165,3 +167,27 @@ def test_train_with_unavailable_onednn_is_one_line(monkeypatch, tmp_path, capsys
     assert code == 2 and len(err.splitlines()) == 1
     assert "--conv_backend" in err and "/nowhere" in err
     assert conv.get_backend() == "xla"
+
+
+def test_train_cli_runs_on_onednn_and_matches_xla(onednn_ready, tmp_path):
+    """``python -m dnet_jax.train --conv_backend onednn``: two steps of the full monocular model
+    on the synthetic set, against the same two steps with XLA's convolutions. The last loss is
+    taken after one Adam step, where a near-zero gradient's sign can differ by rounding and move
+    that parameter by 2·lr, so the two are held to 1e-3 of each other."""
+    from dnet_jax.data import synthetic
+
+    data = tmp_path / "syn"
+    synthetic.generate(data, drives=2, frames=6, height=96, width=320, seed=3)
+    losses = {}
+    for be in ("xla", "onednn"):
+        args = tiny_train_args(
+            data, tmp_path / "runs", steps=2, model_name=be, log_frequency=1, conv_backend=be
+        )
+        r = run_module(args, subprocess_env())
+        assert r.returncode == 0, r.stderr[-3000:]
+        summary = json.loads(r.stdout.strip().splitlines()[-1])
+        scalars = sorted((tmp_path / "runs" / be / "train").glob("events.out.tfevents.*"))
+        assert scalars, "no TensorBoard events"
+        losses[be] = summary["loss"]
+    assert np.isfinite(losses["onednn"])
+    assert abs(losses["onednn"] - losses["xla"]) <= 1e-3 * abs(losses["xla"])
