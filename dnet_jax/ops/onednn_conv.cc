@@ -104,6 +104,22 @@ ffi::Error guarded(F&& f) {
   return ffi::Error::Success();
 }
 
+// The cached backward primitive (data or weight gradient) of geometry g, created on first use.
+template <typename Pd, typename Prim>
+const Entry<Pd, Prim>& backward_entry(Context& ctx,
+                                      std::unordered_map<std::string, Entry<Pd, Prim>>& cache,
+                                      const Geometry& g) {
+  auto it = cache.find(g.key);
+  if (it == cache.end()) {
+    auto hint = forward_pd(ctx, g, tag::any);
+    Pd pd(ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, dt::f32, tag::nhwc),
+          memory::desc(g.wei, dt::f32, tag::any), memory::desc(g.dst, dt::f32, tag::nhwc),
+          g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
+    it = cache.emplace(g.key, Entry<Pd, Prim>{pd, Prim(pd)}).first;
+  }
+  return it->second;
+}
+
 ffi::Error ConvForwardImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
                            ffi::ResultBuffer<ffi::F32> y, int64_t sh, int64_t sw, int64_t pt,
                            int64_t pb, int64_t pl, int64_t pr, int64_t threads) {
@@ -138,21 +154,13 @@ ffi::Error ConvBackwardDataImpl(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> 
     Context& ctx = context();
     Geometry g = geometry(dx->dimensions(), w.dimensions(), dy.dimensions(), sh, sw, pt, pb, pl,
                           pr, threads);
-    auto it = ctx.backward_data.find(g.key);
-    if (it == ctx.backward_data.end()) {
-      auto hint = forward_pd(ctx, g, tag::any);
-      auto pd = dnnl::convolution_backward_data::primitive_desc(
-          ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, dt::f32, tag::nhwc),
-          memory::desc(g.wei, dt::f32, tag::any), memory::desc(g.dst, dt::f32, tag::nhwc),
-          g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
-      it = ctx.backward_data.emplace(g.key, decltype(it->second){pd, dnnl::convolution_backward_data(pd)}).first;
-    }
-    const auto& pd = it->second.pd;
+    const auto& entry = backward_entry(ctx, ctx.backward_data, g);
+    const auto& pd = entry.pd;
     memory wm = weights_as(ctx, pd.weights_desc(), g.wei, w.typed_data());
     memory ddst(pd.diff_dst_desc(), ctx.engine, dy.typed_data());
     memory dsrc(pd.diff_src_desc(), ctx.engine, dx->typed_data());
     memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
-    it->second.prim.execute(
+    entry.prim.execute(
         ctx.stream,
         {{DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_WEIGHTS, wm}, {DNNL_ARG_DIFF_SRC, dsrc},
          {DNNL_ARG_SCRATCHPAD, pad}});
@@ -169,23 +177,15 @@ ffi::Error ConvBackwardWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32
     Context& ctx = context();
     Geometry g = geometry(x.dimensions(), dw->dimensions(), dy.dimensions(), sh, sw, pt, pb, pl,
                           pr, threads);
-    auto it = ctx.backward_weights.find(g.key);
-    if (it == ctx.backward_weights.end()) {
-      auto hint = forward_pd(ctx, g, tag::any);
-      auto pd = dnnl::convolution_backward_weights::primitive_desc(
-          ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, dt::f32, tag::nhwc),
-          memory::desc(g.wei, dt::f32, tag::any), memory::desc(g.dst, dt::f32, tag::nhwc),
-          g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
-      it = ctx.backward_weights.emplace(g.key, decltype(it->second){pd, dnnl::convolution_backward_weights(pd)}).first;
-    }
-    const auto& pd = it->second.pd;
+    const auto& entry = backward_entry(ctx, ctx.backward_weights, g);
+    const auto& pd = entry.pd;
     memory src(pd.src_desc(), ctx.engine, x.typed_data());
     memory ddst(pd.diff_dst_desc(), ctx.engine, dy.typed_data());
     memory user(memory::desc(g.wei, dt::f32, tag::hwio), ctx.engine, dw->typed_data());
     bool direct = pd.diff_weights_desc() == user.get_desc();
     memory dwei = direct ? user : memory(pd.diff_weights_desc(), ctx.engine);
     memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
-    it->second.prim.execute(
+    entry.prim.execute(
         ctx.stream,
         {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_DIFF_WEIGHTS, dwei},
          {DNNL_ARG_SCRATCHPAD, pad}});
@@ -196,7 +196,7 @@ ffi::Error ConvBackwardWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32
 
 }  // namespace
 
-#define DNET_CONV_BINDING(FIRST, SECOND)       \
+#define DNET_CONV_BINDING()       \
   ffi::Ffi::Bind()                             \
       .Arg<ffi::Buffer<ffi::F32>>()            \
       .Arg<ffi::Buffer<ffi::F32>>()            \
@@ -209,8 +209,8 @@ ffi::Error ConvBackwardWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32
       .Attr<int64_t>("pr")                     \
       .Attr<int64_t>("threads")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvForward, ConvForwardImpl, DNET_CONV_BINDING(x, w));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvForward, ConvForwardImpl, DNET_CONV_BINDING());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardData, ConvBackwardDataImpl,
-                              DNET_CONV_BINDING(dy, w));
+                              DNET_CONV_BINDING());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardWeights, ConvBackwardWeightsImpl,
-                              DNET_CONV_BINDING(x, dy));
+                              DNET_CONV_BINDING());
