@@ -55,6 +55,13 @@ FLAGS = [  # (flag, default, help); a bool default is a store_true switch, a tup
         "--dgc_loss_weight; its dnet_weights.json metric_scale)",
     ),
     ("--batch_size", 8, "frames per network batch"),
+    ("--precision", ("f32", "bf16"), "the network's compute precision (bf16: bf16 compute)"),
+    (
+        "--conv_backend",
+        ("xla", "onednn"),
+        "convolutions by XLA or by oneDNN (CPU; pip install "
+        "'dnet_jax[onednn]'; its bf16 convolutions use AVX-512 BF16 / AMX)",
+    ),
     ("--no_video", False, "no side-by-side video for a video or a folder"),
     ("--min_depth", 0.1, "the depth at disparity 1 (Monodepth2's disp_to_depth)"),
     ("--max_depth", 100.0, "the depth at disparity 0"),

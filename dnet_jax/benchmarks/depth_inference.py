@@ -12,6 +12,7 @@ from dnet_jax.benchmarks.xla_analysis import flops_of
 from dnet_jax.config import Config
 from dnet_jax.models import DepthNet, depth_forward
 from dnet_jax.models.networks import Networks
+from dnet_jax.ops import conv
 
 
 def scratch_config(**fields) -> Config:
@@ -44,13 +45,19 @@ def depth_inference(
     """
     nets, variables = depth_model(precision=precision)
     variables = jax.device_put(variables)
-    fwd = jax.jit(lambda v, x: nets.depth(v, x))
+
+    def forward(v, x):  # a chain of convolutions: each oneDNN call gets all the cores
+        with conv.backend(conv.get_backend(), threads=conv.inference_threads()):
+            return nets.depth(v, x)
+
+    fwd = jax.jit(forward)
     rng = np.random.default_rng(0)
     out = {
         "height": height,
         "width": width,
         "precision": precision,
         "model": "ResNet-18 DCP",
+        "conv_backend": conv.get_backend(),
         "batches": {},
     }
     for b in batches:

@@ -9,6 +9,8 @@ import math
 from typing import Any, Callable, ClassVar
 
 from dnet_jax.cli import parser_from_dataclass, run_or_exit_2
+from dnet_jax.models import PRECISIONS
+from dnet_jax.ops import conv
 
 STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stereo training
 SPLITS = ("synthetic", "eigen", "eigen_benchmark", "benchmark", "odom_9", "odom_10")
@@ -87,6 +89,8 @@ class EvalConfig(SplitConfig):
     object_mask_dir: str = ""
     pred_depth_scale_factor: float = 1.0
     no_metric_scale: bool = False
+    precision: str = "f32"
+    conv_backend: str = "xla"
 
     HELP: ClassVar[dict[str, str]] = {
         **_SPLIT_HELP,
@@ -129,6 +133,9 @@ class EvalConfig(SplitConfig):
         "pred_depth_scale_factor": "multiply predictions by this (stereo: 5.4; default: the "
         "model's learned metric scale, 1 for a model without one)",
         "no_metric_scale": "new: ignore the model's learned metric scale (relative depth)",
+        "precision": "new: the network's compute precision (bf16: bf16 compute)",
+        "conv_backend": "new: convolutions by XLA or by oneDNN (CPU; pip install "
+        "'dnet_jax[onednn]')",
         "out_dir": "new: folder for metrics.json, per_frame.csv and benchmark PNGs",
         "quiet": "new: print only the table",
     }
@@ -141,6 +148,8 @@ class EvalConfig(SplitConfig):
         "dgc_method": ("paper", "robust"),
         "decoder": ("", "dcp", "baseline"),
         "num_layers": (0, 18, 34, 50, 101, 152),
+        "precision": tuple(PRECISIONS),
+        "conv_backend": conv.BACKENDS,
     }
 
 
@@ -212,6 +221,9 @@ def check_eval_config(cfg: EvalConfig) -> EvalConfig:
         raise EvalError(
             "--eval_eigen_to_benchmark needs --ext_disp_to_eval (eigen-split predictions)"
         )
+    reason = conv.backend_error(cfg.conv_backend)
+    if reason is not None:
+        raise EvalError(f"--conv_backend {cfg.conv_backend}: {reason}")
     if cfg.eval_stereo:
         cfg = cfg.replace(scaling="disable", pred_depth_scale_factor=STEREO_SCALE_FACTOR)
     return cfg

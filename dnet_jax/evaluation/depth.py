@@ -249,7 +249,11 @@ def _network_disparities(
         dataset,
         height=height,
         width=width,
-        **{k: getattr(cfg, k) for k in ("batch_size", "post_process", "min_depth", "max_depth")},
+        **{
+            k: getattr(cfg, k)
+            for k in ("batch_size", "post_process", "min_depth", "max_depth", "precision")
+        },
+        conv_backend=cfg.conv_backend,
         num_layers=meta["num_layers"],
         dcp=meta["dcp"],
     )

@@ -59,14 +59,23 @@ def predict_disparities(
     max_depth: float,
     num_layers: int,
     dcp: bool,
+    precision: str = "f32",
+    conv_backend: str = "xla",
 ) -> np.ndarray:
     """Network disparities ``1/D_rel`` (N, height, width) for every sample of ``dataset``.
 
     One jitted forward per batch (padded to ``batch_size``); with ``post_process`` the flipped
-    batch runs alongside and Monodepth's flip averaging combines them.
+    batch runs alongside and Monodepth's flip averaging combines them. ``precision`` and
+    ``conv_backend`` as for :class:`Predictor`.
     """
     predictor = Predictor(
-        weights["depth"], num_layers=num_layers, dcp=dcp, min_depth=min_depth, max_depth=max_depth
+        weights["depth"],
+        num_layers=num_layers,
+        dcp=dcp,
+        min_depth=min_depth,
+        max_depth=max_depth,
+        precision=precision,
+        conv_backend=conv_backend,
     )
     out = []
     n = len(dataset)

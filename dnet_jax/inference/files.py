@@ -19,6 +19,7 @@ from dnet_jax.data.pipeline import BadSampleError
 from dnet_jax.inference.predictor import check_size, make_predictor
 from dnet_jax.inference.video import SequenceError, predict_sequence
 from dnet_jax.models import DepthNet
+from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import load_weights_checked
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp"}
@@ -131,7 +132,16 @@ def predict_path(args) -> int:
         check_size(height, width)
     except ValueError as e:
         raise PredictError(f"--height/--width: {e}") from e
-    predictor = make_predictor(weights, min_depth=args.min_depth, max_depth=args.max_depth)
+    reason = conv.backend_error(args.conv_backend)
+    if reason is not None:
+        raise PredictError(f"--conv_backend {args.conv_backend}: {reason}")
+    predictor = make_predictor(
+        weights,
+        min_depth=args.min_depth,
+        max_depth=args.max_depth,
+        precision=args.precision,
+        conv_backend=args.conv_backend,
+    )
     if args.scale_source == "learned" and predictor.metric_scale is None:
         raise PredictError(
             f"--scale_source learned: {args.load_weights_folder or 'the random network'} has no "

@@ -8,7 +8,9 @@
 
 ``D_rel = 1 / (1/max + (1/min − 1/max)·σ)``; ``f_t = h_R / h_M`` from DGC with ``K`` in pixels
 of the input, used where ``dgc.valid``; s is the weights' ``metric_scale``. One compilation per
-input shape. :mod:`dnet_jax.inference.exported` serialises it with ``jax.export``.
+input shape. ``precision="bf16"`` runs the network in bf16 (BatchNorm statistics, the outputs and
+DGC stay float32); ``conv_backend="onednn"`` puts its convolutions on oneDNN (CPU), each call
+on all the process's cores. :mod:`dnet_jax.inference.exported` serialises it with ``jax.export``.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np
 
 from dnet_jax import dgc
 from dnet_jax.geometry import disp_to_depth
-from dnet_jax.models import DepthNet, depth_forward
+from dnet_jax.models import PRECISIONS, DepthNet, depth_forward
+from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import load_weights_checked
 
 
@@ -76,9 +79,17 @@ class Predictor:
         dgc_method: str = "paper",
         min_ground_ratio: float = dgc.DEFAULT_MIN_GROUND_RATIO,
         metric_scale: float | None = None,
+        precision: str = "f32",
+        conv_backend: str = "xla",
     ):
         if dgc_method not in dgc.METHODS:
             raise ValueError(f"dgc_method must be one of {dgc.METHODS}, got {dgc_method!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
+        reason = conv.backend_error(conv_backend)
+        if reason is not None:
+            raise ValueError(reason)
+        self.dtype, self.conv_backend = PRECISIONS[precision], conv_backend
         self.variables = jax.tree_util.tree_map(jnp.asarray, depth_variables)
         self.net = DepthNet(num_layers, dcp)
         self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
@@ -92,8 +103,9 @@ class Predictor:
 
     def _relative_impl(self, variables, images):
         self.traces += 1
-        disps, _ = depth_forward(self.net, variables, images)
-        disp = disps[0]
+        with conv.backend(self.conv_backend, threads=conv.inference_threads()):
+            disps, _ = depth_forward(self.net, variables, images, self.dtype)
+        disp = disps[0].astype(jnp.float32)
         return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]
 
     def _metric_impl(self, variables, images, K, cam_height):

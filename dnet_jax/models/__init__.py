@@ -30,7 +30,10 @@ __all__ = [
     "depth_forward",
     "random_depth_variables",
     "random_variables",
+    "PRECISIONS",
 ]
+
+PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16}  # --precision: the compute dtype
 
 
 class DepthNet(nn.Module):

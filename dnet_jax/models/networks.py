@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from dnet_jax.config import Config
 from dnet_jax.geometry import transformation_from_parameters
 from dnet_jax.models import (
+    PRECISIONS,
     DepthDecoder,
     DepthNet,
     PoseNet,
@@ -42,7 +43,7 @@ class Networks:
             n = cfg.num_pose_frames
             frames_out = 2 if cfg.pose_model_type == "separate_resnet" and n == 2 else n - 1
             self.pose = PoseNet(cfg.pose_model_type, cfg.num_layers, n, frames_out)
-        self.compute_dtype = jnp.bfloat16 if cfg.precision == "bf16" else jnp.float32
+        self.compute_dtype = PRECISIONS[cfg.precision]
 
     # ------------------------------------------------------------------------------------------
     def init(self, key, height: int | None = None, width: int | None = None) -> dict:

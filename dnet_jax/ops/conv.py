@@ -3,12 +3,13 @@
     y[n, i, j, o] = Σ_{p,q,c} x[n, s_h·i + p − pt, s_w·j + q − pl, c] · w[p, q, c, o]
 
 x (N, H, W, C) NHWC, w (KH, KW, C, O) HWIO, y (N, Ho, Wo, O), zero padding (pt, pb), (pl, pr).
-With the ``onednn`` backend a float32 convolution without dilation or groups is three custom
-calls, whose VJP is the pair of oneDNN backward primitives:
+With the ``onednn`` backend a float32 or bfloat16 (x and w of one dtype; bf16 where
+:func:`onednn.bf16_supported`) convolution without dilation or groups is three custom calls, whose
+VJP is the pair of oneDNN backward primitives:
 
     x̄ = conv_backward_data(ȳ, w),   w̄[p, q, c, o] = Σ_{n,i,j} x[n, s_h·i + p − pt, …, c] · ȳ[n, i, j, o]
 
-Anything else (other dtypes, dilation, groups) stays on ``lax.conv_general_dilated``. The backend
+Anything else (mixed or other dtypes, dilation, groups) stays on ``lax.conv_general_dilated``. The backend
 is read when a function is traced, so set it (:func:`set_backend`, :func:`backend`) before the
 first call of a jitted function that contains convolutions.
 """
@@ -29,29 +30,50 @@ from dnet_jax.ops import onednn
 
 BACKENDS = ("xla", "onednn")
 _DN = ("NHWC", "HWIO", "NHWC")
-_state = {"backend": "xla"}
+_state = {"backend": "xla", "threads": 1}
 
 
 def onednn_threads() -> int:
-    """OpenMP threads per oneDNN call (``$DNET_ONEDNN_THREADS``, default 1). XLA runs independent
-    ops on its own threads, one per core, and calls oneDNN from them."""
-    return int(os.environ.get("DNET_ONEDNN_THREADS", "1"))
+    """OpenMP threads per oneDNN call: ``$DNET_ONEDNN_THREADS`` if set, else the backend's
+    setting (default 1: in a train step XLA runs independent ops on its own threads, one per core,
+    and calls oneDNN from them; a forward pass is a chain, so inference asks for
+    :func:`inference_threads`)."""
+    return int(os.environ.get("DNET_ONEDNN_THREADS", _state["threads"]))
 
 
-def set_backend(name: str) -> None:
-    """Selects the convolution backend for functions traced from now on; ``onednn`` must load."""
+def inference_threads() -> int:
+    """The cores this process may run on: the threads of one oneDNN call in a forward pass."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def backend_error(name: str) -> str | None:
+    """Why the backend ``name`` cannot be used here (one line), or None."""
     if name not in BACKENDS:
-        raise ValueError(f"conv backend must be one of {BACKENDS}, got {name!r}")
+        return f"conv backend must be one of {BACKENDS}, got {name!r}"
     if name == "onednn":
         reason = onednn.unavailable()
         if reason is not None:
-            raise RuntimeError(f"conv backend onednn is unavailable: {reason}")
+            return f"conv backend onednn is unavailable: {reason}"
         if jax.default_backend() != "cpu":
-            raise RuntimeError(
+            return (
                 f"conv backend onednn runs on the CPU only; the default backend is "
                 f"{jax.default_backend()}"
             )
+    return None
+
+
+def set_backend(name: str, threads: int | None = None) -> None:
+    """Selects the convolution backend for functions traced from now on; ``onednn`` must load
+    (else ValueError for an unknown name, RuntimeError saying why). ``threads``: OpenMP threads
+    per oneDNN call (unchanged when None)."""
+    reason = backend_error(name)
+    if reason is not None:
+        raise (ValueError if name not in BACKENDS else RuntimeError)(reason)
     _state["backend"] = name
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"oneDNN threads per call must be >= 1, got {threads}")
+        _state["threads"] = int(threads)
 
 
 def get_backend() -> str:
@@ -59,14 +81,14 @@ def get_backend() -> str:
 
 
 @contextlib.contextmanager
-def backend(name: str):
+def backend(name: str, threads: int | None = None):
     """``with backend("onednn"): ...`` traces convolutions with that backend, then restores."""
-    old = get_backend()
-    set_backend(name)
+    old = dict(_state)
+    set_backend(name, threads)
     try:
         yield
     finally:
-        _state["backend"] = old
+        _state.update(old)
 
 
 def _attrs(strides, pads) -> dict:
@@ -82,14 +104,14 @@ def _out_hw(h: int, w: int, k: tuple, strides, pads) -> tuple[int, int]:
 
 
 def _call(target: str, shape, *args, strides, pads):
-    out = jax.ShapeDtypeStruct(tuple(shape), jnp.float32)
+    out = jax.ShapeDtypeStruct(tuple(shape), args[0].dtype)
     fn = jax.ffi.ffi_call(target, out, vmap_method="sequential")
     return fn(*args, **_attrs(strides, pads))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def onednn_conv2d(x, w, strides: tuple, pads: tuple):
-    """oneDNN's y = conv(x, w); (N,H,W,C) f32, (KH,KW,C,O) f32 → (N,Ho,Wo,O) f32."""
+    """oneDNN's y = conv(x, w); (N,H,W,C), (KH,KW,C,O) → (N,Ho,Wo,O), all f32 or all bf16."""
     ho, wo = _out_hw(x.shape[1], x.shape[2], w.shape[:2], strides, pads)
     shape = (x.shape[0], ho, wo, w.shape[3])
     return _call("dnet_onednn_conv_forward", shape, x, w, strides=strides, pads=pads)
@@ -116,10 +138,16 @@ def _explicit_pads(x, w, strides, padding) -> tuple:
     return tuple((int(lo), int(hi)) for lo, hi in padding)
 
 
+def _onednn_dtype(x_dtype, w_dtype) -> bool:
+    if x_dtype != w_dtype:
+        return False
+    return x_dtype == jnp.float32 or (x_dtype == jnp.bfloat16 and onednn.bf16_supported())
+
+
 def conv2d(x, w, strides: Sequence[int], padding) -> jnp.ndarray:
     """NHWC × HWIO → NHWC convolution by the current backend; ``padding`` as for lax."""
     strides = tuple(int(s) for s in strides)
-    if get_backend() == "onednn" and x.dtype == jnp.float32 and w.dtype == jnp.float32:
+    if get_backend() == "onednn" and _onednn_dtype(x.dtype, w.dtype):
         return onednn_conv2d(x, w, strides, _explicit_pads(x, w, strides, padding))
     return lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=_DN)
 

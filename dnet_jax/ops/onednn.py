@@ -73,20 +73,27 @@ def _build() -> Path:
 
 
 @functools.cache
-def _load() -> str | None:
+def _load() -> tuple[str | None, bool]:
+    """(why the handlers are not registered or None, whether oneDNN makes bf16 convolutions)."""
     reason = _missing()
     if reason is not None:
-        return reason
+        return reason, False
     try:
         lib = ctypes.cdll.LoadLibrary(str(_build()))
     except (RuntimeError, OSError) as e:
-        return str(e)
+        return str(e), False
     for target, symbol in TARGETS.items():
         capsule = jax.ffi.pycapsule(getattr(lib, symbol))
         jax.ffi.register_ffi_target(target, capsule, platform="cpu")
-    return None
+    return None, bool(lib.DnetBf16Supported())
 
 
 def unavailable() -> str | None:
     """None when the oneDNN convolutions are registered, else why not (one line)."""
-    return _load()
+    return _load()[0]
+
+
+def bf16_supported() -> bool:
+    """Whether the registered handlers take bfloat16 on this CPU (oneDNN builds a bf16 kernel
+    where the ISA has one: AVX-512 BF16 natively, AVX-512 by emulation, AMX)."""
+    return _load()[1]

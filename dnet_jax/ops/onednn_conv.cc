@@ -1,6 +1,8 @@
 // oneDNN 2-D convolutions (forward, data gradient, weight gradient) as XLA FFI handlers.
 //
 // Layouts: x (N, H, W, C) and y (N, Ho, Wo, O) row-major NHWC; w (KH, KW, C, O) row-major HWIO.
+// All three buffers of a call share one element type, float32 or bfloat16 (bf16 accumulates in
+// f32 inside oneDNN and rounds once on output).
 //   y[n, i, j, o] = sum_{p, q, c} x[n, s_h*i + p - pt, s_w*j + q - pl, c] * w[p, q, c, o]
 // with zero padding (pt, pb) rows and (pl, pr) columns. Ho = (H + pt + pb - KH) / s_h + 1.
 // Each handler runs oneDNN on the calling thread's OpenMP team of `threads` threads; primitives
@@ -25,19 +27,34 @@ namespace {
 
 struct Geometry {
   memory::dims src, wei, dst, strides, pad_l, pad_r;
+  dt type;
   std::string key;
 };
 
+struct BadType {
+  ffi::DataType type;
+};
+
+dt element_type(const ffi::AnyBuffer& a, const ffi::AnyBuffer& b, ffi::DataType out) {
+  ffi::DataType t = a.element_type();
+  if (b.element_type() != t || out != t) throw BadType{t};
+  if (t == ffi::DataType::F32) return dt::f32;
+  if (t == ffi::DataType::BF16) return dt::bf16;
+  throw BadType{t};
+}
+
 Geometry geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> wd,
-                  ffi::Span<const int64_t> yd, int64_t sh, int64_t sw, int64_t pt, int64_t pb,
-                  int64_t pl, int64_t pr, int64_t threads) {
+                  ffi::Span<const int64_t> yd, dt type, int64_t sh, int64_t sw, int64_t pt,
+                  int64_t pb, int64_t pl, int64_t pr, int64_t threads) {
   Geometry g;
+  g.type = type;
   g.src = {xd[0], xd[3], xd[1], xd[2]};
   g.wei = {wd[3], wd[2], wd[0], wd[1]};
   g.dst = {yd[0], yd[3], yd[1], yd[2]};
   g.strides = {sh, sw};
   g.pad_l = {pt, pl};
   g.pad_r = {pb, pr};
+  g.key = std::to_string(static_cast<int>(type)) + ":";
   for (auto v : {xd[0], xd[1], xd[2], xd[3], wd[0], wd[1], wd[3], yd[1], yd[2], sh, sw, pt, pb,
                  pl, pr, threads})
     g.key += std::to_string(v) + ",";
@@ -81,13 +98,13 @@ dnnl::convolution_forward::primitive_desc forward_pd(Context& ctx, const Geometr
                                                      tag weights_tag) {
   return dnnl::convolution_forward::primitive_desc(
       ctx.engine, dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
-      memory::desc(g.src, dt::f32, tag::nhwc), memory::desc(g.wei, dt::f32, weights_tag),
-      memory::desc(g.dst, dt::f32, tag::nhwc), g.strides, g.pad_l, g.pad_r, user_scratchpad());
+      memory::desc(g.src, g.type, tag::nhwc), memory::desc(g.wei, g.type, weights_tag),
+      memory::desc(g.dst, g.type, tag::nhwc), g.strides, g.pad_l, g.pad_r, user_scratchpad());
 }
 
 // The weights in the primitive's own format: a reorder of the HWIO buffer, or the buffer itself.
-memory weights_as(Context& ctx, const memory::desc& want, const memory::dims& wei, void* hwio) {
-  memory user(memory::desc(wei, dt::f32, tag::hwio), ctx.engine, hwio);
+memory weights_as(Context& ctx, const memory::desc& want, const Geometry& g, void* hwio) {
+  memory user(memory::desc(g.wei, g.type, tag::hwio), ctx.engine, hwio);
   if (want == user.get_desc()) return user;
   memory out(want, ctx.engine);
   dnnl::reorder(user, out).execute(ctx.stream, user, out);
@@ -100,6 +117,10 @@ ffi::Error guarded(F&& f) {
     f();
   } catch (const dnnl::error& e) {
     return ffi::Error(ffi::ErrorCode::kInternal, std::string("oneDNN convolution: ") + e.what());
+  } catch (const BadType& e) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "oneDNN convolution: buffers must all be float32 or all bfloat16, got type " +
+                          std::to_string(static_cast<int>(e.type)));
   }
   return ffi::Error::Success();
 }
@@ -112,31 +133,31 @@ const Entry<Pd, Prim>& backward_entry(Context& ctx,
   auto it = cache.find(g.key);
   if (it == cache.end()) {
     auto hint = forward_pd(ctx, g, tag::any);
-    Pd pd(ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, dt::f32, tag::nhwc),
-          memory::desc(g.wei, dt::f32, tag::any), memory::desc(g.dst, dt::f32, tag::nhwc),
+    Pd pd(ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, g.type, tag::nhwc),
+          memory::desc(g.wei, g.type, tag::any), memory::desc(g.dst, g.type, tag::nhwc),
           g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
     it = cache.emplace(g.key, Entry<Pd, Prim>{pd, Prim(pd)}).first;
   }
   return it->second;
 }
 
-ffi::Error ConvForwardImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
-                           ffi::ResultBuffer<ffi::F32> y, int64_t sh, int64_t sw, int64_t pt,
+ffi::Error ConvForwardImpl(ffi::AnyBuffer x, ffi::AnyBuffer w,
+                           ffi::Result<ffi::AnyBuffer> y, int64_t sh, int64_t sw, int64_t pt,
                            int64_t pb, int64_t pl, int64_t pr, int64_t threads) {
   return guarded([&] {
     omp_set_num_threads(static_cast<int>(threads));
     Context& ctx = context();
-    Geometry g = geometry(x.dimensions(), w.dimensions(), y->dimensions(), sh, sw, pt, pb, pl,
-                          pr, threads);
+    Geometry g = geometry(x.dimensions(), w.dimensions(), y->dimensions(),
+                          element_type(x, w, y->element_type()), sh, sw, pt, pb, pl, pr, threads);
     auto it = ctx.forward.find(g.key);
     if (it == ctx.forward.end()) {
       auto pd = forward_pd(ctx, g, tag::any);
       it = ctx.forward.emplace(g.key, decltype(it->second){pd, dnnl::convolution_forward(pd)}).first;
     }
     const auto& pd = it->second.pd;
-    memory wm = weights_as(ctx, pd.weights_desc(), g.wei, w.typed_data());
-    memory src(pd.src_desc(), ctx.engine, x.typed_data());
-    memory dst(pd.dst_desc(), ctx.engine, y->typed_data());
+    memory wm = weights_as(ctx, pd.weights_desc(), g, w.untyped_data());
+    memory src(pd.src_desc(), ctx.engine, x.untyped_data());
+    memory dst(pd.dst_desc(), ctx.engine, y->untyped_data());
     memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
     it->second.prim.execute(
         ctx.stream,
@@ -146,19 +167,19 @@ ffi::Error ConvForwardImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
   });
 }
 
-ffi::Error ConvBackwardDataImpl(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> w,
-                                ffi::ResultBuffer<ffi::F32> dx, int64_t sh, int64_t sw,
+ffi::Error ConvBackwardDataImpl(ffi::AnyBuffer dy, ffi::AnyBuffer w,
+                                ffi::Result<ffi::AnyBuffer> dx, int64_t sh, int64_t sw,
                                 int64_t pt, int64_t pb, int64_t pl, int64_t pr, int64_t threads) {
   return guarded([&] {
     omp_set_num_threads(static_cast<int>(threads));
     Context& ctx = context();
-    Geometry g = geometry(dx->dimensions(), w.dimensions(), dy.dimensions(), sh, sw, pt, pb, pl,
-                          pr, threads);
+    Geometry g = geometry(dx->dimensions(), w.dimensions(), dy.dimensions(),
+                          element_type(dy, w, dx->element_type()), sh, sw, pt, pb, pl, pr, threads);
     const auto& entry = backward_entry(ctx, ctx.backward_data, g);
     const auto& pd = entry.pd;
-    memory wm = weights_as(ctx, pd.weights_desc(), g.wei, w.typed_data());
-    memory ddst(pd.diff_dst_desc(), ctx.engine, dy.typed_data());
-    memory dsrc(pd.diff_src_desc(), ctx.engine, dx->typed_data());
+    memory wm = weights_as(ctx, pd.weights_desc(), g, w.untyped_data());
+    memory ddst(pd.diff_dst_desc(), ctx.engine, dy.untyped_data());
+    memory dsrc(pd.diff_src_desc(), ctx.engine, dx->untyped_data());
     memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
     entry.prim.execute(
         ctx.stream,
@@ -168,20 +189,20 @@ ffi::Error ConvBackwardDataImpl(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> 
   });
 }
 
-ffi::Error ConvBackwardWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
-                                   ffi::ResultBuffer<ffi::F32> dw, int64_t sh, int64_t sw,
+ffi::Error ConvBackwardWeightsImpl(ffi::AnyBuffer x, ffi::AnyBuffer dy,
+                                   ffi::Result<ffi::AnyBuffer> dw, int64_t sh, int64_t sw,
                                    int64_t pt, int64_t pb, int64_t pl, int64_t pr,
                                    int64_t threads) {
   return guarded([&] {
     omp_set_num_threads(static_cast<int>(threads));
     Context& ctx = context();
-    Geometry g = geometry(x.dimensions(), dw->dimensions(), dy.dimensions(), sh, sw, pt, pb, pl,
-                          pr, threads);
+    Geometry g = geometry(x.dimensions(), dw->dimensions(), dy.dimensions(),
+                          element_type(x, dy, dw->element_type()), sh, sw, pt, pb, pl, pr, threads);
     const auto& entry = backward_entry(ctx, ctx.backward_weights, g);
     const auto& pd = entry.pd;
-    memory src(pd.src_desc(), ctx.engine, x.typed_data());
-    memory ddst(pd.diff_dst_desc(), ctx.engine, dy.typed_data());
-    memory user(memory::desc(g.wei, dt::f32, tag::hwio), ctx.engine, dw->typed_data());
+    memory src(pd.src_desc(), ctx.engine, x.untyped_data());
+    memory ddst(pd.diff_dst_desc(), ctx.engine, dy.untyped_data());
+    memory user(memory::desc(g.wei, g.type, tag::hwio), ctx.engine, dw->untyped_data());
     bool direct = pd.diff_weights_desc() == user.get_desc();
     memory dwei = direct ? user : memory(pd.diff_weights_desc(), ctx.engine);
     memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
@@ -198,9 +219,9 @@ ffi::Error ConvBackwardWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32
 
 #define DNET_CONV_BINDING()       \
   ffi::Ffi::Bind()                             \
-      .Arg<ffi::Buffer<ffi::F32>>()            \
-      .Arg<ffi::Buffer<ffi::F32>>()            \
-      .Ret<ffi::Buffer<ffi::F32>>()            \
+      .Arg<ffi::AnyBuffer>()                   \
+      .Arg<ffi::AnyBuffer>()                   \
+      .Ret<ffi::AnyBuffer>()                   \
       .Attr<int64_t>("sh")                     \
       .Attr<int64_t>("sw")                     \
       .Attr<int64_t>("pt")                     \
@@ -214,3 +235,20 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardData, ConvBackwardDataImpl,
                               DNET_CONV_BINDING());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardWeights, ConvBackwardWeightsImpl,
                               DNET_CONV_BINDING());
+
+namespace {
+const int64_t kProbeX[4] = {1, 8, 8, 16};  // NHWC
+const int64_t kProbeW[4] = {3, 3, 16, 16};  // HWIO
+}  // namespace
+
+// 1 when this CPU's oneDNN creates a bfloat16 convolution (a native or emulated kernel), else 0.
+extern "C" int DnetBf16Supported() {
+  try {
+    ffi::Span<const int64_t> x(kProbeX, 4), w(kProbeW, 4);
+    Geometry g = geometry(x, w, x, dt::bf16, 1, 1, 1, 1, 1, 1, 1);
+    forward_pd(context(), g, tag::any);
+  } catch (const dnnl::error&) {
+    return 0;
+  }
+  return 1;
+}

@@ -95,6 +95,44 @@ def test_op_and_gradients_match_numpy(onednn_ready, case):
         assert np.abs(np.asarray(got) - want).max() <= 1e-4 * np.abs(want).max()
 
 
+@pytest.mark.parametrize(
+    "case", CASES[:3] + CASES[5:], ids=lambda c: f"{c[1]}x{c[2]}_k{c[5]}s{c[6]}"
+)
+def test_bf16_op_and_gradients_match_numpy(onednn_ready, case):
+    """bf16 in, bf16 out (f32 accumulation inside oneDNN): against float64 on the same
+    bf16-rounded operands, to the output's rounding, 2^-8 of the largest value (stated 1e-2)."""
+    if not onednn.bf16_supported():
+        pytest.skip("this CPU's oneDNN builds no bf16 convolution")
+    n, h, w_, c, o, k, s, pads = case
+    rng = np.random.default_rng(k * 10 + s + 1)
+    bf = lambda a: jnp.asarray(a, jnp.bfloat16)  # noqa: E731
+    x, w = bf(rng.standard_normal((n, h, w_, c))), bf(rng.standard_normal((k, k, c, o)))
+    x64, w64 = np.asarray(x, np.float64), np.asarray(w, np.float64)
+    y_want = np_conv(x64, w64, (s, s), pads)
+    y_bar = bf(rng.standard_normal(y_want.shape))
+    with conv.backend("onednn"):
+        fn = lambda a, b: conv.conv2d(a, b, (s, s), pads)  # noqa: E731
+        assert "dnet_onednn_conv_forward" in jax.jit(fn).lower(x, w).as_text()
+        y, vjp = jax.vjp(fn, x, w)
+        x_bar, w_bar = vjp(y_bar)
+    x_bar_want, w_bar_want = np_conv_grads(x64, w64, (s, s), pads, np.asarray(y_bar, np.float64))
+    for got, want in ((y, y_want), (x_bar, x_bar_want), (w_bar, w_bar_want)):
+        assert got.dtype == jnp.bfloat16 and got.shape == want.shape
+        assert np.abs(np.asarray(got, np.float64) - want).max() <= 1e-2 * np.abs(want).max()
+
+
+def test_bf16_without_a_bf16_kernel_stays_on_xla(onednn_ready, monkeypatch):
+    monkeypatch.setattr(onednn, "bf16_supported", lambda: False)
+    x, w = jnp.ones((1, 8, 8, 4), jnp.bfloat16), jnp.ones((3, 3, 4, 8), jnp.bfloat16)
+    with conv.backend("onednn"):
+        hlo = jax.jit(lambda a, b: conv.conv2d(a, b, (1, 1), "SAME")).lower(x, w).as_text()
+        hlo32 = jax.jit(lambda a, b: conv.conv2d(a, b, (1, 1), "SAME")).lower(
+            x.astype(jnp.float32), w.astype(jnp.float32)
+        )
+    assert "dnet_onednn_conv_" not in hlo and "convolution" in hlo
+    assert "dnet_onednn_conv_forward" in hlo32.as_text()
+
+
 def test_traced_under_onednn_the_step_has_no_xla_convolution(onednn_ready):
     x = jnp.ones((1, 16, 16, 4))
     w = jnp.ones((3, 3, 4, 8))

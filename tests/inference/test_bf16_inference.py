@@ -1,0 +1,148 @@
+"""bf16 inference, by XLA and by oneDNN's bf16 convolutions, against the float32 truth.
+
+bf16 keeps 8 significand bits (relative rounding 2^-9 ≈ 0.2 % per op); through ~40 layers the
+sigmoid disparities of the reference fixture move by a few tenths of a percent on average.
+The stated tolerances:
+
+* fixture disparities (192×640, the reference's own f32 outputs): max |Δdisp| ≤ 0.02 and mean
+  |Δdisp| / disp ≤ 1 % at every scale (measured: ≤ 0.010 and ≤ 0.45 % on both paths);
+* the synthetic test drive: abs_rel of bf16 within 0.002 of f32's, the same model and frames.
+
+A bf16 path that silently ran in f32 is caught by the "differs from f32" and HLO checks. The
+oneDNN cases skip without ``dnet_jax[onednn]`` (or a CPU whose oneDNN has no bf16 kernel), except
+under ``CI=true``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dnet_jax.evaluate import main as evaluate_main
+from dnet_jax.inference.predictor import Predictor
+from dnet_jax.models import DepthNet, depth_forward
+from dnet_jax.ops import conv, onednn
+from dnet_jax.weights import from_torch
+
+MAX_ABS, MEAN_REL, ABS_REL = 0.02, 0.01, 0.002
+PATHS = ["xla", "onednn"]
+
+
+def _need(backend: str) -> None:
+    if backend != "onednn":
+        return
+    reason = onednn.unavailable()
+    if reason is None and not onednn.bf16_supported():
+        reason = "this CPU's oneDNN builds no bf16 convolution"
+    if reason is not None:
+        msg = f"oneDNN bf16 convolutions unavailable: {reason}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg + "; under CI=true .ci/run installs dnet_jax[onednn]")
+        pytest.skip(msg)
+
+
+@pytest.fixture(scope="module")
+def reference(fixtures_dir):
+    folder = fixtures_dir / "dnet_reference"
+    return folder, from_torch.load_pth_folder(folder), dict(np.load(folder / "expected.npz"))
+
+
+@pytest.mark.parametrize("backend", PATHS)
+def test_fixture_disparities_in_bf16_track_the_f32_reference(reference, backend):
+    _need(backend)
+    _, weights, expected = reference
+    net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"])
+    fwd = lambda v, x: depth_forward(net, v, x, jnp.bfloat16)[0]  # noqa: E731
+    with conv.backend(backend, threads=conv.inference_threads()):
+        lowered = jax.jit(fwd).lower(weights["depth"], expected["image"][None])
+    hlo = lowered.as_text()
+    if backend == "onednn":  # the convolutions are oneDNN's, in bf16
+        calls = [ln for ln in hlo.splitlines() if "dnet_onednn_conv_forward" in ln]
+        assert calls and all("bf16" in ln for ln in calls)
+        assert "stablehlo.convolution" not in hlo
+    disps = lowered.compile()(weights["depth"], expected["image"][None])
+    for s in range(4):
+        want = expected[f"disp_{s}"].astype(np.float64)
+        got = np.asarray(disps[s], np.float64).reshape(want.shape)
+        err = np.abs(got - want)
+        assert err.max() <= MAX_ABS, (s, err.max())
+        assert np.mean(err / want) <= MEAN_REL, (s, np.mean(err / want))
+        assert err.max() > 1e-4  # bf16 really ran: f32 matches the reference to ~1e-5
+
+
+def test_predictor_precision_and_backend_are_checked():
+    v = {"params": {}, "batch_stats": {}}
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Predictor(v, precision="fp16")
+    with pytest.raises(ValueError, match="conv backend must be one of"):
+        Predictor(v, conv_backend="cudnn")
+
+
+@pytest.fixture(scope="module")
+def syn(tmp_path_factory):
+    from dnet_jax.data import synthetic
+
+    root = tmp_path_factory.mktemp("synthetic")
+    synthetic.ensure_dataset(root, drives=2, frames=4, height=64, width=192, workers=1)
+    return root
+
+
+def _abs_rel(reference, syn, out, *extra) -> float:
+    folder = reference[0]
+    argv = ["--data_path", str(syn), "--load_weights_folder", str(folder)]
+    argv += ["--height", "64", "--width", "192", "--out_dir", str(out), "--quiet", *extra]
+    assert evaluate_main(argv) == 0
+    return json.loads((out / "metrics.json").read_text())["metrics"]["abs_rel"]
+
+
+@pytest.fixture(scope="module")
+def f32_abs_rel(reference, syn, tmp_path_factory):
+    return _abs_rel(reference, syn, tmp_path_factory.mktemp("f32"))
+
+
+@pytest.mark.parametrize("backend", PATHS)
+def test_synthetic_abs_rel_in_bf16_within_0_002_of_f32(
+    reference, syn, f32_abs_rel, backend, tmp_path
+):
+    _need(backend)
+    got = _abs_rel(reference, syn, tmp_path, "--precision", "bf16", "--conv_backend", backend)
+    assert np.isfinite(f32_abs_rel) and f32_abs_rel > 0
+    assert abs(got - f32_abs_rel) <= ABS_REL, (got, f32_abs_rel)
+
+
+def test_evaluate_unavailable_onednn_is_one_line(monkeypatch, reference, syn, tmp_path, capsys):
+    monkeypatch.setattr(onednn, "unavailable", lambda: "no libdnnl.so under /x/lib")
+    argv = ["--data_path", str(syn), "--load_weights_folder", str(reference[0])]
+    assert evaluate_main(argv + ["--conv_backend", "onednn", "--out_dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "--conv_backend onednn" in err and "no libdnnl.so under /x/lib" in err
+
+
+@pytest.mark.parametrize("backend", PATHS)
+def test_predict_cli_bf16_depth_tracks_f32(reference, backend, tmp_path):
+    """``predict --precision bf16 --conv_backend B`` on the fixture image: its relative depth
+    within 1 % (mean) of the f32 command's, and not equal to it."""
+    import cv2
+
+    from dnet_jax import predict
+
+    _need(backend)
+    folder, _, expected = reference
+    img = tmp_path / "frame.png"
+    cv2.imwrite(str(img), np.round(expected["image"][..., ::-1] * 255).astype(np.uint8))
+    depths = {}
+    for prec, be in (("f32", "xla"), ("bf16", backend)):
+        out = tmp_path / f"{prec}_{be}"
+        argv = ["--image_path", str(img), "--load_weights_folder", str(folder)]
+        argv += ["--out_dir", str(out), "--no_progress", "--precision", prec]
+        assert predict.main(argv + ["--conv_backend", be]) == 0
+        (npy,) = out.glob("frame_depth*.npy")
+        depths[prec] = np.load(npy).astype(np.float64)
+    rel = np.abs(depths["bf16"] - depths["f32"]) / depths["f32"]
+    assert np.mean(rel) <= MEAN_REL and np.any(rel > 0), np.mean(rel)
