@@ -10,7 +10,7 @@ import numpy as np
 from dnet_jax.benchmarks.timing import compile_timed, timed
 from dnet_jax.benchmarks.xla_analysis import flops_of
 from dnet_jax.config import Config
-from dnet_jax.models import DepthNet, depth_forward
+from dnet_jax.models import DepthNet, cast_params, depth_forward
 from dnet_jax.models.networks import Networks
 from dnet_jax.ops import conv
 
@@ -41,10 +41,12 @@ def depth_inference(
 ) -> dict:
     """Latency and achieved GFLOP/s of ``Networks.depth`` (eval mode) per batch size.
 
-    achieved_gflops = flops · B / t with XLA's flop count of the compiled batch-B program.
+    achieved_gflops = flops · B / t with XLA's flop count of the compiled batch-B program. The
+    weights are cast to the compute dtype before timing, as :class:`Predictor` holds them.
     """
     nets, variables = depth_model(precision=precision)
-    variables = jax.device_put(variables)
+    # the weights in the compute dtype once, as the Predictor holds them
+    variables = jax.device_put(cast_params(variables, nets.compute_dtype))
 
     def forward(v, x):  # a chain of convolutions: each oneDNN call gets all the cores
         with conv.backend(conv.get_backend(), threads=conv.inference_threads()):

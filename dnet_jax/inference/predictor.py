@@ -24,7 +24,7 @@ import numpy as np
 
 from dnet_jax import dgc
 from dnet_jax.geometry import disp_to_depth
-from dnet_jax.models import PRECISIONS, DepthNet, depth_forward
+from dnet_jax.models import PRECISIONS, DepthNet, cast_params, depth_forward
 from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import load_weights_checked
 
@@ -90,7 +90,9 @@ class Predictor:
         if reason is not None:
             raise ValueError(reason)
         self.dtype, self.conv_backend = PRECISIONS[precision], conv_backend
-        self.variables = jax.tree_util.tree_map(jnp.asarray, depth_variables)
+        self.variables = cast_params(
+            jax.tree_util.tree_map(jnp.asarray, depth_variables), self.dtype
+        )  # bf16 weights once, not in every call
         self.net = DepthNet(num_layers, dcp)
         self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
         self.dgc_method, self.min_ground_ratio = dgc_method, min_ground_ratio

@@ -31,6 +31,7 @@ __all__ = [
     "random_depth_variables",
     "random_variables",
     "PRECISIONS",
+    "cast_params",
 ]
 
 PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16}  # --precision: the compute dtype
@@ -49,6 +50,16 @@ class DepthNet(nn.Module):
         return disps, features
 
 
+def cast_params(variables: dict, dtype) -> dict:
+    """``variables`` with its 'params' in ``dtype`` (the compute dtype of mixed precision); the
+    other collections (BatchNorm statistics) unchanged. Casting once, outside a jitted forward
+    pass, saves the pass reading every float32 weight (27 M for ResNet-18 DCP)."""
+    if dtype == jnp.float32:
+        return variables
+    cast = lambda a: a.astype(dtype)  # noqa: E731
+    return {**variables, "params": jax.tree_util.tree_map(cast, variables["params"])}
+
+
 def depth_forward(net: DepthNet, variables: dict, image, dtype=jnp.float32):
     """The depth network's inference pass (eval-mode BatchNorm), the one every consumer calls.
 
@@ -58,8 +69,7 @@ def depth_forward(net: DepthNet, variables: dict, image, dtype=jnp.float32):
     precision) casts the parameters and the image, BatchNorm statistics stay float32.
     """
     if dtype != jnp.float32:
-        cast = lambda a: a.astype(dtype)  # noqa: E731
-        variables = {**variables, "params": jax.tree_util.tree_map(cast, variables["params"])}
+        variables = cast_params(variables, dtype)
         image = image.astype(dtype)
     disps, features = net.apply(variables, image, train=False)
     return tuple(d.astype(jnp.float32) for d in disps), features
