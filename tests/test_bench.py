@@ -161,6 +161,10 @@ def test_peer_ratios_are_measured_against_the_peer():
     ratios = peer_ratios(res)
     assert ratios["train_step_speedup"] == 1.1
     assert ratios["train_step_speedup_first"] == 0.75
+    res["depth_inference"]["alternated"] = {"speedup_median": {"1": 1.5}}  # inference too
+    ratios = peer_ratios(res)
+    assert ratios["depth_f32_b1_speedup"] == 1.5
+    assert ratios["depth_f32_b1_speedup_first"] == 2.0
 
 
 class _FakeBench:
@@ -187,6 +191,28 @@ def test_alternated_rounds_take_each_rounds_ratio_then_the_median():
     for got, want in zip(speedups, [2.0, 2.0, 3.0]):
         assert got == pytest.approx(want, rel=0.2)  # sleep overshoots by a little
     assert rec["speedup_median"] == sorted(speedups)[1]
+
+
+def test_alternated_inference_rounds_per_batch():
+    """Forward passes alternated with the peer's: each round's ratio per batch size, then the
+    median; the 'load' slows both sides threefold in round 2."""
+    from dnet_jax.benchmarks.depth_inference import alternated_with_peer_inference
+
+    slow = iter([1] * 6 + [3] * 6 + [1] * 6)  # 3 calls (2 warm-up + 1) per batch per round
+
+    def run(seconds):
+        return lambda: time.sleep(seconds * next(slow)) or jnp.zeros(())
+
+    runs = {1: (run(0.02), 1), 8: (run(0.04), 1)}
+    peer = iter(
+        [{"bf16/1": {"median_ms": 40.0 * k}, "bf16/8": {"median_ms": 40.0 * k}} for k in (1, 3, 1)]
+    )
+    rec = alternated_with_peer_inference(runs, "bf16", lambda: next(peer), rounds=3)
+    assert [r["peer_median_ms"]["8"] for r in rec["rounds"]] == [40.0, 120.0, 40.0]
+    for r in rec["rounds"]:
+        assert r["speedup"]["1"] == pytest.approx(2.0, rel=0.2)
+        assert r["speedup"]["8"] == pytest.approx(1.0, rel=0.2)
+    assert rec["speedup_median"]["1"] == sorted(r["speedup"]["1"] for r in rec["rounds"])[1]
 
 
 @pytest.mark.parametrize("python", ["/nonexistent/python", sys.executable])

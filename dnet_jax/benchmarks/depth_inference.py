@@ -3,6 +3,8 @@ four disparities, eval mode) per batch size, and the random-weight model every s
 
 from __future__ import annotations
 
+import statistics
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,12 +39,23 @@ def encoder_features(net: DepthNet, variables: dict, image):
 
 
 def depth_inference(
-    height: int, width: int, batches, repeats: int, peak_gflops: float, precision: str = "f32"
+    height: int,
+    width: int,
+    batches,
+    repeats: int,
+    peak_gflops: float,
+    precision: str = "f32",
+    peer_round=None,
+    rounds: int = 0,
 ) -> dict:
     """Latency and achieved GFLOP/s of ``Networks.depth`` (eval mode) per batch size.
 
     achieved_gflops = flops · B / t with XLA's flop count of the compiled batch-B program. The
     weights are cast to the compute dtype before timing, as :class:`Predictor` holds them.
+    With ``peer_round`` (a call returning the peer's ``{"<precision>/<B>": {"median_ms"}}``,
+    measured in its own process), ``rounds`` rounds then alternate the peer's forward passes and
+    ours (``alternated``): per round and batch the speedup is the peer's median over ours, and
+    ``speedup_median`` their median, so that both sides see every stretch of the machine's load.
     """
     nets, variables = depth_model(precision=precision)
     # the weights in the compute dtype once, as the Predictor holds them
@@ -62,11 +75,13 @@ def depth_inference(
         "conv_backend": conv.get_backend(),
         "batches": {},
     }
+    runs = {}
     for b in batches:
         x = jnp.asarray(rng.uniform(size=(b, height, width, 3)), jnp.float32)
         compiled, compile_s = compile_timed(fwd, variables, x)
         flops = flops_of(compiled)
-        t = timed(lambda: compiled(variables, x), max(3, repeats // max(1, b // 2)))
+        runs[b] = (lambda c=compiled, x=x: c(variables, x)), max(3, repeats // max(1, b // 2))
+        t = timed(*runs[b])
         rec = {
             **t,
             "compile_s": round(compile_s, 2),
@@ -78,4 +93,22 @@ def depth_inference(
         if peak_gflops:
             rec["fraction_of_peak"] = round(rec["achieved_gflops"] / peak_gflops, 3)
         out["batches"][str(b)] = rec
+    if peer_round is not None and rounds > 0:
+        out["alternated"] = alternated_with_peer_inference(runs, precision, peer_round, rounds)
     return out
+
+
+def alternated_with_peer_inference(runs: dict, precision: str, peer_round, rounds: int) -> dict:
+    """Rounds of ``peer_round()`` then each batch's ``timed(*runs[B])``; speedup = theirs / ours."""
+    out = []
+    for _ in range(rounds):
+        theirs = peer_round()
+        rec = {"peer_median_ms": {}, "median_ms": {}, "speedup": {}}
+        for b, run in runs.items():
+            ours = timed(*run)["median_ms"]
+            peer = theirs[f"{precision}/{b}"]["median_ms"]
+            rec["peer_median_ms"][str(b)], rec["median_ms"][str(b)] = peer, ours
+            rec["speedup"][str(b)] = round(peer / ours, 3)
+        out.append(rec)
+    med = {str(b): round(statistics.median(r["speedup"][str(b)] for r in out), 3) for b in runs}
+    return {"rounds": out, "speedup_median": med}

@@ -70,16 +70,24 @@ def run_peer(python: str, p: dict, sections: set, timeout_s: float = 3600.0) -> 
 def peer_ratios(res: dict) -> dict:
     """dnet_jax against the peer, measured in this run: > 1 means dnet_jax is faster.
 
-    The train step is timed for minutes, long enough for this machine's load to drift. Where the
-    two steps were alternated (``train_alternated``), ``train_step_speedup`` is the median of the
-    rounds' ratios and ``train_step_speedup_first`` the ratio of the first, separate measurements
-    (the peer's at the start of the run); otherwise it is the latter."""
+    The run takes minutes, long enough for this machine's load to drift. Where the two sides were
+    alternated (``train_alternated``, ``depth_inference.alternated``), ``train_step_speedup`` and
+    ``depth_<precision>_b<B>_speedup`` are the medians of the rounds' ratios and the ``_first``
+    keys the ratios of the first, separate measurements (the peer's at the start of the run);
+    otherwise they are the latter."""
     peer, out = res["peer"], {}
     prec = res["config"]["precision"]
-    for b, rec in res.get("depth_inference", {}).get("batches", {}).items():
+    inf = res.get("depth_inference", {})
+    alternated = inf.get("alternated", {}).get("speedup_median", {})
+    for b, rec in inf.get("batches", {}).items():
         pr = peer.get("depth_inference", {}).get(f"{prec}/{b}")
         if pr:
-            out[f"depth_{prec}_b{b}_speedup"] = round(pr["median_ms"] / rec["median_ms"], 3)
+            first = round(pr["median_ms"] / rec["median_ms"], 3)
+            key = f"depth_{prec}_b{b}_speedup"
+            if b in alternated:
+                out[key], out[key + "_first"] = alternated[b], first
+            else:
+                out[key] = first
     for size, rec in res.get("dgc", {}).items():
         if size in peer.get("dgc", {}):
             out[f"dgc_{size}_speedup"] = round(peer["dgc"][size]["median_ms"] / rec["median_ms"], 2)

@@ -87,7 +87,17 @@ def run(args) -> dict:
         peak = res["matmul_peak"]["peak_gflops"]
     if "inference" in sections:
         res["depth_inference"] = depth_inference(
-            *p["inference_hw"], p["inference_batches"], p["inference_repeats"], peak, args.precision
+            *p["inference_hw"],
+            p["inference_batches"],
+            p["inference_repeats"],
+            peak,
+            args.precision,
+            peer_round=(
+                (lambda: run_peer(args.peer, p, {"inference"})["depth_inference"])
+                if args.peer
+                else None
+            ),
+            rounds=p["train_rounds"],
         )
     if "layout" in sections:
         res["layout"] = layout_comparison(*p["layout_hw"], p["layout_repeats"])
