@@ -50,7 +50,8 @@ def depth_inference(
 ) -> dict:
     """Latency and achieved GFLOP/s of ``Networks.depth`` (eval mode) per batch size.
 
-    achieved_gflops = flops · B / t with XLA's flop count of the compiled batch-B program. The
+    achieved_gflops = flops · B / t with XLA's flop count of the compiled batch-B program (with
+    the oneDNN backend, of the same program with XLA's convolutions, lowered). The
     weights are cast to the compute dtype before timing, as :class:`Predictor` holds them.
     With ``peer_round`` (a call returning the peer's ``{"<precision>/<B>": {"median_ms"}}``,
     measured in its own process), ``rounds`` rounds then alternate the peer's forward passes and
@@ -80,6 +81,9 @@ def depth_inference(
         x = jnp.asarray(rng.uniform(size=(b, height, width, 3)), jnp.float32)
         compiled, compile_s = compile_timed(fwd, variables, x)
         flops = flops_of(compiled)
+        if conv.get_backend() != "xla":  # XLA counts no flops in a custom call: count its own
+            with conv.backend("xla"):
+                flops = flops_of(jax.jit(nets.depth).lower(variables, x))
         runs[b] = (lambda c=compiled, x=x: c(variables, x)), max(3, repeats // max(1, b // 2))
         t = timed(*runs[b])
         rec = {
