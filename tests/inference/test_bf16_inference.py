@@ -6,7 +6,8 @@ The stated tolerances:
 
 * fixture disparities (192×640, the reference's own f32 outputs): max |Δdisp| ≤ 0.02 and mean
   |Δdisp| / disp ≤ 1 % at every scale (measured: ≤ 0.010 and ≤ 0.45 % on both paths);
-* the synthetic test drive: abs_rel of bf16 within 0.002 of f32's, the same model and frames.
+* the synthetic test drive: the disparities to the same two bounds, and abs_rel of bf16 within
+  0.002 of f32's, the same model and frames.
 
 A bf16 path that silently ran in f32 is caught by the "differs from f32" and HLO checks. The
 oneDNN cases skip without ``dnet_jax[onednn]`` (or a CPU whose oneDNN has no bf16 kernel), except
@@ -92,27 +93,40 @@ def syn(tmp_path_factory):
     return root
 
 
-def _abs_rel(reference, syn, out, *extra) -> float:
+def _evaluate(reference, syn, out, *extra) -> tuple[float, np.ndarray]:
+    """abs_rel and the network's sigmoid disparities σ (N, 64, 192) of ``evaluate`` on the
+    synthetic split: it saves 1/D = 1/max + (1/min − 1/max)·σ, with the default 0.1 and 100 m."""
     folder = reference[0]
-    argv = ["--data_path", str(syn), "--load_weights_folder", str(folder)]
+    argv = ["--data_path", str(syn), "--load_weights_folder", str(folder), "--save_pred_disps"]
     argv += ["--height", "64", "--width", "192", "--out_dir", str(out), "--quiet", *extra]
     assert evaluate_main(argv) == 0
-    return json.loads((out / "metrics.json").read_text())["metrics"]["abs_rel"]
+    abs_rel = json.loads((out / "metrics.json").read_text())["metrics"]["abs_rel"]
+    inv_depth = np.load(out / "disps_synthetic_split.npy").astype(np.float64)
+    return abs_rel, (inv_depth - 1 / 100.0) / (1 / 0.1 - 1 / 100.0)
 
 
 @pytest.fixture(scope="module")
-def f32_abs_rel(reference, syn, tmp_path_factory):
-    return _abs_rel(reference, syn, tmp_path_factory.mktemp("f32"))
+def f32_run(reference, syn, tmp_path_factory):
+    return _evaluate(reference, syn, tmp_path_factory.mktemp("f32"))
 
 
 @pytest.mark.parametrize("backend", PATHS)
-def test_synthetic_abs_rel_in_bf16_within_0_002_of_f32(
-    reference, syn, f32_abs_rel, backend, tmp_path
-):
+def test_synthetic_split_in_bf16_tracks_f32(reference, syn, f32_run, backend, tmp_path):
+    """The synthetic test drive: bf16 disparities within the fixture's tolerances of f32's, and
+    abs_rel within 0.002."""
     _need(backend)
-    got = _abs_rel(reference, syn, tmp_path, "--precision", "bf16", "--conv_backend", backend)
-    assert np.isfinite(f32_abs_rel) and f32_abs_rel > 0
-    assert abs(got - f32_abs_rel) <= ABS_REL, (got, f32_abs_rel)
+    args = ("--precision", "bf16", "--conv_backend", backend)
+    abs_rel, disps = _evaluate(reference, syn, tmp_path, *args)
+    want_abs_rel, want = f32_run
+    assert np.isfinite(want_abs_rel) and want_abs_rel > 0
+    assert abs(abs_rel - want_abs_rel) <= ABS_REL, (abs_rel, want_abs_rel)
+    err = np.abs(disps - want)
+    assert disps.shape == want.shape and disps.shape[1:] == (64, 192)
+    assert err.max() <= MAX_ABS and np.mean(err / want) <= MEAN_REL, (
+        err.max(),
+        np.mean(err / want),
+    )
+    assert err.max() > 1e-4
 
 
 def test_evaluate_unavailable_onednn_is_one_line(monkeypatch, reference, syn, tmp_path, capsys):
