@@ -9,9 +9,9 @@ VJP is the pair of oneDNN backward primitives:
 
     x̄ = conv_backward_data(ȳ, w),   w̄[p, q, c, o] = Σ_{n,i,j} x[n, s_h·i + p − pt, …, c] · ȳ[n, i, j, o]
 
-Anything else (mixed or other dtypes, dilation, groups) stays on ``lax.conv_general_dilated``. The backend
-is read when a function is traced, so set it (:func:`set_backend`, :func:`backend`) before the
-first call of a jitted function that contains convolutions.
+Anything else (mixed or other dtypes, dilation, groups) stays on ``lax.conv_general_dilated``.
+The backend is read when a function is traced, so set it (:func:`set_backend`, :func:`backend`)
+before the first call of a jitted function that contains convolutions.
 """
 
 from __future__ import annotations
