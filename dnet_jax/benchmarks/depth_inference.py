@@ -62,8 +62,8 @@ def depth_inference(
     # the weights in the compute dtype once, as the Predictor holds them
     variables = jax.device_put(cast_params(variables, nets.compute_dtype))
 
-    def forward(v, x):  # a chain of convolutions: each oneDNN call gets all the cores
-        with conv.backend(conv.get_backend(), threads=conv.inference_threads()):
+    def forward(v, x):
+        with conv.forward_pass(conv.get_backend()):
             return nets.depth(v, x)
 
     fwd = jax.jit(forward)

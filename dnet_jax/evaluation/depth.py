@@ -32,6 +32,9 @@ from dnet_jax.evaluation.split import EvalSplit
 CROP_SPLITS = ("eigen", "synthetic")  # splits scored with the Eigen protocol (range + Garg crop)
 
 
+# the flags predict_disparities takes under their own names
+NETWORK_FLAGS = ("batch_size", "post_process", "min_depth", "max_depth", "precision",
+                 "conv_backend")  # fmt: skip
 # the flags evaluate_predictions takes under their own names
 SCALING_FLAGS = ("scaling", "pred_depth_scale_factor", "cam_height", "s_max_deg",
                  "dgc_min_ground_ratio", "dgc_method", "batch_size", "scale_scope")  # fmt: skip
@@ -249,11 +252,7 @@ def _network_disparities(
         dataset,
         height=height,
         width=width,
-        **{
-            k: getattr(cfg, k)
-            for k in ("batch_size", "post_process", "min_depth", "max_depth", "precision")
-        },
-        conv_backend=cfg.conv_backend,
+        **{k: getattr(cfg, k) for k in NETWORK_FLAGS},
         num_layers=meta["num_layers"],
         dcp=meta["dcp"],
     )

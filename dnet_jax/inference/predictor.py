@@ -105,9 +105,9 @@ class Predictor:
 
     def _relative_impl(self, variables, images):
         self.traces += 1
-        with conv.backend(self.conv_backend, threads=conv.inference_threads()):
+        with conv.forward_pass(self.conv_backend):
             disps, _ = depth_forward(self.net, variables, images, self.dtype)
-        disp = disps[0].astype(jnp.float32)
+        disp = disps[0]
         return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]
 
     def _metric_impl(self, variables, images, K, cam_height):

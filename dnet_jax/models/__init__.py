@@ -68,9 +68,7 @@ def depth_forward(net: DepthNet, variables: dict, image, dtype=jnp.float32):
     {'params': {'encoder', 'decoder'}, 'batch_stats': {'encoder'}}; ``dtype`` (bf16 for mixed
     precision) casts the parameters and the image, BatchNorm statistics stay float32.
     """
-    if dtype != jnp.float32:
-        variables = cast_params(variables, dtype)
-        image = image.astype(dtype)
+    variables, image = cast_params(variables, dtype), image.astype(dtype)
     disps, features = net.apply(variables, image, train=False)
     return tuple(d.astype(jnp.float32) for d in disps), features
 
