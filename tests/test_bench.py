@@ -20,6 +20,7 @@ from dnet_jax.benchmarks import peer
 from dnet_jax.benchmarks.depth_inference import depth_model
 from dnet_jax.benchmarks.dgc_latency import road_depth
 from dnet_jax.benchmarks.layout import naive_decoder
+from dnet_jax.benchmarks.machine import cpu_simd
 from dnet_jax.benchmarks.peer import peer_ratios
 from dnet_jax.benchmarks.suite import plan
 from dnet_jax.benchmarks.xla_analysis import flops_of, hlo_census, memory_of
@@ -40,6 +41,19 @@ ENTRY %main.2 (x.1: f32[2,2]) -> f32[4,2] {
   ROOT %f = f32[4,2]{1,0} fusion(%transpose.9), kind=kLoop, calls=%fused_computation
 }
 """
+
+
+def test_cpu_simd_reads_the_flags_line(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text(
+        "processor\t: 0\nmodel name\t: AMD EPYC\n"
+        "flags\t\t: fpu sse avx2 fma avx512f avx512_bf16 sha_ni\n"
+        "processor\t: 1\nflags\t\t: fpu avx\n"
+    )
+    assert cpu_simd(str(info)) == ["fma", "avx2", "avx512f", "avx512_bf16"]
+    info.write_text("flags\t\t: fpu sse avx avx2 fma\n")
+    assert cpu_simd(str(info)) == ["fma", "avx2"]
+    assert cpu_simd(str(tmp_path / "absent")) == []
 
 
 def test_hlo_census_counts_fused_and_unfused():

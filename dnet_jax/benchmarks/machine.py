@@ -24,6 +24,24 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+SIMD_FLAGS = ("fma", "avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
+
+
+def cpu_simd(cpuinfo: str = "/proc/cpuinfo") -> list[str]:
+    """Which of :data:`SIMD_FLAGS` the CPU reports (its first ``flags`` line), in that order.
+    oneDNN's kernels, and so ``--conv_backend onednn``'s speed and bf16, depend on them; the
+    same model name can come with or without AVX-512 under a hypervisor. [] where unknown."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    have = set(line.split(":", 1)[1].split())
+                    return [flag for flag in SIMD_FLAGS if flag in have]
+    except OSError:
+        pass
+    return []
+
+
 def load_average() -> list[float]:
     """The 1, 5 and 15 minute load averages, to 2 decimals."""
     return [round(v, 2) for v in os.getloadavg()]
@@ -41,8 +59,8 @@ def allocator_env() -> dict:
 
 
 def machine_info() -> dict:
-    """Backend, device kind and count, jax version, CPU model, cores, XLA_FLAGS, the host
-    allocator's variables as set (``allocator_env``), load average."""
+    """Backend, device kind and count, jax version, CPU model and SIMD flags (``cpu_simd``),
+    cores, XLA_FLAGS, the host allocator's variables as set (``allocator_env``), load average."""
     d = jax.devices()[0]
     return {
         "backend": jax.default_backend(),
@@ -50,6 +68,7 @@ def machine_info() -> dict:
         "device_count": jax.device_count(),
         "jax": jax.__version__,
         "cpu": cpu_model(),
+        "cpu_simd": cpu_simd(),
         "cores": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "allocator_env": allocator_env(),

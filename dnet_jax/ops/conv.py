@@ -41,6 +41,26 @@ def onednn_threads() -> int:
     return int(os.environ.get("DNET_ONEDNN_THREADS", _state["threads"]))
 
 
+WEIGHT_GRAD_FORMS = ("tuned", "nhwc", "blocked", "plain")
+
+
+def weight_grad_form() -> str:
+    """How oneDNN computes w̄: ``$DNET_ONEDNN_WEIGHT_GRAD`` if set, else ``tuned``.
+
+    ``nhwc``: oneDNN's kernel on the NHWC x and ȳ themselves; ``blocked``: on x and ȳ reordered
+    to oneDNN's blocked layout; ``plain``: with the HWIO w̄ as the kernel's own output (a GEMM
+    kernel); ``tuned``: the first call of each shape times the three and keeps the fastest for
+    the process (each shape then sums in one order on every thread). Which wins depends on the
+    CPU and the shape: on an AVX2 CPU, ``blocked`` for the large maps, ``plain`` for 6×20 and the
+    7×7 stems, and ``nhwc`` for neither (``docs/experiments.md``)."""
+    name = os.environ.get("DNET_ONEDNN_WEIGHT_GRAD", "tuned")
+    if name not in WEIGHT_GRAD_FORMS:
+        raise ValueError(
+            f"$DNET_ONEDNN_WEIGHT_GRAD must be one of {WEIGHT_GRAD_FORMS}, got {name!r}"
+        )
+    return name
+
+
 def inference_threads() -> int:
     """The cores this process may run on: the threads of one oneDNN call in a forward pass."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -54,6 +74,10 @@ def backend_error(name: str) -> str | None:
         reason = onednn.unavailable()
         if reason is not None:
             return f"conv backend onednn is unavailable: {reason}"
+        try:
+            weight_grad_form()
+        except ValueError as e:
+            return str(e)
         if jax.default_backend() != "cpu":
             return (
                 f"conv backend onednn runs on the CPU only; the default backend is "
@@ -110,10 +134,10 @@ def _out_hw(h: int, w: int, k: tuple, strides, pads) -> tuple[int, int]:
     return (h + pt + pb - k[0]) // strides[0] + 1, (w + pl + pr - k[1]) // strides[1] + 1
 
 
-def _call(target: str, shape, *args, strides, pads):
+def _call(target: str, shape, *args, strides, pads, **extra):
     out = jax.ShapeDtypeStruct(tuple(shape), args[0].dtype)
     fn = jax.ffi.ffi_call(target, out, vmap_method="sequential")
-    return fn(*args, **_attrs(strides, pads))
+    return fn(*args, **_attrs(strides, pads), **{k: np.int64(v) for k, v in extra.items()})
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -132,7 +156,8 @@ def _onednn_bwd(strides, pads, res, y_bar):
     x, w = res
     kw = dict(strides=strides, pads=pads)
     x_bar = _call("dnet_onednn_conv_backward_data", x.shape, y_bar, w, **kw)
-    w_bar = _call("dnet_onednn_conv_backward_weights", w.shape, x, y_bar, **kw)
+    form = WEIGHT_GRAD_FORMS.index(weight_grad_form())
+    w_bar = _call("dnet_onednn_conv_backward_weights", w.shape, x, y_bar, **kw, weight_grad=form)
     return x_bar, w_bar
 
 

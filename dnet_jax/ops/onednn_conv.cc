@@ -7,8 +7,17 @@
 // with zero padding (pt, pb) rows and (pl, pr) columns. Ho = (H + pt + pb - KH) / s_h + 1.
 // Each handler runs oneDNN on the calling thread's OpenMP team of `threads` threads; primitives
 // are kept per thread, keyed by their shapes, and use a per-thread user scratchpad, so concurrent
-// calls from XLA's worker threads share no state.
+// calls from XLA's worker threads share no state but the weight gradient's choice of algorithm.
+//
+// The weight gradient has three forms, whose speed depends on the CPU and the shape: oneDNN's
+// kernel on the NHWC buffers themselves (`kNhwc`), on x and dy reordered to oneDNN's blocked
+// layout (`kBlocked`), or with the HWIO gradient as its plain output (`kPlain`, a GEMM kernel
+// where one exists). With `weight_grad` = kTuned, the first call of each shape times the forms
+// oneDNN builds (reference kernels left out) on the call's own buffers and keeps the fastest for
+// the process, so every later call of that shape, on any thread, sums in the same order.
+#include <chrono>
 #include <cstdint>
+#include <mutex>
 #include <string>
 #include <unordered_map>
 #include <vector>
@@ -33,6 +42,10 @@ struct Geometry {
 
 struct BadType {
   ffi::DataType type;
+};
+
+struct BadForm {
+  int64_t form;
 };
 
 dt element_type(const ffi::AnyBuffer& a, const ffi::AnyBuffer& b, ffi::DataType out) {
@@ -77,6 +90,8 @@ struct Context {
                                         dnnl::convolution_backward_data>> backward_data;
   std::unordered_map<std::string, Entry<dnnl::convolution_backward_weights::primitive_desc,
                                         dnnl::convolution_backward_weights>> backward_weights;
+  std::unordered_map<std::string, int64_t> weight_grad_form;  // this thread's copy of the choice
+  std::vector<char> reordered_x, reordered_dy, reordered_w, blocked_dw;  // reorders' outputs
   char* scratchpad(size_t n) {
     if (scratch.size() < n) scratch.resize(n);
     return scratch.data();
@@ -102,13 +117,21 @@ dnnl::convolution_forward::primitive_desc forward_pd(Context& ctx, const Geometr
       memory::desc(g.dst, g.type, tag::nhwc), g.strides, g.pad_l, g.pad_r, user_scratchpad());
 }
 
+// `user` as the layout `want`: the buffer itself, or a reorder of it into `store`, a buffer of
+// this thread's that grows to the largest size asked (a fresh one per call would be paged in by
+// the kernel each time: ~8 ms for a 512→512 3×3 kernel's 9.4 MB).
+memory as_layout(Context& ctx, memory user, const memory::desc& want, std::vector<char>& store) {
+  if (want == user.get_desc()) return user;
+  if (store.size() < want.get_size()) store.resize(want.get_size());
+  memory out(want, ctx.engine, store.data());
+  dnnl::reorder(user, out).execute(ctx.stream, user, out);
+  return out;
+}
+
 // The weights in the primitive's own format: a reorder of the HWIO buffer, or the buffer itself.
 memory weights_as(Context& ctx, const memory::desc& want, const Geometry& g, void* hwio) {
   memory user(memory::desc(g.wei, g.type, tag::hwio), ctx.engine, hwio);
-  if (want == user.get_desc()) return user;
-  memory out(want, ctx.engine);
-  dnnl::reorder(user, out).execute(ctx.stream, user, out);
-  return out;
+  return as_layout(ctx, user, want, ctx.reordered_w);
 }
 
 template <typename F>
@@ -121,23 +144,99 @@ ffi::Error guarded(F&& f) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
                       "oneDNN convolution: buffers must all be float32 or all bfloat16, got type " +
                           std::to_string(static_cast<int>(e.type)));
+  } catch (const BadForm& e) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "oneDNN convolution: weight_grad must be 0 (tuned), 1 (nhwc), 2 (blocked) "
+                      "or 3 (plain), got " + std::to_string(e.form));
   }
   return ffi::Error::Success();
 }
 
-// The cached backward primitive (data or weight gradient) of geometry g, created on first use.
+// The cached backward primitive (data or weight gradient) of geometry g, created on first use,
+// with activations in `act` and weights in `wei` (tag::any: the primitive's choice).
 template <typename Pd, typename Prim>
 const Entry<Pd, Prim>& backward_entry(Context& ctx,
                                       std::unordered_map<std::string, Entry<Pd, Prim>>& cache,
-                                      const Geometry& g) {
-  auto it = cache.find(g.key);
+                                      const Geometry& g, tag act = tag::nhwc,
+                                      tag wei = tag::any, const std::string& suffix = "") {
+  auto it = cache.find(g.key + suffix);
   if (it == cache.end()) {
     auto hint = forward_pd(ctx, g, tag::any);
-    Pd pd(ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, g.type, tag::nhwc),
-          memory::desc(g.wei, g.type, tag::any), memory::desc(g.dst, g.type, tag::nhwc),
-          g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
-    it = cache.emplace(g.key, Entry<Pd, Prim>{pd, Prim(pd)}).first;
+    Pd pd(ctx.engine, dnnl::algorithm::convolution_direct, memory::desc(g.src, g.type, act),
+          memory::desc(g.wei, g.type, wei), memory::desc(g.dst, g.type, act), g.strides,
+          g.pad_l, g.pad_r, hint, user_scratchpad());
+    it = cache.emplace(g.key + suffix, Entry<Pd, Prim>{pd, Prim(pd)}).first;
   }
+  return it->second;
+}
+
+enum WeightGradForm : int64_t { kTuned = 0, kNhwc = 1, kBlocked = 2, kPlain = 3 };
+using WeightGradEntry = Entry<dnnl::convolution_backward_weights::primitive_desc,
+                              dnnl::convolution_backward_weights>;
+
+const WeightGradEntry& weight_grad_entry(Context& ctx, const Geometry& g, int64_t form) {
+  tag act = form == kBlocked ? tag::any : tag::nhwc;
+  tag wei = form == kPlain ? tag::hwio : tag::any;
+  return backward_entry(ctx, ctx.backward_weights, g, act, wei, "/" + std::to_string(form));
+}
+
+// dw (HWIO) = the weight gradient of x (NHWC) and dy (NHWC) by the primitive of `entry`.
+void run_weight_grad(Context& ctx, const WeightGradEntry& entry, const Geometry& g, void* x,
+                     void* dy, void* dw) {
+  const auto& pd = entry.pd;
+  memory src = as_layout(ctx, memory(memory::desc(g.src, g.type, tag::nhwc), ctx.engine, x),
+                         pd.src_desc(), ctx.reordered_x);
+  memory ddst = as_layout(ctx, memory(memory::desc(g.dst, g.type, tag::nhwc), ctx.engine, dy),
+                          pd.diff_dst_desc(), ctx.reordered_dy);
+  memory user(memory::desc(g.wei, g.type, tag::hwio), ctx.engine, dw);
+  bool direct = pd.diff_weights_desc() == user.get_desc();
+  auto& store = ctx.blocked_dw;
+  if (!direct && store.size() < pd.diff_weights_desc().get_size())
+    store.resize(pd.diff_weights_desc().get_size());
+  memory dwei = direct ? user : memory(pd.diff_weights_desc(), ctx.engine, store.data());
+  memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
+  entry.prim.execute(ctx.stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, ddst},
+                                  {DNNL_ARG_DIFF_WEIGHTS, dwei}, {DNNL_ARG_SCRATCHPAD, pad}});
+  if (!direct) dnnl::reorder(dwei, user).execute(ctx.stream, dwei, user);
+  ctx.stream.wait();
+}
+
+std::mutex tuned_mutex;
+std::unordered_map<std::string, int64_t> tuned_forms;  // geometry key -> the fastest form
+
+// The form for geometry g: the process's choice, timed once by the first thread that meets g
+// (the forms in turn, three rounds, the best of each form's runs); the others wait for it and
+// take the same.
+int64_t tuned_form(Context& ctx, const Geometry& g, void* x, void* dy, void* dw) {
+  auto mine = ctx.weight_grad_form.find(g.key);
+  if (mine != ctx.weight_grad_form.end()) return mine->second;
+  std::lock_guard<std::mutex> lock(tuned_mutex);
+  auto it = tuned_forms.find(g.key);
+  if (it == tuned_forms.end()) {
+    std::vector<std::pair<int64_t, const WeightGradEntry*>> forms;
+    for (int64_t form : {kNhwc, kBlocked, kPlain}) {
+      try {
+        const auto& entry = weight_grad_entry(ctx, g, form);
+        if (std::string(entry.pd.impl_info_str()).rfind("ref", 0) != 0)
+          forms.emplace_back(form, &entry);
+      } catch (const dnnl::error&) {
+      }
+    }
+    std::vector<double> best_s(forms.size(), 1e300);
+    for (int round = 0; round < 3 && forms.size() > 1; ++round) {
+      for (size_t i = 0; i < forms.size(); ++i) {
+        auto t0 = std::chrono::steady_clock::now();
+        run_weight_grad(ctx, *forms[i].second, g, x, dy, dw);
+        double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+        if (s < best_s[i]) best_s[i] = s;
+      }
+    }
+    int64_t best = kNhwc;
+    for (size_t i = 0, b = 0; i < forms.size(); ++i)
+      if (best_s[i] <= best_s[b]) b = i, best = forms[i].first;
+    it = tuned_forms.emplace(g.key, best).first;
+  }
+  ctx.weight_grad_form.emplace(g.key, it->second);
   return it->second;
 }
 
@@ -192,26 +291,16 @@ ffi::Error ConvBackwardDataImpl(ffi::AnyBuffer dy, ffi::AnyBuffer w,
 ffi::Error ConvBackwardWeightsImpl(ffi::AnyBuffer x, ffi::AnyBuffer dy,
                                    ffi::Result<ffi::AnyBuffer> dw, int64_t sh, int64_t sw,
                                    int64_t pt, int64_t pb, int64_t pl, int64_t pr,
-                                   int64_t threads) {
+                                   int64_t threads, int64_t weight_grad) {
   return guarded([&] {
+    if (weight_grad < kTuned || weight_grad > kPlain) throw BadForm{weight_grad};
     omp_set_num_threads(static_cast<int>(threads));
     Context& ctx = context();
     Geometry g = geometry(x.dimensions(), dw->dimensions(), dy.dimensions(),
                           element_type(x, dy, dw->element_type()), sh, sw, pt, pb, pl, pr, threads);
-    const auto& entry = backward_entry(ctx, ctx.backward_weights, g);
-    const auto& pd = entry.pd;
-    memory src(pd.src_desc(), ctx.engine, x.untyped_data());
-    memory ddst(pd.diff_dst_desc(), ctx.engine, dy.untyped_data());
-    memory user(memory::desc(g.wei, g.type, tag::hwio), ctx.engine, dw->untyped_data());
-    bool direct = pd.diff_weights_desc() == user.get_desc();
-    memory dwei = direct ? user : memory(pd.diff_weights_desc(), ctx.engine);
-    memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
-    entry.prim.execute(
-        ctx.stream,
-        {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_DIFF_WEIGHTS, dwei},
-         {DNNL_ARG_SCRATCHPAD, pad}});
-    if (!direct) dnnl::reorder(dwei, user).execute(ctx.stream, dwei, user);
-    ctx.stream.wait();
+    void *xp = x.untyped_data(), *dyp = dy.untyped_data(), *dwp = dw->untyped_data();
+    int64_t form = weight_grad == kTuned ? tuned_form(ctx, g, xp, dyp, dwp) : weight_grad;
+    run_weight_grad(ctx, weight_grad_entry(ctx, g, form), g, xp, dyp, dwp);
   });
 }
 
@@ -234,7 +323,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvForward, ConvForwardImpl, DNET_CONV_BINDIN
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardData, ConvBackwardDataImpl,
                               DNET_CONV_BINDING());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardWeights, ConvBackwardWeightsImpl,
-                              DNET_CONV_BINDING());
+                              DNET_CONV_BINDING().Attr<int64_t>("weight_grad"));
 
 namespace {
 const int64_t kProbeX[4] = {1, 8, 8, 16};  // NHWC

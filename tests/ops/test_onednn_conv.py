@@ -95,6 +95,36 @@ def test_op_and_gradients_match_numpy(onednn_ready, case):
         assert np.abs(np.asarray(got) - want).max() <= 1e-4 * np.abs(want).max()
 
 
+@pytest.mark.parametrize("form", ["nhwc", "blocked", "plain"])
+def test_each_weight_gradient_form_matches_numpy(onednn_ready, monkeypatch, form):
+    """``$DNET_ONEDNN_WEIGHT_GRAD`` forces one of the forms that ``tuned`` chooses among: each
+    must give numpy's w̄ on every case, whichever kernel oneDNN builds for it."""
+    monkeypatch.setenv("DNET_ONEDNN_WEIGHT_GRAD", form)
+    for n, h, w_, c, o, k, s, pads in CASES:
+        rng = np.random.default_rng(k * 10 + s + 1)
+        x = rng.standard_normal((n, h, w_, c)).astype(np.float32)
+        w = rng.standard_normal((k, k, c, o)).astype(np.float32)
+        y_bar = rng.standard_normal(np_conv(x, w, (s, s), pads).shape)
+        with conv.backend("onednn"):
+            fn = jax.jit(
+                lambda a, b, g: jax.vjp(lambda b: conv.conv2d(a, b, (s, s), pads), b)[1](g)
+            )
+            hlo = fn.lower(x, w, y_bar.astype(np.float32)).as_text()
+            (w_bar,) = fn(x, w, y_bar.astype(np.float32))
+        assert f"weight_grad = {conv.WEIGHT_GRAD_FORMS.index(form)}" in hlo
+        want = np_conv_grads(x, w, (s, s), pads, y_bar)[1]
+        assert np.abs(np.asarray(w_bar) - want).max() <= 1e-4 * np.abs(want).max()
+
+
+def test_unknown_weight_gradient_form_is_one_line(onednn_ready, monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("DNET_ONEDNN_WEIGHT_GRAD", "fastest")
+    assert "DNET_ONEDNN_WEIGHT_GRAD" in conv.backend_error("onednn")
+    code = train_main(["--conv_backend", "onednn", "--log_dir", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "'fastest'" in err and "tuned" in err
+
+
 @pytest.mark.parametrize(
     "case", CASES[:3] + CASES[5:], ids=lambda c: f"{c[1]}x{c[2]}_k{c[5]}s{c[6]}"
 )
