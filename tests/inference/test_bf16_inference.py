@@ -10,8 +10,8 @@ The stated tolerances:
   0.002 of f32's, the same model and frames.
 
 A bf16 path that silently ran in f32 is caught by the "differs from f32" and HLO checks. The
-oneDNN cases skip without ``dnet_jax[onednn]`` (or a CPU whose oneDNN has no bf16 kernel), except
-under ``CI=true``.
+oneDNN cases skip without ``dnet_jax[onednn]``, except under ``CI=true``, and on a CPU whose
+oneDNN has no bf16 kernel (AVX2 only), under CI too.
 """
 
 from __future__ import annotations
@@ -38,13 +38,13 @@ def _need(backend: str) -> None:
     if backend != "onednn":
         return
     reason = onednn.unavailable()
-    if reason is None and not onednn.bf16_supported():
-        reason = "this CPU's oneDNN builds no bf16 convolution"
     if reason is not None:
         msg = f"oneDNN bf16 convolutions unavailable: {reason}"
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(msg + "; under CI=true .ci/run installs dnet_jax[onednn]")
         pytest.skip(msg)
+    if not onednn.bf16_supported():  # the hardware, not the install: no CI run can mend it
+        pytest.skip("this CPU has no bf16 instructions for oneDNN (AVX-512 or AMX)")
 
 
 @pytest.fixture(scope="module")

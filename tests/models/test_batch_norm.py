@@ -128,9 +128,16 @@ def test_gradients_equal_autodiff_of_flax_batch_norm(x, dtype):
 def test_clamped_variance_has_flax_gradient():
     """σ² = max(0, E[x²] − μ²): far from 0 with a small spread, E[x²] − μ² rounds below zero, σ²
     clamps to 0 and its derivative vanishes, while x − μ (and so x̂) does not."""
-    x = 1000 + 1e-3 * np.random.default_rng(1).normal(size=(2, 4, 4, 2))
-    x = jnp.asarray(x, jnp.float32)
-    mu2_minus_mu_sq = jnp.square(x).mean((0, 1, 2)) - jnp.square(x.mean((0, 1, 2)))
+    # Channel 0 spreads by 1 (σ² far above float32 rounding at 1e6), channel 1 by 1e-3: its
+    # E[x²] − μ² is rounding noise, whose sign depends on the CPU's summation order, so take the
+    # first seed where it rounds below zero here.
+    for seed in range(100):
+        rng = np.random.default_rng(seed)
+        x = 1000 + np.stack([rng.normal(size=(2, 4, 4)), 1e-3 * rng.normal(size=(2, 4, 4))], -1)
+        x = jnp.asarray(x, jnp.float32)
+        mu2_minus_mu_sq = jnp.square(x).mean((0, 1, 2)) - jnp.square(x.mean((0, 1, 2)))
+        if mu2_minus_mu_sq[1] < 0:
+            break
     assert mu2_minus_mu_sq[1] < 0 < mu2_minus_mu_sq[0]  # one clamped channel, one not
     v = _variables(2)
     g = jax.random.normal(jax.random.PRNGKey(4), x.shape)

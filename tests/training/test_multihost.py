@@ -32,7 +32,9 @@ from _train_helpers import REPO, env_with_cache, tiny_train_args
 pytestmark = pytest.mark.slow
 
 TIMEOUT_S = 900
-GRAD_TOL = 1e-4  # gradients agree to GRAD_TOL · max|g|
+# Gradients agree to GRAD_TOL · max|g|. Measured: up to 5e-5 on an AVX-512 CPU, 2.5e-4 on an
+# AVX2-only one (XLA vectorises the reductions differently there).
+GRAD_TOL = 5e-4
 H, W, GLOBAL_B = 64, 192, 4
 
 STEP_SCRIPT = textwrap.dedent(
@@ -130,7 +132,7 @@ def test_two_process_step_equals_single_process(step_results):
     # Adam's first update is lr·g/(|g| + eps) ≈ lr·sign(g). Where |g| exceeds the gradient
     # tolerance its sign is fixed by the check above, so the updated parameters must agree; below
     # it, a gradient that is a cancellation of large terms is reduction-order noise (measured:
-    # up to 5e-5·max|g| between the gloo all-reduce and one process) and may flip its sign.
+    # see GRAD_TOL) and may flip its sign.
     signal_ = np.abs(one["grads"]) > GRAD_TOL * g_scale
     assert signal_.sum() > 1_000_000, (
         int(signal_.sum()),
@@ -141,8 +143,10 @@ def test_two_process_step_equals_single_process(step_results):
     # Each process holds its own half of the batch's predictions (the eval step after the
     # update), in global order.
     n = GLOBAL_B // 2
-    np.testing.assert_allclose(p0["disp0"], one["disp0"][:n], atol=1e-5)
-    np.testing.assert_allclose(p1["disp0"], one["disp0"][n:], atol=1e-5)
+    # The parameters below the signal threshold may take opposite ±lr steps (see above); they
+    # move the disparities (~0.45) by up to 2.7e-5 (measured on an AVX2-only CPU).
+    np.testing.assert_allclose(p0["disp0"], one["disp0"][:n], atol=1e-4)
+    np.testing.assert_allclose(p1["disp0"], one["disp0"][n:], atol=1e-4)
 
 
 def test_processes_agree_on_replicated_state(step_results):

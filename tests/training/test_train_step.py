@@ -46,7 +46,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     a, b = out[1], out[2]
     g_scale = float(np.max(np.abs(a["grads"])))
     # Adam's first step is lr·g/|g|: compare params only where g stands well above the measured
-    # float32 disagreement between the two reductions (grad_rel_diff, asserted <= 1e-4 below)
+    # float32 disagreement between the two reductions (grad_rel_diff, asserted <= 5e-4 below)
     signal = np.abs(a["grads"]) > 1e-3 * g_scale
     print(json.dumps({
         "loss1": a["loss"], "loss2": b["loss"],
@@ -76,7 +76,8 @@ def test_two_devices_equal_one_device(tmp_path):
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert np.isfinite(res["loss1"])
     assert abs(res["loss1"] - res["loss2"]) <= 1e-5 * max(1.0, abs(res["loss1"]))
-    assert res["grad_rel_diff"] <= 1e-4, res
+    # measured: below 1e-4 on an AVX-512 CPU, 2.5e-4 on an AVX2-only one
+    assert res["grad_rel_diff"] <= 5e-4, res
     assert res["signal_count"] > 100_000, res  # the parameter comparison is not vacuous
     assert res["param_diff"] <= 1e-5, res
     assert res["stat_diff"] <= 1e-5, res
