@@ -7,7 +7,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -181,33 +180,59 @@ def test_peer_ratios_are_measured_against_the_peer():
     assert ratios["depth_f32_b1_speedup_first"] == 2.0
 
 
-class _FakeBench:
-    """A ``TrainBench`` stand-in whose step takes the next of the given durations."""
+class _Clock:
+    """A stand-in for the ``time`` module of ``dnet_jax.benchmarks.timing``: ``advance(s)`` is the
+    only thing that moves it, so a timed call lasts exactly what the test says, whatever the load
+    of the machine running the test."""
 
-    def __init__(self, seconds):
-        self.seconds = iter(seconds)
+    def __init__(self):
+        self.now = 0.0
+
+    def advance(self, seconds):
+        self.now += seconds
+
+    def perf_counter(self):
+        return self.now
+
+    def process_time(self):
+        return self.now
+
+
+@pytest.fixture()
+def clock(monkeypatch):
+    from dnet_jax.benchmarks import timing
+
+    c = _Clock()
+    monkeypatch.setattr(timing, "time", c)
+    return c
+
+
+class _FakeBench:
+    """A ``TrainBench`` stand-in whose step takes the next of the given durations on ``clock``."""
+
+    def __init__(self, seconds, clock):
+        self.seconds, self.clock = iter(seconds), clock
 
     def step(self, gb):
-        time.sleep(next(self.seconds))
+        self.clock.advance(next(self.seconds))
         return jnp.zeros(())
 
 
-def test_alternated_rounds_take_each_rounds_ratio_then_the_median():
+def test_alternated_rounds_take_each_rounds_ratio_then_the_median(clock):
     """Each round: the peer once, then warm-up + 2 of our steps; the load 'drifts' between
     rounds (both sides slower in round 2), which the per-round ratio cancels."""
     from dnet_jax.benchmarks.train_step import alternated_with_peer
 
     ours = [0.0, 0.05, 0.05] + [0.0, 0.15, 0.15] + [0.0, 0.05, 0.05]
     peer = iter([100.0, 300.0, 150.0])  # ms: ratios 2, 2, 3
-    rec = alternated_with_peer(_FakeBench(ours), {}, lambda: next(peer), rounds=3, repeats=2)
+    rec = alternated_with_peer(_FakeBench(ours, clock), {}, lambda: next(peer), rounds=3, repeats=2)
     assert [r["peer_median_ms"] for r in rec["rounds"]] == [100.0, 300.0, 150.0]
     speedups = [r["speedup"] for r in rec["rounds"]]
-    for got, want in zip(speedups, [2.0, 2.0, 3.0]):
-        assert got == pytest.approx(want, rel=0.2)  # sleep overshoots by a little
-    assert rec["speedup_median"] == sorted(speedups)[1]
+    assert speedups == pytest.approx([2.0, 2.0, 3.0], rel=1e-6)
+    assert rec["speedup_median"] == pytest.approx(2.0, rel=1e-6)
 
 
-def test_alternated_inference_rounds_per_batch():
+def test_alternated_inference_rounds_per_batch(clock):
     """Forward passes alternated with the peer's: each round's ratio per batch size, then the
     median; the 'load' slows both sides threefold in round 2."""
     from dnet_jax.benchmarks.depth_inference import alternated_with_peer_inference
@@ -215,7 +240,7 @@ def test_alternated_inference_rounds_per_batch():
     slow = iter([1] * 6 + [3] * 6 + [1] * 6)  # 3 calls (2 warm-up + 1) per batch per round
 
     def run(seconds):
-        return lambda: time.sleep(seconds * next(slow)) or jnp.zeros(())
+        return lambda: clock.advance(seconds * next(slow)) or jnp.zeros(())
 
     runs = {1: (run(0.02), 1), 8: (run(0.04), 1)}
     peer = iter(
@@ -223,10 +248,11 @@ def test_alternated_inference_rounds_per_batch():
     )
     rec = alternated_with_peer_inference(runs, "bf16", lambda: next(peer), rounds=3)
     assert [r["peer_median_ms"]["8"] for r in rec["rounds"]] == [40.0, 120.0, 40.0]
+    assert [r["median_ms"]["1"] for r in rec["rounds"]] == pytest.approx([20.0, 60.0, 20.0])
     for r in rec["rounds"]:
-        assert r["speedup"]["1"] == pytest.approx(2.0, rel=0.2)
-        assert r["speedup"]["8"] == pytest.approx(1.0, rel=0.2)
-    assert rec["speedup_median"]["1"] == sorted(r["speedup"]["1"] for r in rec["rounds"])[1]
+        assert r["speedup"]["1"] == pytest.approx(2.0, rel=1e-6)
+        assert r["speedup"]["8"] == pytest.approx(1.0, rel=1e-6)
+    assert rec["speedup_median"] == pytest.approx({"1": 2.0, "8": 1.0}, rel=1e-6)
 
 
 @pytest.mark.parametrize("python", ["/nonexistent/python", sys.executable])
