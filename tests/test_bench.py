@@ -337,12 +337,3 @@ def test_infer_batches_and_no_dgc_run(capsys):
     assert main(["--infer_batches", "4", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --infer_batches") and "> 0" in err
-
-
-def test_plan_records_the_onednn_gradient_forms(monkeypatch):
-    """The JSON says which oneDNN gradient forms the step ran with, as the variables set them."""
-    monkeypatch.delenv("DNET_ONEDNN_WEIGHT_GRAD", raising=False)
-    monkeypatch.setenv("DNET_ONEDNN_DATA_GRAD", "forward")
-    got = plan(parser().parse_args(["--conv_backend", "onednn"]))["onednn_gradient_forms"]
-    assert got == {"weight": "tuned", "data": "forward"}
-    assert plan(parser().parse_args([]))["onednn_gradient_forms"] is None

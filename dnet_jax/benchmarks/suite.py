@@ -25,7 +25,6 @@ from dnet_jax.benchmarks.train_step import (
     synthetic_batch,
     train_step_bench,
 )
-from dnet_jax.ops import conv
 
 SECTIONS = ("matmul", "inference", "layout", "dgc", "predict", "train", "pipeline")
 PEER_MEASURES = {"inference", "dgc", "train"}
@@ -41,14 +40,6 @@ TARGETS = {
 }
 
 
-def gradient_forms(backend: str) -> dict | None:
-    """The oneDNN gradients' forms that a step traced now uses ($DNET_ONEDNN_{WEIGHT,DATA}_GRAD;
-    ``onednn`` has validated them), or None on another backend."""
-    if backend != "onednn":
-        return None
-    return {"weight": conv.weight_grad_form(), "data": conv.data_grad_form()}
-
-
 def plan(args) -> dict:
     """Sizes, batches and repeats of this run (``--quick`` shrinks them)."""
     gpu = jax.default_backend() != "cpu"
@@ -57,7 +48,6 @@ def plan(args) -> dict:
         "quick": q,
         "precision": args.precision,
         "conv_backend": getattr(args, "conv_backend", "xla"),
-        "onednn_gradient_forms": gradient_forms(getattr(args, "conv_backend", "xla")),
         "matmul_n": 1024 if q else 2048,
         "matmul_repeats": 5 if q else 10,
         "inference_hw": (192, 640),

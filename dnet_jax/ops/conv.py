@@ -42,14 +42,6 @@ def onednn_threads() -> int:
 
 
 WEIGHT_GRAD_FORMS = ("tuned", "nhwc", "blocked", "plain")
-DATA_GRAD_FORMS = ("tuned", "nhwc", "blocked", "forward")
-
-
-def _form(variable: str, forms: tuple) -> str:
-    name = os.environ.get(variable, "tuned")
-    if name not in forms:
-        raise ValueError(f"${variable} must be one of {forms}, got {name!r}")
-    return name
 
 
 def weight_grad_form() -> str:
@@ -61,19 +53,12 @@ def weight_grad_form() -> str:
     the process (each shape then sums in one order on every thread). Which wins depends on the
     CPU and the shape: on an AVX2 CPU, ``blocked`` for the large maps, ``plain`` for 6×20 and the
     7×7 stems, and ``nhwc`` for neither (``docs/experiments.md``)."""
-    return _form("DNET_ONEDNN_WEIGHT_GRAD", WEIGHT_GRAD_FORMS)
-
-
-def data_grad_form() -> str:
-    """How oneDNN computes x̄: ``$DNET_ONEDNN_DATA_GRAD`` if set, else ``tuned``.
-
-    ``nhwc``: oneDNN's backward-data kernel on the NHWC ȳ and x̄; ``blocked``: on ȳ and x̄ in
-    oneDNN's blocked layout; ``forward``: for a stride-1 convolution, oneDNN's forward kernel on
-    ȳ with the kernel flipped in space and its channel axes swapped,
-    x̄[n,m,l,c] = Σ_{p,q,o} ȳ_pad[n, m+p, l+q, o] · w[KH-1-p, KW-1-q, c, o] with ȳ padded by
-    (KH-1-pt, KH-1-pb) rows and (KW-1-pl, KW-1-pr) columns (a strided convolution runs
-    ``nhwc``); ``tuned``: as for :func:`weight_grad_form`, the fastest per shape."""
-    return _form("DNET_ONEDNN_DATA_GRAD", DATA_GRAD_FORMS)
+    name = os.environ.get("DNET_ONEDNN_WEIGHT_GRAD", "tuned")
+    if name not in WEIGHT_GRAD_FORMS:
+        raise ValueError(
+            f"$DNET_ONEDNN_WEIGHT_GRAD must be one of {WEIGHT_GRAD_FORMS}, got {name!r}"
+        )
+    return name
 
 
 def inference_threads() -> int:
@@ -90,7 +75,7 @@ def backend_error(name: str) -> str | None:
         if reason is not None:
             return f"conv backend onednn is unavailable: {reason}"
         try:
-            weight_grad_form(), data_grad_form()
+            weight_grad_form()
         except ValueError as e:
             return str(e)
         if jax.default_backend() != "cpu":
@@ -170,8 +155,7 @@ def _onednn_fwd(x, w, strides, pads):
 def _onednn_bwd(strides, pads, res, y_bar):
     x, w = res
     kw = dict(strides=strides, pads=pads)
-    form = DATA_GRAD_FORMS.index(data_grad_form())
-    x_bar = _call("dnet_onednn_conv_backward_data", x.shape, y_bar, w, **kw, data_grad=form)
+    x_bar = _call("dnet_onednn_conv_backward_data", x.shape, y_bar, w, **kw)
     form = WEIGHT_GRAD_FORMS.index(weight_grad_form())
     w_bar = _call("dnet_onednn_conv_backward_weights", w.shape, x, y_bar, **kw, weight_grad=form)
     return x_bar, w_bar

@@ -15,17 +15,8 @@
 // where one exists). With `weight_grad` = kTuned, the first call of each shape times the forms
 // oneDNN builds (reference kernels left out) on the call's own buffers and keeps the fastest for
 // the process, so every later call of that shape, on any thread, sums in the same order.
-//
-// The data gradient has three forms too, chosen the same way by `data_grad`: oneDNN's backward-data
-// kernel on the NHWC buffers (`kNhwc`), on dy and dx in the blocked layout (`kBlocked`), or, for a
-// stride-1 convolution, oneDNN's forward kernel on dy with the kernel flipped in space and its
-// channel axes swapped (`kForward`):
-//   dx[n, m, l, c] = sum_{p, q, o} dy_pad[n, m + p, l + q, o] * w[KH-1-p, KW-1-q, c, o]
-// where dy_pad has (KH-1-pt, KH-1-pb) rows and (KW-1-pl, KW-1-pr) columns of zeros. A forced
-// kForward on a strided convolution runs kNhwc.
 #include <chrono>
 #include <cstdint>
-#include <cstring>
 #include <mutex>
 #include <string>
 #include <unordered_map>
@@ -54,7 +45,6 @@ struct BadType {
 };
 
 struct BadForm {
-  const char* attr;
   int64_t form;
 };
 
@@ -100,8 +90,8 @@ struct Context {
                                         dnnl::convolution_backward_data>> backward_data;
   std::unordered_map<std::string, Entry<dnnl::convolution_backward_weights::primitive_desc,
                                         dnnl::convolution_backward_weights>> backward_weights;
-  std::unordered_map<std::string, int64_t> tuned;  // this thread's copy of the process's choices
-  std::vector<char> reordered_x, reordered_dy, reordered_w, blocked_dw, blocked_dx, flipped_w;
+  std::unordered_map<std::string, int64_t> weight_grad_form;  // this thread's copy of the choice
+  std::vector<char> reordered_x, reordered_dy, reordered_w, blocked_dw;  // reorders' outputs
   char* scratchpad(size_t n) {
     if (scratch.size() < n) scratch.resize(n);
     return scratch.data();
@@ -156,9 +146,8 @@ ffi::Error guarded(F&& f) {
                           std::to_string(static_cast<int>(e.type)));
   } catch (const BadForm& e) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
-                      std::string("oneDNN convolution: ") + e.attr +
-                          " must be 0 (tuned), 1 (nhwc), 2 (blocked) or 3, got " +
-                          std::to_string(e.form));
+                      "oneDNN convolution: weight_grad must be 0 (tuned), 1 (nhwc), 2 (blocked) "
+                      "or 3 (plain), got " + std::to_string(e.form));
   }
   return ffi::Error::Success();
 }
@@ -181,20 +170,9 @@ const Entry<Pd, Prim>& backward_entry(Context& ctx,
   return it->second;
 }
 
-// The forms of both gradients; the third is kPlain for the weight gradient, kForward for the data
-// gradient.
-enum Form : int64_t { kTuned = 0, kNhwc = 1, kBlocked = 2, kPlain = 3, kForward = 3 };
+enum WeightGradForm : int64_t { kTuned = 0, kNhwc = 1, kBlocked = 2, kPlain = 3 };
 using WeightGradEntry = Entry<dnnl::convolution_backward_weights::primitive_desc,
                               dnnl::convolution_backward_weights>;
-using DataGradEntry = Entry<dnnl::convolution_backward_data::primitive_desc,
-                            dnnl::convolution_backward_data>;
-using ForwardEntry = Entry<dnnl::convolution_forward::primitive_desc, dnnl::convolution_forward>;
-
-void check_form(const char* attr, int64_t form) {
-  if (form < kTuned || form > kPlain) throw BadForm{attr, form};
-}
-
-bool is_reference(const char* impl) { return std::string(impl).rfind("ref", 0) == 0; }
 
 const WeightGradEntry& weight_grad_entry(Context& ctx, const Geometry& g, int64_t form) {
   tag act = form == kBlocked ? tag::any : tag::nhwc;
@@ -223,148 +201,42 @@ void run_weight_grad(Context& ctx, const WeightGradEntry& entry, const Geometry&
   ctx.stream.wait();
 }
 
-// The forward convolution whose output is the data gradient of stride-1 geometry g (see the top
-// of this file): dy as its input, the flipped kernel as its weights (logical dims {C, O, KH, KW}).
-bool has_forward_form(const Geometry& g) {
-  return g.strides[0] == 1 && g.strides[1] == 1 && g.pad_l[0] < g.wei[2] &&
-         g.pad_r[0] < g.wei[2] && g.pad_l[1] < g.wei[3] && g.pad_r[1] < g.wei[3];
-}
-
-Geometry flipped(const Geometry& g) {
-  Geometry f = g;
-  f.src = g.dst;
-  f.dst = g.src;
-  f.wei = {g.wei[1], g.wei[0], g.wei[2], g.wei[3]};
-  f.pad_l = {g.wei[2] - 1 - g.pad_l[0], g.wei[3] - 1 - g.pad_l[1]};
-  f.pad_r = {g.wei[2] - 1 - g.pad_r[0], g.wei[3] - 1 - g.pad_r[1]};
-  f.key = g.key + "/flipped";
-  return f;
-}
-
-const ForwardEntry& forward_entry(Context& ctx, const Geometry& g) {
-  auto it = ctx.forward.find(g.key);
-  if (it == ctx.forward.end()) {
-    auto pd = forward_pd(ctx, g, tag::any);
-    it = ctx.forward.emplace(g.key, ForwardEntry{pd, dnnl::convolution_forward(pd)}).first;
-  }
-  return it->second;
-}
-
-void run_forward(Context& ctx, const ForwardEntry& entry, memory wm, void* x, void* y) {
-  const auto& pd = entry.pd;
-  memory src(pd.src_desc(), ctx.engine, x);
-  memory dst(pd.dst_desc(), ctx.engine, y);
-  memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
-  entry.prim.execute(ctx.stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wm},
-                                  {DNNL_ARG_DST, dst}, {DNNL_ARG_SCRATCHPAD, pad}});
-  ctx.stream.wait();
-}
-
-// The HWIO kernel w flipped in both spatial axes, into this thread's `flipped_w`, and seen with its
-// channel axes swapped ({C, O, KH, KW} by strides), in the layout `want` of the forward primitive.
-memory flipped_weights(Context& ctx, const Geometry& g, const memory::desc& want, const void* w) {
-  const int64_t o = g.wei[0], c = g.wei[1], kh = g.wei[2], kw = g.wei[3];
-  const size_t tap = static_cast<size_t>(c * o) * memory::data_type_size(g.type);
-  if (ctx.flipped_w.size() < tap * kh * kw) ctx.flipped_w.resize(tap * kh * kw);
-  const char* from = static_cast<const char*>(w);
-  for (int64_t p = 0; p < kh; ++p)
-    for (int64_t q = 0; q < kw; ++q)
-      std::memcpy(ctx.flipped_w.data() + tap * (p * kw + q),
-                  from + tap * ((kh - 1 - p) * kw + (kw - 1 - q)), tap);
-  memory::desc swapped({c, o, kh, kw}, g.type, memory::dims{o, 1, kw * c * o, c * o});
-  return as_layout(ctx, memory(swapped, ctx.engine, ctx.flipped_w.data()), want,
-                   ctx.reordered_w);
-}
-
-const DataGradEntry& data_grad_entry(Context& ctx, const Geometry& g, int64_t form) {
-  tag act = form == kBlocked ? tag::any : tag::nhwc;
-  return backward_entry(ctx, ctx.backward_data, g, act, tag::any, "/" + std::to_string(form));
-}
-
-// dx (NHWC) = the data gradient of dy (NHWC) and w (HWIO) in form kNhwc, kBlocked or kForward.
-void run_data_grad(Context& ctx, const Geometry& g, int64_t form, void* dy, void* w, void* dx) {
-  if (form == kForward) {
-    Geometry f = flipped(g);
-    const auto& entry = forward_entry(ctx, f);
-    run_forward(ctx, entry, flipped_weights(ctx, g, entry.pd.weights_desc(), w), dy, dx);
-    return;
-  }
-  const auto& entry = data_grad_entry(ctx, g, form);
-  const auto& pd = entry.pd;
-  memory wm = weights_as(ctx, pd.weights_desc(), g, w);
-  memory ddst = as_layout(ctx, memory(memory::desc(g.dst, g.type, tag::nhwc), ctx.engine, dy),
-                          pd.diff_dst_desc(), ctx.reordered_dy);
-  memory user(memory::desc(g.src, g.type, tag::nhwc), ctx.engine, dx);
-  bool direct = pd.diff_src_desc() == user.get_desc();
-  auto& store = ctx.blocked_dx;
-  if (!direct && store.size() < pd.diff_src_desc().get_size())
-    store.resize(pd.diff_src_desc().get_size());
-  memory dsrc = direct ? user : memory(pd.diff_src_desc(), ctx.engine, store.data());
-  memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
-  entry.prim.execute(
-      ctx.stream, {{DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_WEIGHTS, wm},
-                   {DNNL_ARG_DIFF_SRC, dsrc}, {DNNL_ARG_SCRATCHPAD, pad}});
-  if (!direct) dnnl::reorder(dsrc, user).execute(ctx.stream, dsrc, user);
-  ctx.stream.wait();
-}
-
-// The forms of the data gradient that oneDNN builds for g with a non-reference kernel.
-std::vector<int64_t> data_grad_forms(Context& ctx, const Geometry& g) {
-  std::vector<int64_t> out;
-  for (int64_t form : {kNhwc, kBlocked, kForward}) {
-    try {
-      if (form == kForward) {
-        if (has_forward_form(g) && !is_reference(forward_entry(ctx, flipped(g)).pd.impl_info_str()))
-          out.push_back(form);
-      } else if (!is_reference(data_grad_entry(ctx, g, form).pd.impl_info_str())) {
-        out.push_back(form);
-      }
-    } catch (const dnnl::error&) {
-    }
-  }
-  return out;
-}
-
-std::vector<int64_t> weight_grad_forms(Context& ctx, const Geometry& g) {
-  std::vector<int64_t> out;
-  for (int64_t form : {kNhwc, kBlocked, kPlain}) {
-    try {
-      if (!is_reference(weight_grad_entry(ctx, g, form).pd.impl_info_str())) out.push_back(form);
-    } catch (const dnnl::error&) {
-    }
-  }
-  return out;
-}
-
 std::mutex tuned_mutex;
-std::unordered_map<std::string, int64_t> tuned_forms;  // "<gradient>/<geometry key>" -> form
+std::unordered_map<std::string, int64_t> tuned_forms;  // geometry key -> the fastest form
 
-// The process's form for `key`, timed once by the first thread that meets it: `run(form)` for each
-// of the forms `offered()` in turn, three rounds, the best of each form's runs (kNhwc where none
-// is offered). The other threads wait for the choice and take the same.
-template <typename Offered, typename Run>
-int64_t tuned_form(Context& ctx, const std::string& key, Offered&& offered, Run&& run) {
-  auto mine = ctx.tuned.find(key);
-  if (mine != ctx.tuned.end()) return mine->second;
+// The form for geometry g: the process's choice, timed once by the first thread that meets g
+// (the forms in turn, three rounds, the best of each form's runs); the others wait for it and
+// take the same.
+int64_t tuned_form(Context& ctx, const Geometry& g, void* x, void* dy, void* dw) {
+  auto mine = ctx.weight_grad_form.find(g.key);
+  if (mine != ctx.weight_grad_form.end()) return mine->second;
   std::lock_guard<std::mutex> lock(tuned_mutex);
-  auto it = tuned_forms.find(key);
+  auto it = tuned_forms.find(g.key);
   if (it == tuned_forms.end()) {
-    const std::vector<int64_t> forms = offered();
+    std::vector<std::pair<int64_t, const WeightGradEntry*>> forms;
+    for (int64_t form : {kNhwc, kBlocked, kPlain}) {
+      try {
+        const auto& entry = weight_grad_entry(ctx, g, form);
+        if (std::string(entry.pd.impl_info_str()).rfind("ref", 0) != 0)
+          forms.emplace_back(form, &entry);
+      } catch (const dnnl::error&) {
+      }
+    }
     std::vector<double> best_s(forms.size(), 1e300);
     for (int round = 0; round < 3 && forms.size() > 1; ++round) {
       for (size_t i = 0; i < forms.size(); ++i) {
         auto t0 = std::chrono::steady_clock::now();
-        run(forms[i]);
+        run_weight_grad(ctx, *forms[i].second, g, x, dy, dw);
         double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
         if (s < best_s[i]) best_s[i] = s;
       }
     }
-    int64_t best = forms.size() == 1 ? forms[0] : kNhwc;
-    for (size_t i = 0, b = 0; i < forms.size() && forms.size() > 1; ++i)
-      if (best_s[i] <= best_s[b]) b = i, best = forms[i];
-    it = tuned_forms.emplace(key, best).first;
+    int64_t best = kNhwc;
+    for (size_t i = 0, b = 0; i < forms.size(); ++i)
+      if (best_s[i] <= best_s[b]) b = i, best = forms[i].first;
+    it = tuned_forms.emplace(g.key, best).first;
   }
-  ctx.tuned.emplace(key, it->second);
+  ctx.weight_grad_form.emplace(g.key, it->second);
   return it->second;
 }
 
@@ -376,30 +248,43 @@ ffi::Error ConvForwardImpl(ffi::AnyBuffer x, ffi::AnyBuffer w,
     Context& ctx = context();
     Geometry g = geometry(x.dimensions(), w.dimensions(), y->dimensions(),
                           element_type(x, w, y->element_type()), sh, sw, pt, pb, pl, pr, threads);
-    const auto& entry = forward_entry(ctx, g);
-    memory wm = weights_as(ctx, entry.pd.weights_desc(), g, w.untyped_data());
-    run_forward(ctx, entry, wm, x.untyped_data(), y->untyped_data());
+    auto it = ctx.forward.find(g.key);
+    if (it == ctx.forward.end()) {
+      auto pd = forward_pd(ctx, g, tag::any);
+      it = ctx.forward.emplace(g.key, decltype(it->second){pd, dnnl::convolution_forward(pd)}).first;
+    }
+    const auto& pd = it->second.pd;
+    memory wm = weights_as(ctx, pd.weights_desc(), g, w.untyped_data());
+    memory src(pd.src_desc(), ctx.engine, x.untyped_data());
+    memory dst(pd.dst_desc(), ctx.engine, y->untyped_data());
+    memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
+    it->second.prim.execute(
+        ctx.stream,
+        {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wm}, {DNNL_ARG_DST, dst},
+         {DNNL_ARG_SCRATCHPAD, pad}});
+    ctx.stream.wait();
   });
 }
 
 ffi::Error ConvBackwardDataImpl(ffi::AnyBuffer dy, ffi::AnyBuffer w,
                                 ffi::Result<ffi::AnyBuffer> dx, int64_t sh, int64_t sw,
-                                int64_t pt, int64_t pb, int64_t pl, int64_t pr, int64_t threads,
-                                int64_t data_grad) {
+                                int64_t pt, int64_t pb, int64_t pl, int64_t pr, int64_t threads) {
   return guarded([&] {
-    check_form("data_grad", data_grad);
     omp_set_num_threads(static_cast<int>(threads));
     Context& ctx = context();
     Geometry g = geometry(dx->dimensions(), w.dimensions(), dy.dimensions(),
                           element_type(dy, w, dx->element_type()), sh, sw, pt, pb, pl, pr, threads);
-    void *dyp = dy.untyped_data(), *wp = w.untyped_data(), *dxp = dx->untyped_data();
-    int64_t form = data_grad;
-    if (form == kTuned)
-      form = tuned_form(
-          ctx, "data/" + g.key, [&] { return data_grad_forms(ctx, g); },
-          [&](int64_t f) { run_data_grad(ctx, g, f, dyp, wp, dxp); });
-    if (form == kForward && !has_forward_form(g)) form = kNhwc;
-    run_data_grad(ctx, g, form, dyp, wp, dxp);
+    const auto& entry = backward_entry(ctx, ctx.backward_data, g);
+    const auto& pd = entry.pd;
+    memory wm = weights_as(ctx, pd.weights_desc(), g, w.untyped_data());
+    memory ddst(pd.diff_dst_desc(), ctx.engine, dy.untyped_data());
+    memory dsrc(pd.diff_src_desc(), ctx.engine, dx->untyped_data());
+    memory pad(pd.scratchpad_desc(), ctx.engine, ctx.scratchpad(pd.scratchpad_desc().get_size()));
+    entry.prim.execute(
+        ctx.stream,
+        {{DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_WEIGHTS, wm}, {DNNL_ARG_DIFF_SRC, dsrc},
+         {DNNL_ARG_SCRATCHPAD, pad}});
+    ctx.stream.wait();
   });
 }
 
@@ -408,19 +293,14 @@ ffi::Error ConvBackwardWeightsImpl(ffi::AnyBuffer x, ffi::AnyBuffer dy,
                                    int64_t pt, int64_t pb, int64_t pl, int64_t pr,
                                    int64_t threads, int64_t weight_grad) {
   return guarded([&] {
-    check_form("weight_grad", weight_grad);
+    if (weight_grad < kTuned || weight_grad > kPlain) throw BadForm{weight_grad};
     omp_set_num_threads(static_cast<int>(threads));
     Context& ctx = context();
     Geometry g = geometry(x.dimensions(), dw->dimensions(), dy.dimensions(),
                           element_type(x, dy, dw->element_type()), sh, sw, pt, pb, pl, pr, threads);
     void *xp = x.untyped_data(), *dyp = dy.untyped_data(), *dwp = dw->untyped_data();
-    auto run = [&](int64_t f) {
-      run_weight_grad(ctx, weight_grad_entry(ctx, g, f), g, xp, dyp, dwp);
-    };
-    int64_t form = weight_grad;
-    if (form == kTuned)
-      form = tuned_form(ctx, "weight/" + g.key, [&] { return weight_grad_forms(ctx, g); }, run);
-    run(form);
+    int64_t form = weight_grad == kTuned ? tuned_form(ctx, g, xp, dyp, dwp) : weight_grad;
+    run_weight_grad(ctx, weight_grad_entry(ctx, g, form), g, xp, dyp, dwp);
   });
 }
 
@@ -441,7 +321,7 @@ ffi::Error ConvBackwardWeightsImpl(ffi::AnyBuffer x, ffi::AnyBuffer dy,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvForward, ConvForwardImpl, DNET_CONV_BINDING());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardData, ConvBackwardDataImpl,
-                              DNET_CONV_BINDING().Attr<int64_t>("data_grad"));
+                              DNET_CONV_BINDING());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DnetConvBackwardWeights, ConvBackwardWeightsImpl,
                               DNET_CONV_BINDING().Attr<int64_t>("weight_grad"));
 

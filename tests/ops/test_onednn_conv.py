@@ -95,18 +95,11 @@ def test_op_and_gradients_match_numpy(onednn_ready, case):
         assert np.abs(np.asarray(got) - want).max() <= 1e-4 * np.abs(want).max()
 
 
-FORCED = [("weight", f) for f in conv.WEIGHT_GRAD_FORMS[1:]]
-FORCED += [("data", f) for f in conv.DATA_GRAD_FORMS[1:]]
-
-
-@pytest.mark.parametrize("grad, form", FORCED, ids=[f"{g}-{f}" for g, f in FORCED])
-def test_each_gradient_form_matches_numpy(onednn_ready, monkeypatch, grad, form):
-    """``$DNET_ONEDNN_WEIGHT_GRAD`` / ``$DNET_ONEDNN_DATA_GRAD`` force one of the forms that
-    ``tuned`` chooses among: each must give numpy's w̄ / x̄ on every case, whichever kernel
-    oneDNN builds for it (the data gradient's ``forward`` form on the stride-1 cases, with
-    their asymmetric and zero pads)."""
-    monkeypatch.setenv(f"DNET_ONEDNN_{grad.upper()}_GRAD", form)
-    forms = conv.WEIGHT_GRAD_FORMS if grad == "weight" else conv.DATA_GRAD_FORMS
+@pytest.mark.parametrize("form", ["nhwc", "blocked", "plain"])
+def test_each_weight_gradient_form_matches_numpy(onednn_ready, monkeypatch, form):
+    """``$DNET_ONEDNN_WEIGHT_GRAD`` forces one of the forms that ``tuned`` chooses among: each
+    must give numpy's w̄ on every case, whichever kernel oneDNN builds for it."""
+    monkeypatch.setenv("DNET_ONEDNN_WEIGHT_GRAD", form)
     for n, h, w_, c, o, k, s, pads in CASES:
         rng = np.random.default_rng(k * 10 + s + 1)
         x = rng.standard_normal((n, h, w_, c)).astype(np.float32)
@@ -114,25 +107,22 @@ def test_each_gradient_form_matches_numpy(onednn_ready, monkeypatch, grad, form)
         y_bar = rng.standard_normal(np_conv(x, w, (s, s), pads).shape)
         with conv.backend("onednn"):
             fn = jax.jit(
-                lambda a, b, g: jax.vjp(lambda a, b: conv.conv2d(a, b, (s, s), pads), a, b)[1](g)
+                lambda a, b, g: jax.vjp(lambda b: conv.conv2d(a, b, (s, s), pads), b)[1](g)
             )
             hlo = fn.lower(x, w, y_bar.astype(np.float32)).as_text()
-            x_bar, w_bar = fn(x, w, y_bar.astype(np.float32))
-        assert f"{grad}_grad = {forms.index(form)}" in hlo
-        x_bar_want, w_bar_want = np_conv_grads(x, w, (s, s), pads, y_bar)
-        got, want = (w_bar, w_bar_want) if grad == "weight" else (x_bar, x_bar_want)
-        assert np.abs(np.asarray(got) - want).max() <= 1e-4 * np.abs(want).max()
+            (w_bar,) = fn(x, w, y_bar.astype(np.float32))
+        assert f"weight_grad = {conv.WEIGHT_GRAD_FORMS.index(form)}" in hlo
+        want = np_conv_grads(x, w, (s, s), pads, y_bar)[1]
+        assert np.abs(np.asarray(w_bar) - want).max() <= 1e-4 * np.abs(want).max()
 
 
-@pytest.mark.parametrize("grad", ["weight", "data"])
-def test_unknown_gradient_form_is_one_line(onednn_ready, monkeypatch, tmp_path, capsys, grad):
-    variable = f"DNET_ONEDNN_{grad.upper()}_GRAD"
-    monkeypatch.setenv(variable, "fastest")
-    assert variable in conv.backend_error("onednn")
+def test_unknown_weight_gradient_form_is_one_line(onednn_ready, monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("DNET_ONEDNN_WEIGHT_GRAD", "fastest")
+    assert "DNET_ONEDNN_WEIGHT_GRAD" in conv.backend_error("onednn")
     code = train_main(["--conv_backend", "onednn", "--log_dir", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1
-    assert "'fastest'" in err and "tuned" in err and variable in err
+    assert "'fastest'" in err and "tuned" in err
 
 
 @pytest.mark.parametrize(
