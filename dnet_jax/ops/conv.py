@@ -30,15 +30,17 @@ from dnet_jax.ops import onednn
 
 BACKENDS = ("xla", "onednn")
 _DN = ("NHWC", "HWIO", "NHWC")
-_state = {"backend": "xla", "threads": 1}
+_state = {"backend": "xla", "threads": None}
 
 
 def onednn_threads() -> int:
     """OpenMP threads per oneDNN call: ``$DNET_ONEDNN_THREADS`` if set, else the backend's
-    setting (default 1: in a train step XLA runs independent ops on its own threads, one per core,
-    and calls oneDNN from them; a forward pass is a chain, so inference asks for
-    :func:`inference_threads`)."""
-    return int(os.environ.get("DNET_ONEDNN_THREADS", _state["threads"]))
+    setting, else :func:`inference_threads` (the process's cores). XLA runs independent ops of a
+    train step on its own threads, one per core, but most of the step is a chain, so a call with
+    one thread leaves the other cores idle: on the 2-core AVX2 machine, 2 threads per call made
+    the step 1.18× faster than 1 in one process, with less CPU time (``docs/experiments.md``)."""
+    threads = os.environ.get("DNET_ONEDNN_THREADS", _state["threads"])
+    return inference_threads() if threads is None else int(threads)
 
 
 WEIGHT_GRAD_FORMS = ("tuned", "nhwc", "blocked", "plain")
@@ -62,7 +64,7 @@ def weight_grad_form() -> str:
 
 
 def inference_threads() -> int:
-    """The cores this process may run on: the threads of one oneDNN call in a forward pass."""
+    """The cores this process may run on: the threads of one oneDNN call unless set otherwise."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -114,6 +115,25 @@ def test_each_weight_gradient_form_matches_numpy(onednn_ready, monkeypatch, form
         assert f"weight_grad = {conv.WEIGHT_GRAD_FORMS.index(form)}" in hlo
         want = np_conv_grads(x, w, (s, s), pads, y_bar)[1]
         assert np.abs(np.asarray(w_bar) - want).max() <= 1e-4 * np.abs(want).max()
+
+
+def test_threads_per_call_default_to_the_process_cores(onednn_ready, monkeypatch):
+    """Each oneDNN call of a traced step asks for the cores this process may run on, unless
+    ``$DNET_ONEDNN_THREADS`` or ``backend(..., threads=)`` says otherwise."""
+    monkeypatch.delenv("DNET_ONEDNN_THREADS", raising=False)
+    x, w = np.zeros((1, 8, 8, 4), np.float32), np.zeros((3, 3, 4, 4), np.float32)
+
+    def threads_attrs():
+        fn = jax.jit(jax.grad(lambda a, b: conv.conv2d(a, b, (1, 1), "SAME").sum(), (0, 1)))
+        return set(re.findall(r"threads = (\d+)", fn.lower(x, w).as_text()))
+
+    with conv.backend("onednn"):
+        assert threads_attrs() == {str(len(os.sched_getaffinity(0)))}
+        monkeypatch.setenv("DNET_ONEDNN_THREADS", "3")
+        assert threads_attrs() == {"3"}
+    monkeypatch.delenv("DNET_ONEDNN_THREADS")
+    with conv.backend("onednn", threads=5):
+        assert threads_attrs() == {"5"}
 
 
 def test_unknown_weight_gradient_form_is_one_line(onednn_ready, monkeypatch, tmp_path, capsys):
