@@ -183,7 +183,12 @@ def min_reprojection(
         combined = jnp.concatenate([ident, reproj], axis=-1)
         n_identity = ident.shape[-1]
     index = jnp.argmin(combined, axis=-1).astype(jnp.int32)
-    min_error = jnp.min(combined, axis=-1, keepdims=True)
+    # The candidate at the argmin rather than jnp.min: the same value, and the gradient goes to
+    # that one candidate, the first of any tie, as torch.min(dim)'s backward does. jnp.min's VJP
+    # divides by the number of candidates equal to the minimum, and XLA recomputes the candidates
+    # for that comparison in another fused kernel: where the two kernels round differently (seen
+    # with XLA:CPU at --xla_backend_optimization_level=0) none is equal and the gradient is 0/0.
+    min_error = jnp.take_along_axis(combined, index[..., None], axis=-1)
     automask = (index >= n_identity).astype(jnp.float32)[..., None]
     return min_error, automask, index
 

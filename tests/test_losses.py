@@ -218,6 +218,61 @@ def test_min_reprojection_is_at_most_each_candidate(seed, n):
     np.testing.assert_array_equal(idx0, reproj.argmin(-1))
 
 
+def test_min_reprojection_gradient_goes_to_the_first_minimum_alone():
+    """torch.min(dim)'s backward: the whole gradient to the returned index, the first of a tie
+    (PyTorch 2.x gives [0, 1, 0, 0] for [0.5, 0.2, 0.2, 0.9]). No division by the number of
+    equal candidates, which is 0/0 where XLA recomputes them in another kernel and rounds
+    differently."""
+    reproj = jnp.asarray(
+        [[[[0.5, 0.2, 0.2, 0.9], [0.3, 0.3, 0.3, 0.3], [0.7, 0.6, 0.8, 0.1]]]], jnp.float32
+    )  # (1, 1, 3, 4): a tie of two, a tie of all, a unique minimum
+    grad = jax.grad(lambda r: jnp.sum(L.min_reprojection(r, None)[0]))(reproj)
+    expected = np.zeros((1, 1, 3, 4), np.float32)
+    expected[0, 0, 0, 1] = expected[0, 0, 1, 0] = expected[0, 0, 2, 3] = 1.0
+    np.testing.assert_array_equal(np.asarray(grad), expected)
+
+
+MIN_AT_O0_SCRIPT = """
+import jax, jax.numpy as jnp, numpy as np
+from dnet_jax import losses
+rng = np.random.default_rng(0)
+b, h, w = 4, 8, 24
+disp = jnp.asarray(rng.uniform(0.3, 0.6, (b, h, w, 1)), jnp.float32)
+colors = jnp.asarray(rng.uniform(0.0, 1.0, (b, 3, h, w, 3)), jnp.float32)
+K = jnp.asarray(np.broadcast_to(
+    [[0.58 * w, 0, 0.5 * w, 0], [0, 1.92 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1]], (b, 4, 4)),
+    jnp.float32)
+poses = jnp.broadcast_to(jnp.eye(4), (b, 2, 4, 4)).at[..., 0, 3].set(0.01)
+cfg = losses.LossConfig(disable_automasking=True)
+f = lambda d: losses._photometric_at(d, colors, poses, K, None, cfg)[0]
+g = np.asarray(jax.jit(jax.grad(f))(disp))
+print(int(np.sum(~np.isfinite(g))), float(np.max(np.abs(g))))
+"""
+
+
+def test_photometric_gradient_is_finite_when_xla_compiles_at_o0():
+    """The minimum of two warped candidates at 8x24, compiled with LLVM at -O0 (in a child
+    process: XLA reads its flags once). With jnp.min's gradient, 646 of the 768 entries were NaN
+    on the AVX2 CPU, and the train step skipped every update as non-finite."""
+    import subprocess
+    import sys
+
+    from _train_helpers import REPO, subprocess_env
+
+    env = subprocess_env(XLA_FLAGS="--xla_backend_optimization_level=0")
+    r = subprocess.run(
+        [sys.executable, "-c", MIN_AT_O0_SCRIPT],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    nonfinite, scale = r.stdout.split()
+    assert int(nonfinite) == 0 and float(scale) > 0
+
+
 @PROP
 @given(seed=seeds)
 def test_automask_keeps_moving_pixels_and_drops_static_ones(seed):
