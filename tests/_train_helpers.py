@@ -72,11 +72,23 @@ def grad_capturing(tx):
     return optax.GradientTransformation(init, update)
 
 
+# LLVM's optimisation level for the children's XLA programs. A child runs a few steps at test
+# sizes, so compiling is most of its time: on the 2-core AVX2 CPU a cold 2-step 64x192 train run
+# took 85 s at XLA's default and 58 s at -O0 (steps 1.0 -> 1.7 s). It changes codegen, not the
+# HLO, and the children's checks compare runs that share it, or hold to tolerances above it
+# (2e-5 of the loss). The tests in this process keep the default, as users run it.
+CHILD_XLA_FLAGS = "--xla_backend_optimization_level=0"
+
+
 def subprocess_env(**extra) -> dict:
     """This process's environment for a ``python -m dnet_jax.<command>`` child: CPU only, the
-    checkout first on ``PYTHONPATH``, then ``extra``."""
+    checkout first on ``PYTHONPATH``, ``CHILD_XLA_FLAGS`` before any ``XLA_FLAGS`` given (in
+    ``extra``, else this process's), then the rest of ``extra``."""
     pythonpath = str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")
-    return {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": pythonpath, **extra}
+    given = extra.pop("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    xla_flags = f"{CHILD_XLA_FLAGS} {given}".strip()
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": pythonpath, **extra}
+    return {**env, "XLA_FLAGS": xla_flags}
 
 
 def env_with_cache(tmp: Path, **extra) -> dict:
