@@ -63,7 +63,7 @@ def depth_inference(
     variables = jax.device_put(cast_params(variables, nets.compute_dtype))
 
     def forward(v, x):
-        with conv.forward_pass(conv.get_backend()):
+        with conv.backend(conv.get_backend()):
             return nets.depth(v, x)
 
     fwd = jax.jit(forward)

@@ -105,7 +105,7 @@ class Predictor:
 
     def _relative_impl(self, variables, images):
         self.traces += 1
-        with conv.forward_pass(self.conv_backend):
+        with conv.backend(self.conv_backend):
             disps, _ = depth_forward(self.net, variables, images, self.dtype)
         disp = disps[0]
         return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]

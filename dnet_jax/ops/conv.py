@@ -117,13 +117,6 @@ def backend(name: str, threads: int | None = None):
         _state.update(old)
 
 
-def forward_pass(name: str):
-    """``with forward_pass(name): ...``: :func:`backend` for a forward pass, a chain of
-    convolutions that XLA seldom runs two at a time, so each oneDNN call gets
-    :func:`inference_threads`."""
-    return backend(name, threads=inference_threads())
-
-
 def _attrs(strides, pads) -> dict:
     (pt, pb), (pl, pr) = pads
     vals = dict(sh=strides[0], sw=strides[1], pt=pt, pb=pb, pl=pl, pr=pr)

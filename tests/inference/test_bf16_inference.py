@@ -59,7 +59,7 @@ def test_fixture_disparities_in_bf16_track_the_f32_reference(reference, backend)
     _, weights, expected = reference
     net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"])
     fwd = lambda v, x: depth_forward(net, v, x, jnp.bfloat16)[0]  # noqa: E731
-    with conv.backend(backend, threads=conv.inference_threads()):
+    with conv.backend(backend):
         lowered = jax.jit(fwd).lower(weights["depth"], expected["image"][None])
     hlo = lowered.as_text()
     if backend == "onednn":  # the convolutions are oneDNN's, in bf16
