@@ -2,6 +2,8 @@
 multi-scale total against closed forms."""
 
 import functools
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.lib.stride_tricks import sliding_window_view
 
+from _train_helpers import REPO, subprocess_env
 from dnet_jax import losses as L
 from dnet_jax.geometry import transformation_from_parameters
 
@@ -254,12 +257,8 @@ def test_photometric_gradient_is_finite_when_xla_compiles_at_o0():
     """The minimum of two warped candidates at 8x24, compiled with LLVM at -O0 (in a child
     process: XLA reads its flags once). With jnp.min's gradient, 646 of the 768 entries were NaN
     on the AVX2 CPU, and the train step skipped every update as non-finite."""
-    import subprocess
-    import sys
-
-    from _train_helpers import REPO, subprocess_env
-
-    env = subprocess_env(XLA_FLAGS="--xla_backend_optimization_level=0")
+    env = subprocess_env()  # the test children's flags: CHILD_XLA_FLAGS
+    assert "--xla_backend_optimization_level=0" in env["XLA_FLAGS"].split()
     r = subprocess.run(
         [sys.executable, "-c", MIN_AT_O0_SCRIPT],
         env=env,
