@@ -314,6 +314,7 @@ def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):
         "inference_hw": (192, 640),
         "inference_batches": [1, 8],
         "inference_repeats": 5,
+        "precision": "bf16",
         "dgc_sizes": [(375, 1242)],
         "train_hw": (96, 320),
         "train_batch": 2,
@@ -324,7 +325,8 @@ def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):
     assert cmd[:3] == ["/torch/python", "-m", "experiments.torch_peer.bench_peer"]
     assert kw["cwd"] == REPO and (REPO / "experiments" / "torch_peer" / "bench_peer.py").is_file()
     args = " ".join(cmd[3:])
-    assert "--height 192 --width 640 --batches 1 8 --repeats 5 --dgc_sizes 375x1242" in args
+    assert "--height 192 --width 640 --batches 1 8 --precisions bf16 --repeats 5" in args
+    assert "--dgc_sizes 375x1242" in args
     assert args.endswith("--train_hw 96x320 --train_batch 2 --train_repeats 3 --sections dgc train")
 
 

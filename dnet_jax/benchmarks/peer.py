@@ -20,7 +20,8 @@ class PeerError(RuntimeError):
 
 
 def peer_command(python: str, p: dict, sections: set) -> list[str]:
-    """``[python, -m, PEER_MODULE, …]`` on the sizes of the plan ``p`` for ``sections``."""
+    """``[python, -m, PEER_MODULE, …]`` on the sizes and the precision of the plan ``p`` for
+    ``sections``: the peer's depth net runs in this run's precision alone, as dnet_jax's does."""
     th, tw = p["train_hw"]
     return [
         python,
@@ -32,6 +33,8 @@ def peer_command(python: str, p: dict, sections: set) -> list[str]:
         str(p["inference_hw"][1]),
         "--batches",
         *[str(b) for b in p["inference_batches"]],
+        "--precisions",
+        p["precision"],
         "--repeats",
         str(p["inference_repeats"]),
         "--dgc_sizes",

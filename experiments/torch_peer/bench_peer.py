@@ -4,7 +4,8 @@ Measured on the same inputs as dnet_jax's bench (random images, Monodepth2's K, 
 road of ``dnet_jax.benchmarks.dgc_latency.road_depth`` rebuilt here in torch):
 
 * depth net (``dnet_torch`` ResNet-18 encoder + DCP decoder, eval mode) at each ``--batches``,
-  in float32 and in ``torch.autocast("cpu", torch.bfloat16)``;
+  in each ``--precisions``: float32, ``torch.autocast("cpu", torch.bfloat16)`` (torch's own
+  ``cpu_capability`` is recorded: on an AVX2-only CPU its bf16 is emulated, ~16 s an image);
 * DGC at each ``--dgc_sizes`` (this file's own torch version of the paper's pipeline: 8-neighbour
   normals in 4 pairs, |N_y| > cos 5° and Y > 0, heights |N·P|, ``torch.median``);
 * the train step (``dnet_torch.train_step``: depth and pose nets, DNet's loss, backward, Adam)
@@ -78,6 +79,13 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=192)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8])
+    ap.add_argument(
+        "--precisions",
+        nargs="+",
+        default=["f32", "bf16"],
+        choices=["f32", "bf16"],
+        help="depth net precisions (bf16: autocast; torch emulates it on CPUs without bf16 units)",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--dgc_sizes", nargs="+", default=["375x1242", "192x640"])
     ap.add_argument("--train_hw", default="192x640")
@@ -96,10 +104,11 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     res = {"peer": "experiments/torch_peer (PyTorch)", "torch": torch.__version__}
     res["threads"] = torch.get_num_threads()
+    res["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
 
     enc, dec = dnet_torch.ResnetEncoder(1).eval(), dnet_torch.DepthDecoder().eval()
     res["depth_inference"] = {}
-    for precision in ("f32", "bf16") if "depth" in args.sections else ():
+    for precision in args.precisions if "depth" in args.sections else ():
         for b in args.batches:
             x = torch.rand(b, 3, args.height, args.width)
 
