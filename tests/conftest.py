@@ -42,6 +42,8 @@ def splits_dir() -> Path:
 # The modules that take minutes (compilations in subprocesses), longest first. They are collected
 # first, so that under pytest-xdist (``-n 2 --dist loadfile`` in pyproject.toml) the two workers
 # start on them and finish together, instead of one worker taking the last long module alone.
+# ``--no-loadscope-reorder`` keeps this order: by default xdist (since 3.5) hands out the files
+# with the most tests first, which sent the one-test kill module (~3 min) near the end.
 LONG_MODULES = (
     "test_train_step.py",
     "test_multihost.py",
