@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _train_helpers import REPO, env_with_cache, tiny_train_args
+from _train_helpers import POSECNN_S0, REPO, env_with_cache, tiny_train_args
 
 pytestmark = pytest.mark.slow
 
@@ -225,6 +225,7 @@ def test_train_cli_two_processes_only_process0_writes(env, tmp_path):
             num_processes=2,
             process_id=i,
             coordinator_address=f"127.0.0.1:{port}",
+            **POSECNN_S0,  # what is written does not depend on the networks; they compile faster
         )
 
     trace = tmp_path / "p1.strace"

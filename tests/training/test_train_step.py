@@ -94,6 +94,20 @@ def setup():
     return cfg, nets, tx, variables, mesh, step
 
 
+@pytest.fixture(scope="module")
+def loss_of(setup):
+    """``(loss, aux)`` of the objective (BatchNorm in training mode), jit-compiled once with the
+    batch and key as arguments, for the tests that evaluate the loss outside the step."""
+    nets = setup[1]
+
+    @jax.jit
+    def fn(params, stats, batch, key):
+        loss, (aux, _) = objective(nets, params, stats, batch, key)
+        return loss, aux
+
+    return fn
+
+
 def test_step_finite_and_updates(setup):
     cfg, nets, tx, variables, mesh, step = setup
     state = replicate(create_state(variables, tx, 0), mesh)
@@ -118,21 +132,19 @@ def test_nan_pixel_triggers_guard_and_keeps_state(setup):
     assert all(np.array_equal(a, b) for a, b in zip(before, after))
 
 
-def test_identity_sources_give_zero_photometric(setup):
+def test_identity_sources_give_zero_photometric(setup, loss_of):
     """Sources equal to the target: the auto-masked minimum (identity candidate) is ~0."""
     cfg, nets, tx, variables, mesh, step = setup
     batch = random_batch(B, H, W)
     for k in ["color_aug"] + [f"color_{s}" for s in range(4)]:
         batch[k][:, 1:] = batch[k][:, :1]
     dev = {k: jnp.asarray(v) for k, v in batch.items()}
-    loss, (aux, _) = objective(
-        nets, variables["params"], variables["batch_stats"], dev, jax.random.PRNGKey(0), train=False
-    )
+    loss, aux = loss_of(variables["params"], variables["batch_stats"], dev, jax.random.PRNGKey(0))
     assert float(jnp.max(aux["photometric"])) < 1e-4
     assert np.isfinite(float(loss))
 
 
-def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup):
+def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup, loss_of):
     """The default config's first ``automask_warmup_steps`` steps minimise the loss without
     auto-masking's identity candidates, the later ones DNet's auto-masked loss: the production
     step's loss at step 0 and at step N equals the objective recomputed outside the step without
@@ -150,11 +162,7 @@ def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup
     # nothing, so both losses would agree): translation = 0.01 · the last 1x1 conv's bias
     variables = jax.tree_util.tree_map(np.array, variables)
     variables["params"]["pose"]["decoder"]["pose_2"]["bias"][3:6] = (10.0, 5.0, -20.0)
-    masked = float(
-        jax.jit(lambda p, s: objective(nets, p, s, dev, key)[0])(
-            variables["params"], variables["batch_stats"]
-        )
-    )
+    masked = float(loss_of(variables["params"], variables["batch_stats"], dev, key)[0])
     plain_nets = Networks(cfg.replace(disable_automasking=True))
     plain = float(
         jax.jit(lambda p, s: objective(plain_nets, p, s, dev, key)[0])(
@@ -200,8 +208,6 @@ def test_pose_warmup_freezes_depth_then_releases_it():
         )
     ]
     for i in range(2):
-        if i == 1:
-            params1, stats1 = state.params, state.batch_stats
         state, m = step(state, batch, jax.random.PRNGKey(i))
         assert bool(m["finite"])
         history.append(
@@ -219,11 +225,12 @@ def test_pose_warmup_freezes_depth_then_releases_it():
     assert changed(d0, d1) == 0 and changed(s0, s1) == 0  # frozen during the warm-up
     assert changed(p0, p1) > len(p0) // 2  # the pose net learns
     assert changed(d1, d2) > len(d1) // 2 and changed(s1, s2) > 0  # released afterwards
-    # the depth gradient of step 1, recomputed outside the step, and a fresh Adam's first update
-    grad_fn = jax.jit(
-        jax.grad(lambda p: objective(nets, p, stats1, batch, jax.random.PRNGKey(1))[0])
-    )
-    g = leaves(grad_fn(params1)["depth"])
+    # the depth gradient g of step 1, read from the depth's Adam moments after their one update
+    # (m = (1 − β₁)·g, v = (1 − β₂)·g², both 0 before it), and a fresh Adam's first update
+    adam = state.opt_state[0].inner_states["depth"].inner_state
+    g = [np.asarray(m, np.float64) / 0.1 for m in leaves(adam.mu["depth"])]
+    for gi, v in zip(g, leaves(adam.nu["depth"])):  # one gradient gave both moments
+        np.testing.assert_allclose(v, 1e-3 * gi**2, rtol=1e-4, atol=1e-30)
     actual = np.concatenate([(b - a).ravel() for a, b in zip(d1, d2)])
     expected = np.concatenate([(-cfg.learning_rate * gi / (np.abs(gi) + 1e-8)).ravel() for gi in g])
     sel = np.abs(expected) > 0.1 * cfg.learning_rate
