@@ -44,16 +44,21 @@ def splits_dir() -> Path:
 # start on them and finish together, instead of one worker taking the last long module alone.
 # ``--no-loadscope-reorder`` keeps this order: by default xdist (since 3.5) hands out the files
 # with the most tests first, which sent the one-test kill module (~3 min) near the end.
-LONG_MODULES = (
-    "test_train_step.py",
-    "test_multihost.py",
-    "test_reliability_kill.py",
-    "test_precision.py",
-    "test_train_cli.py",
-    "test_reliability_disk.py",
-    "test_inference.py",
-    "test_bench.py",
-    "test_gpu_check.py",
+LONG_MODULES = (  # their seconds in a full run on the 2-core AVX2 CPU, 2026-12-22
+    "test_train_step.py",  # 492
+    "test_multihost.py",  # 279
+    "test_reliability_kill.py",  # 239
+    "test_metric_scale.py",  # 229
+    "test_onednn_conv.py",  # 214
+    "test_bench.py",  # 179
+    "test_precision.py",  # 168
+    "test_inference.py",  # 155
+    "test_posecnn_scale.py",  # 146
+    "test_train_cli.py",  # 142
+    "test_gpu_check.py",  # 133
+    "test_export.py",  # 117
+    "test_quickstart.py",  # 99
+    "test_reliability_disk.py",  # 81
 )
 
 
