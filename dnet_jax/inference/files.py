@@ -4,6 +4,7 @@ per-frame depths, ``scales.csv`` and the side-by-side metric video out
 
 from __future__ import annotations
 
+import itertools
 import sys
 from pathlib import Path
 
@@ -114,6 +115,13 @@ def predict_path(args) -> int:
     if args.temporal_window < 1:
         raise PredictError(f"--temporal_window {args.temporal_window} must be >= 1")
     K_user = parse_intrinsics(args.intrinsics) if args.intrinsics else None
+    # The first frame is read before the network is built: a missing or unreadable input fails
+    # in one line without the wait for the weights' initialisation and compilation.
+    src = Path(args.image_path).expanduser()
+    counter = {"skipped": 0}
+    frames = iter_frames(src, args.skip_bad, counter)
+    first = next(frames, None)
+    frames = itertools.chain([first], frames) if first is not None else iter(())
     if args.load_weights_folder:
         weights = load_weights_checked(args.load_weights_folder)
         meta = weights.get("meta", {})
@@ -149,14 +157,12 @@ def predict_path(args) -> int:
             "(train with --dgc_loss_weight, or use --scale_source dgc)"
         )
 
-    src = Path(args.image_path).expanduser()
     out_dir = (
         Path(args.out_dir).expanduser() if args.out_dir else (src if src.is_dir() else src.parent)
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     sequence = src.is_dir() or src.suffix.lower() in VIDEO_EXTS
     video_path = out_dir / f"{src.stem}_metric.mp4" if sequence and not args.no_video else None
-    counter = {"skipped": 0}
     bar = tqdm(
         total=count_frames(src) if src.exists() else None,
         disable=args.no_progress,
@@ -182,7 +188,7 @@ def predict_path(args) -> int:
 
     try:
         predict_sequence(
-            iter_frames(src, args.skip_bad, counter),
+            frames,
             depth_fn,
             K_of,
             out_dir,

@@ -138,7 +138,9 @@ def test_predict_cli_unreadable_image(tmp_path, capsys):
         )
         == 2
     )
-    assert "cannot read image" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "cannot read image" in err
+    assert "random weights" not in err  # refused before the network was built
     good = tmp_path / "good.png"
     cv2.imwrite(str(good), np.zeros((H, W, 3), np.uint8))
     assert (
