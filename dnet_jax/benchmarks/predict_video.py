@@ -72,7 +72,10 @@ def predict_throughput(height: int, width: int, batch: int, frames: int, repeats
     x = jax.device_put(rng.uniform(size=(batch, height, width, 3)).astype(np.float32))
     v = pred.variables
     enc = jax.jit(lambda v, x: encoder_features(pred.net, v, x))
-    net = jax.jit(lambda x: pred._relative_impl(v, x))
+
+    def net(x):  # the predictor's own compiled program (the weights an argument, not constants)
+        return pred._relative(v, x)
+
     K = np.stack([intrinsics(height, width)] * batch)
     depth = jax.block_until_ready(net(x)[1])
     t_enc = timed(lambda: enc(v, x), repeats)["median_ms"]
