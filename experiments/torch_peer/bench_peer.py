@@ -5,7 +5,8 @@ road of ``dnet_jax.benchmarks.dgc_latency.road_depth`` rebuilt here in torch):
 
 * depth net (``dnet_torch`` ResNet-18 encoder + DCP decoder, eval mode) at each ``--batches``,
   in each ``--precisions``: float32, ``torch.autocast("cpu", torch.bfloat16)`` (torch's own
-  ``cpu_capability`` is recorded: on an AVX2-only CPU its bf16 is emulated, ~16 s an image);
+  ``cpu_capability`` is recorded: on an AVX2-only CPU its bf16 convolutions run outside oneDNN,
+  ~16 s an image);
 * DGC at each ``--dgc_sizes`` (this file's own torch version of the paper's pipeline: 8-neighbour
   normals in 4 pairs, |N_y| > cos 5° and Y > 0, heights |N·P|, ``torch.median``);
 * the train step (``dnet_torch.train_step``: depth and pose nets, DNet's loss, backward, Adam)
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
         nargs="+",
         default=["f32", "bf16"],
         choices=["f32", "bf16"],
-        help="depth net precisions (bf16: autocast; torch emulates it on CPUs without bf16 units)",
+        help="depth net precisions (bf16: autocast; ~16 s an image on a CPU without bf16 units)",
     )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--dgc_sizes", nargs="+", default=["375x1242", "192x640"])
