@@ -22,6 +22,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in ("drives", "frames", "height", "width", "seed"):
         ap.add_argument(f"--{name}", type=int, default=DEFAULTS[name])
     ap.add_argument(
+        "--test_drives",
+        type=int,
+        default=DEFAULTS["test_drives"],
+        help="drives held out as the test split (with fewer than this + 3 drives: the last one)",
+    )
+    ap.add_argument(
         "--camera_height",
         type=float,
         nargs="+",
@@ -45,7 +51,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     ch = a.camera_height[0] if len(a.camera_height) == 1 else a.camera_height
     size = (a.drives, a.frames, a.height, a.width, a.seed, ch, a.png)
-    rig = dict(workers=a.workers, attitude_deg=a.attitude_deg, grade_pct=a.grade_pct)
+    rig = dict(
+        workers=a.workers,
+        attitude_deg=a.attitude_deg,
+        grade_pct=a.grade_pct,
+        test_drives=a.test_drives,
+    )
     return run_or_exit_2(
         lambda: print(f"wrote synthetic dataset to {generate(a.out, *size, **rig)}")
     )

@@ -30,14 +30,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from dnet_jax.evaluation.config import EvalConfig
+from dnet_jax.evaluation.config import SYNTHETIC_SPLITS, EvalConfig
 from dnet_jax.evaluation.results import json_safe
 from dnet_jax.models import random_depth_variables
 
 EXPERIMENTS = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights"
 DEFAULT_BASELINE_WEIGHTS = EXPERIMENTS / "results" / "learn_synthetic" / "weights_baseline"
-SPLITS = ("synthetic", "eigen", "eigen_benchmark")
+SPLITS = (*SYNTHETIC_SPLITS, "eigen", "eigen_benchmark")
 DGC_METHODS = ("paper", "robust")
 
 
@@ -83,7 +83,7 @@ class _SplitMethods:
 
     @property
     def is_synthetic(self) -> bool:
-        return self.eval_split == "synthetic"
+        return self.eval_split in SYNTHETIC_SPLITS
 
     def describe(self) -> str:
         if self.data_path:

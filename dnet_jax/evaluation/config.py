@@ -13,8 +13,9 @@ from dnet_jax.models import PRECISIONS
 from dnet_jax.ops import conv
 
 STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stereo training
-SPLITS = ("synthetic", "eigen", "eigen_benchmark", "benchmark", "odom_9", "odom_10")
-POSE_SPLITS = ("synthetic", "odom_9", "odom_10")
+SYNTHETIC_SPLITS = ("synthetic", "synthetic_jam")  # the synthetic set's test drives; its jam drive
+SPLITS = (*SYNTHETIC_SPLITS, "eigen", "eigen_benchmark", "benchmark", "odom_9", "odom_10")
+POSE_SPLITS = (*SYNTHETIC_SPLITS, "odom_9", "odom_10")
 SCALE_SCOPES = ("frame", "drive")
 TRACK_LENGTH = 5  # Monodepth2's snippet length in frames
 
@@ -98,7 +99,8 @@ class EvalConfig(SplitConfig):
         ".pth files",
         "eval_mono": "mono evaluation (scaling by --scaling); the default when neither is given",
         "eval_stereo": "stereo evaluation: no median scaling, depths x5.4",
-        "eval_split": "which split to run eval on",
+        "eval_split": "which split to run eval on (synthetic: the synthetic set's 8 test drives; "
+        "synthetic_jam: its traffic-jam drive)",
         "data_path": "dataset root (default: the synthetic set, generated when absent)",
         "splits_dir": "new: folder of split files (default: <data_path>/splits for synthetic, else "
         "./splits as fetched by `python -m dnet_jax.splits`)",
@@ -167,7 +169,8 @@ class PoseEvalConfig(SplitConfig):
         **_SPLIT_HELP,
         "load_weights_folder": "checkpoint with a pose network (DNet/orbax, training checkpoint "
         "or .pth folder)",
-        "eval_split": "odom_9 / odom_10 (KITTI odometry) or synthetic (the synthetic test drive)",
+        "eval_split": "odom_9 / odom_10 (KITTI odometry), or synthetic / synthetic_jam (the "
+        "synthetic set's test drives / its traffic-jam drive)",
         "data_path": "dataset root (KITTI odometry, or the synthetic set; default: the synthetic "
         "set)",
         "splits_dir": "new: folder of split files (default: <data_path>/splits for synthetic, else "

@@ -20,6 +20,7 @@ from dnet_jax.evaluation.config import (
     SCALE_SCOPES,
     STEREO_SCALE_FACTOR,
     EvalConfig,
+    SYNTHETIC_SPLITS,
     EvalError,
     check_eval_config,
 )
@@ -29,7 +30,7 @@ from dnet_jax.evaluation.results import print_results, write_results
 from dnet_jax.evaluation.scaling import dgc_pass, drive_medians, fill_invalid, ratio_stats
 from dnet_jax.evaluation.split import EvalSplit
 
-CROP_SPLITS = ("eigen", "synthetic")  # splits scored with the Eigen protocol (range + Garg crop)
+CROP_SPLITS = ("eigen", *SYNTHETIC_SPLITS)  # scored with the Eigen protocol (range + Garg crop)
 
 
 # the flags predict_disparities takes under their own names
@@ -244,7 +245,9 @@ def _network_disparities(
         cfg = cfg.replace(pred_depth_scale_factor=float(learned))
     height, width = input_size(cfg.height, cfg.width, meta)
     log(f"-> Loading weights from {cfg.load_weights_folder}")
-    resize_filter = cfg.resize_filter or ("area" if cfg.eval_split == "synthetic" else "lanczos")
+    resize_filter = cfg.resize_filter or (
+        "area" if cfg.eval_split in SYNTHETIC_SPLITS else "lanczos"
+    )
     dataset = split.images(height, width, png=cfg.png, resize_filter=resize_filter)
     log(f"-> Computing predictions with size {width}x{height}")
     pred_disps = predict_disparities(

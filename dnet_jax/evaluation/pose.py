@@ -27,7 +27,7 @@ def ground_truth_local_poses(split: EvalSplit, pairs: list[tuple[str, int]]) -> 
     """``L`` (N, 4, 4) for each (folder, frame) pair: from ``poses/XX.txt`` (KITTI odometry) or
     the synthetic truth's camera-to-world ``pose``."""
     out = []
-    if split.name == "synthetic":
+    if split.synthetic:
         cache: dict = {}
 
         def G(folder, frame):

@@ -19,7 +19,7 @@ from dnet_jax.data import export_gt, kitti, splits, synthetic
 from dnet_jax.data.calibration import calib_matrix, read_calib_file
 from dnet_jax.data.images import read_image
 from dnet_jax.evaluation.benchmark import BenchmarkImages
-from dnet_jax.evaluation.config import EvalError
+from dnet_jax.evaluation.config import SYNTHETIC_SPLITS, EvalError
 
 ODOM_SPLITS = ("odom_9", "odom_10")
 
@@ -125,12 +125,17 @@ class EvalSplit:
         """The split ``name`` (default ``eval_split``) of ``--data_path`` / ``--splits_dir``; the
         default synthetic set is generated first when absent."""
         root = resolve_data_path(data_path)
-        is_synthetic = eval_split == "synthetic"
+        is_synthetic = eval_split in SYNTHETIC_SPLITS
         if is_synthetic and not data_path:
             synthetic.prepare(root, default=True, log=log)
         folder = splits.resolve_splits_dir(splits_dir, is_synthetic, root)
         name = name or eval_split
         return cls(name, root, folder, read_split_lines(splits.eval_split_file(folder, name)))
+
+    @property
+    def synthetic(self) -> bool:
+        """A split of the synthetic set (exact truth, vehicle masks, its own generation)."""
+        return self.name in SYNTHETIC_SPLITS
 
     @property
     def odometry(self) -> bool:
@@ -158,7 +163,7 @@ class EvalSplit:
             return BenchmarkImages(self.root, self.lines, height, width, resize_filter)
         cls = kitti.KITTIOdomDataset if self.odometry else kitti.KITTIRAWDataset
         png = png or self.odometry
-        if self.name == "synthetic" and not png:
+        if self.synthetic and not png:
             png = bool((synthetic.read_marker(self.root) or {}).get("png", False))
         try:
             with warnings.catch_warnings():  # the last frame of a run has no +1 neighbour
@@ -191,10 +196,10 @@ class EvalSplit:
         return self._gt
 
     def _read_gt(self, log: Callable[[str], None]) -> list[np.ndarray]:
-        if self.name != "synthetic" or self.gt_path.is_file():
+        if not self.synthetic or self.gt_path.is_file():
             return load_gt_depths(self.gt_path)
         try:
-            path = export_gt.export(self.root, "synthetic", self.splits_dir)
+            path = export_gt.export(self.root, self.name, self.splits_dir)
         except OSError:  # e.g. a read-only dataset: read the truth files directly
             return [self._synthetic_depth(line) for line in self.lines]
         log(f"-> Exported the synthetic truth to {path}")
@@ -219,7 +224,7 @@ class EvalSplit:
     def object_masks(self, mask_dir: str) -> list[np.ndarray]:
         """One boolean mask per line from ``mask_dir`` (:func:`load_object_mask`); without one,
         the synthetic set's vehicle masks."""
-        if not mask_dir and self.name != "synthetic":
+        if not mask_dir and not self.synthetic:
             raise EvalError("--eval_object needs --object_mask_dir for KITTI splits")
         masks = []
         for folder, frame in self.frames:

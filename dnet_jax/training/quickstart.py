@@ -1,6 +1,7 @@
 """What ``python -m dnet_jax.train --preset quickstart`` shows once it has trained.
 
-On the held-out drive of the synthetic set (its test split), for the run's exported weights:
+On the held-out test drives of the synthetic set (its test split, built like KITTI's Eigen
+split: ``docs/synthetic.md``), for the run's exported weights:
 
 * abs_rel with each frame's depth scaled by the ground-truth median (Monodepth2's monocular
   protocol), next to a constant depth scaled the same way;
@@ -53,7 +54,8 @@ def _evaluate(cfg: Config, out: Path, scaling: str, weights: Path | None, ext: P
 
 def scores(cfg: Config, weights: Path, out: Path) -> dict:
     """abs_rel of ``weights`` (median- and DGC-scaled) and of a constant depth (median-scaled)."""
-    n = len(splits.read_split(cfg.resolved_splits_dir, "synthetic", "test"))
+    lines = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")
+    n = len(lines)
     median = _evaluate(cfg, out / "eval_median", "gt", weights, None)
     dgc = _evaluate(cfg, out / "eval_dgc", "dgc", weights, None)
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,6 +64,7 @@ def scores(cfg: Config, weights: Path, out: Path) -> dict:
         constant = _evaluate(cfg, out / "eval_constant", "gt", None, const)
     return {
         "frames": n,
+        "drives": len({line.split()[0] for line in lines}),
         "abs_rel_median_scaled": median["metrics"]["abs_rel"],
         "abs_rel_constant": constant["metrics"]["abs_rel"],
         "abs_rel_dgc_scaled": dgc["metrics"]["abs_rel"],
@@ -70,7 +73,7 @@ def scores(cfg: Config, weights: Path, out: Path) -> dict:
 
 
 def _test_frames(cfg: Config) -> list[tuple[np.ndarray, float, str]]:
-    """The held-out drive's frames: (RGB uint8 (H, W, 3), camera height h_R, "folder frame")."""
+    """The test split's frames: (RGB uint8 (H, W, 3), camera height h_R, "folder frame")."""
     root = cfg.resolved_data_path
     marker = synthetic.read_marker(root) or {}
     ext = ".png" if marker.get("png") else ".jpg"
@@ -147,7 +150,7 @@ def report(cfg: Config, log=print) -> dict:
     result = {**scores(cfg, weights, out), **images(cfg, weights, out)}
     (out / "report.json").write_text(json.dumps(result, indent=1))
     ms, c = result["abs_rel_median_scaled"], result["abs_rel_constant"]
-    log(f"held-out drive ({result['frames']} frames), abs_rel:")
+    log(f"held-out test drives ({result['frames']} frames of {result['drives']} drives), abs_rel:")
     log(f"  median-scaled   {ms:.3f}   (a constant depth: {c:.3f}; {ms / c:.2f}x)")
     log(
         f"  DGC-scaled      {result['abs_rel_dgc_scaled']:.3f}   (no ground truth; "

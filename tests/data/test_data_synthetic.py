@@ -1,6 +1,7 @@
 """The synthetic KITTI-format dataset: layout, determinism, exact truth, and its use for learning."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -51,6 +52,57 @@ def test_layout_and_splits(root):
     assert {ln.split()[0] for ln in splits["train"]} == {_drive(0)}
     marker = json.loads((root / S.MARKER).read_text())
     assert marker["drives"] == 2 and marker["height"] == H and marker["seed"] == 3
+
+
+def test_default_test_split_is_built_like_eigen():
+    """The default set holds whole drives out of training, as KITTI's Eigen split does: at least
+    8 test drives and 300 test frames, none of them in train or val, the jam drive apart."""
+    d = S.DEFAULTS
+    s = S.split_drives(d["drives"], d["test_drives"])
+    assert len(s["test"]) >= 8 and len(s["test"]) * d["frames"] >= 300
+    assert sorted(sum(s.values(), [])) == list(range(d["drives"]))  # each drive in one split
+    assert len(s["jam"]) == 1 and len(s["val"]) == 1
+    jam = S.jam_drives(d["drives"], d["seed"], d["test_drives"])
+    assert s["jam"][0] in jam
+    moving = [t for t in s["test"] if t in jam]  # mostly free road, some moving traffic
+    assert 1 <= len(moving) <= len(s["test"]) // 3
+
+
+EIGEN_LIKE = dict(drives=11, frames=4, height=24, width=72, test_drives=8)
+
+
+def test_eigen_like_split_files(synthetic_set):
+    """The files of a set with 8 test drives: frame counts, drives held out, the mix."""
+    root = synthetic_set(seed=4, **EIGEN_LIKE)
+    read = lambda p: (root / "splits" / p).read_text().split("\n")[:-1]  # noqa: E731
+    test, train, val = (read(f"synthetic/{n}_files.txt") for n in ("test", "train", "val"))
+    jam = read("synthetic_jam/test_files.txt")
+    folders = lambda lines: {ln.split()[0] for ln in lines}  # noqa: E731
+    assert folders(test) == {_drive(d) for d in range(3, 11)}
+    assert len(test) == 8 * 4 and all(ln.endswith(" l") for ln in test)
+    assert sorted(int(ln.split()[1]) for ln in test) == sorted(list(range(4)) * 8)
+    assert folders(jam) == {_drive(2)} and len(jam) == 4
+    assert folders(val) == {_drive(1)} and folders(train) == {_drive(0)}
+    assert len(train) == (4 - 2) * 2  # frames with both neighbours, both cameras
+    assert not folders(train + val) & folders(test + jam)
+    info = {i["folder"]: i for i in S.read_marker(root)["drives_info"]}
+    assert info[_drive(2)]["jam"]
+    assert sum(info[_drive(d)]["jam"] for d in range(3, 11)) == 2  # round(0.25 * 8)
+    marker = S.read_marker(root)
+    assert marker["test_drives"] == 8 and marker["splits"]["test"] == list(range(3, 11))
+
+
+def test_jam_split_is_an_evaluation_split(synthetic_set, tmp_path):
+    """``--eval_split synthetic_jam`` reads the jam drive's frames and their exact depth."""
+    from dnet_jax.evaluation.split import EvalSplit
+
+    root = synthetic_set(seed=4, **EIGEN_LIKE)
+    shutil.copytree(root / "splits", tmp_path / "splits")  # the export writes beside the list
+    split = EvalSplit.open("synthetic_jam", str(root), str(tmp_path / "splits"), log=print)
+    assert split.synthetic and [ln.split()[0] for ln in split.lines] == [_drive(2)] * 4
+    gt = split.gt_depths(log=print)
+    truth = S.load_truth(root, _drive(2), 3)["depth"]
+    np.testing.assert_array_equal(gt[3], truth)
 
 
 def test_truth_depth_matches_the_ground_plane(root):

@@ -19,13 +19,24 @@ import numpy as np
 from dnet_jax.data.synthetic.drive import Drive, date_name, drive_folder, render_drive
 from dnet_jax.data.synthetic.rig import date_calib, write_date_calib
 
-VERSION = 1
+VERSION = 2
 MARKER = "synthetic_dataset.json"
 SPLIT_NAME = "synthetic"
-DEFAULTS = dict(drives=16, frames=40, height=188, width=620, seed=0, camera_height=1.65, png=False)
+JAM_SPLIT_NAME = "synthetic_jam"  # the traffic-jam stress drive, an evaluation split of its own
+DEFAULTS = dict(
+    drives=24,
+    frames=40,
+    height=188,
+    width=620,
+    seed=0,
+    camera_height=1.65,
+    png=False,
+    test_drives=8,
+)
+JAM_SHARE_TEST = 0.25  # the share of the test drives with moving traffic just ahead
 
 
-def _params(drives, frames, height, width, seed, camera_height, png) -> dict:
+def _params(drives, frames, height, width, seed, camera_height, png, test_drives) -> dict:
     ch = (
         [float(camera_height)] * drives
         if np.isscalar(camera_height)
@@ -37,6 +48,8 @@ def _params(drives, frames, height, width, seed, camera_height, png) -> dict:
         raise ValueError(
             f"need drives >= 1, frames >= 3, height/width >= 8; got {drives}, {frames}, {height}x{width}"
         )
+    if test_drives < 1:
+        raise ValueError(f"test_drives must be >= 1, got {test_drives}")
     return dict(
         version=VERSION,
         drives=int(drives),
@@ -46,23 +59,47 @@ def _params(drives, frames, height, width, seed, camera_height, png) -> dict:
         seed=int(seed),
         camera_height=ch,
         png=bool(png),
+        test_drives=int(test_drives),
     )
 
 
-def split_drives(drives: int) -> dict[str, list[int]]:
-    """Drive indices of train / val / test: test = the last drive, val = the one before, train =
-    the rest; with fewer than 3 drives the splits share."""
+def split_drives(drives: int, test_drives: int = DEFAULTS["test_drives"]) -> dict[str, list[int]]:
+    """Drive indices of the splits, every drive in one of them, as KITTI's Eigen split holds whole
+    drives out of training.
+
+    With ``drives >= test_drives + 3``: test = the last ``test_drives`` drives, jam (the
+    traffic-jam stress drive) = the one before them, val = the one before that, train = the
+    rest. With fewer drives: test = jam = the last drive, val = the one before, train = the rest
+    (with fewer than 3 drives the splits share).
+    """
+    if drives >= test_drives + 3:
+        t0 = drives - test_drives
+        return dict(
+            train=list(range(t0 - 2)), val=[t0 - 2], jam=[t0 - 1], test=list(range(t0, drives))
+        )
     if drives >= 3:
-        return dict(train=list(range(drives - 2)), val=[drives - 2], test=[drives - 1])
+        return dict(
+            train=list(range(drives - 2)), val=[drives - 2], jam=[drives - 1], test=[drives - 1]
+        )
     if drives == 2:
-        return dict(train=[0], val=[0], test=[1])
-    return dict(train=[0], val=[0], test=[0])
+        return dict(train=[0], val=[0], jam=[1], test=[1])
+    return dict(train=[0], val=[0], jam=[0], test=[0])
 
 
-def _jam_drives(drives: int, seed: int) -> set[int]:
+def jam_drives(drives: int, seed: int, test_drives: int = DEFAULTS["test_drives"]) -> set[int]:
+    """The drives with a truck and a van driving just ahead: each training drive with
+    probability 1/2, drive 0 and the jam split's drive always; of a test split of several
+    drives, ``max(1, round(JAM_SHARE_TEST * n))`` drawn ones (KITTI's Eigen test drives are
+    mostly parked cars and free road, some moving traffic)."""
     rng = np.random.default_rng([seed, 999_999])
     jam = {d for d in range(drives) if rng.random() < 0.5}
-    jam |= {0, drives - 1}
+    s = split_drives(drives, test_drives)
+    jam |= {0, *s["jam"]}
+    test = s["test"]
+    if len(test) > 1:
+        n = max(1, round(JAM_SHARE_TEST * len(test)))
+        pick = np.random.default_rng([seed, 999_998]).choice(test, size=n, replace=False)
+        jam = (jam - set(test)) | {int(d) for d in pick}
     return jam
 
 
@@ -75,6 +112,7 @@ def generate(
     seed: int = DEFAULTS["seed"],
     camera_height: float | Sequence[float] = DEFAULTS["camera_height"],
     png: bool = DEFAULTS["png"],
+    test_drives: int = DEFAULTS["test_drives"],
     jpeg_quality: int = 95,
     workers: int | None = None,
     attitude_deg: float = 0.0,
@@ -86,7 +124,7 @@ def generate(
     result does not depend on it. The marker file is written last.
     """
     root = Path(out_dir)
-    params = _params(drives, frames, height, width, seed, camera_height, png)
+    params = _params(drives, frames, height, width, seed, camera_height, png, test_drives)
     if not 0.0 <= attitude_deg <= 10.0:
         raise ValueError(f"attitude_deg must be in [0, 10] degrees, got {attitude_deg}")
     if not 0.0 <= grade_pct <= 15.0:
@@ -97,7 +135,7 @@ def generate(
             params[name] = float(v)
     root.mkdir(parents=True, exist_ok=True)
     (root / MARKER).unlink(missing_ok=True)
-    jam = _jam_drives(drives, seed)
+    jam = jam_drives(drives, seed, test_drives)
     calibs = {}
     for d in range(min(2, drives)):
         calibs[d] = date_calib(seed, d, height, width)
@@ -121,18 +159,21 @@ def generate(
             infos = list(pool.map(render, jobs))
     split_dir = root / "splits" / SPLIT_NAME
     split_dir.mkdir(parents=True, exist_ok=True)
-    for name, ds in split_drives(drives).items():
-        lines = []
-        for d in ds:
-            if name == "test":
-                lines += [f"{drive_folder(d)} {f} l" for f in range(frames)]
-            else:
-                lines += [
-                    f"{drive_folder(d)} {f} {s}" for f in range(1, frames - 1) for s in ("l", "r")
-                ]
-        (split_dir / f"{name}_files.txt").write_text("\n".join(lines) + "\n")
+    for name, ds in split_drives(drives, test_drives).items():
+        if name in ("test", "jam"):  # every frame of the held-out drives, the left camera
+            lines = [f"{drive_folder(d)} {f} l" for d in ds for f in range(frames)]
+        else:  # frames with both neighbours, both cameras
+            lines = [
+                f"{drive_folder(d)} {f} {s}" for d in ds for f in range(1, frames - 1) for s in "lr"
+            ]
+        folder = split_dir if name != "jam" else root / "splits" / JAM_SPLIT_NAME
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / ("test_files.txt" if name == "jam" else f"{name}_files.txt")).write_text(
+            "\n".join(lines) + "\n"
+        )
     summary = dict(
         params,
+        splits=split_drives(drives, test_drives),
         drives_info=[
             dict(
                 folder=i["folder"],
