@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import (
+    dgc_gap,
     fig_ground_ratio,
     paper_eval,
     table_absolute,
@@ -234,6 +235,44 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
     gain = obj["ours"]["dcp_improvement"]["abs_rel"]
     assert gain == pytest.approx((b["abs_rel"] - d["abs_rel"]) / b["abs_rel"])
     assert obj["paper"]["dcp_improvement"]["abs_rel"] == pytest.approx((0.227 - 0.202) / 0.227)
+
+
+def test_dgc_gap_on_exact_depth(syn, tmp_path):
+    """On the truth's own depth (an unknown scale 1/40): no planarity error, every interior road
+    pixel found, no height bias, and each DGC scale equal to the truth's."""
+    argv = ["--data_path", str(syn["root"]), "--out_dir", str(tmp_path), "--quiet", "--exact"]
+    assert dgc_gap.main(argv) == 0
+    out = json.loads((tmp_path / "dgc_gap.json").read_text())
+    frames = [r for r in out["per_frame"] if r["road_ratio"] > 0.05]
+    assert len(frames) >= 4 and (tmp_path / "dgc_gap.png").is_file()
+    for r in frames:
+        assert r["gt_scale"] == pytest.approx(dgc_gap.EXACT_SCALE, rel=1e-5)
+        assert r["normal_angle_deg"] < 0.01 and r["log_slope"] == pytest.approx(1.0, abs=1e-6)
+        assert r["recall"] == 1.0
+        assert abs(r["height_bias"]) < 1e-4 and r["height_spread"] < 1e-4
+        assert abs(r["height_bias_true_normal"]) < 1e-4
+        for k in ("paper", "true_road", "robust"):
+            assert abs(r[f"{k}_scale_error"]) < 2e-4, (k, r[f"{k}_scale_error"])
+    s = out["summary"]
+    assert s["abs_rel"]["gt"] < 1e-5 and s["abs_rel"]["robust"] < 5e-4
+    assert s["road_geometry"]["road_gt_scale_over_gt_scale_median"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_dgc_gap_sees_a_tilted_road(syn, tmp_path):
+    """The fixture's odd frames scale the exact depth by a factor linear in the row: their road
+    is no longer a plane through the truth's, and the decomposition says so; the even frames
+    (exact depth × c_i) decompose as exact depth does."""
+    assert _run(dgc_gap.main, syn, tmp_path, ext_disp_to_eval=syn["disps"]) == 0
+    rows = json.loads((tmp_path / "dgc_gap.json").read_text())["per_frame"]
+    road = [(i, r) for i, r in enumerate(rows) if r["road_ratio"] > 0.05]
+    even = [r for i, r in road if i % 2 == 0]
+    odd = [r for i, r in road if i % 2 == 1]
+    assert even and odd
+    for r, (i, _) in zip(even, [x for x in road if x[0] % 2 == 0]):
+        assert r["gt_scale"] == pytest.approx(1.0 / syn["scale"][i], rel=1e-4)
+        assert r["normal_angle_deg"] < 0.01 and abs(r["true_road_scale_error"]) < 2e-4
+    assert all(r["normal_angle_deg"] > 0.1 for r in odd)
+    assert all(abs(r["true_road_scale_error"]) > 0.01 for r in odd)
 
 
 def test_table_object_on_kitti_needs_masks(tmp_path, capsys):
