@@ -44,6 +44,7 @@ import numpy as np
 from dnet_jax import camera, dgc
 from dnet_jax import metrics as M
 from dnet_jax.data import synthetic
+from dnet_jax.evaluation.config import EvalConfig
 from dnet_jax.evaluation.disparity import load_ext_disps, resize_disp
 from dnet_jax.evaluation.scaling import drive_medians, fill_invalid, ratio_stats
 from dnet_jax.evaluation.split import EvalSplit
@@ -162,7 +163,17 @@ def frame_record(
 
 
 def _dgc(depth: np.ndarray, K: np.ndarray, h_real: np.ndarray, method: str) -> dict:
-    res = dgc.dgc_scale(depth, K, h_real, method=method, return_normals=method == "paper")
+    """DGC as ``evaluate --scaling dgc`` runs it: its S_max and ground-ratio gate."""
+    cfg = EvalConfig()
+    res = dgc.dgc_scale(
+        depth,
+        K,
+        h_real,
+        method=method,
+        s_max_deg=cfg.s_max_deg,
+        min_ground_ratio=cfg.dgc_min_ground_ratio,
+        return_normals=method == "paper",
+    )
     out = {k: np.asarray(getattr(res, k)) for k in ("scale", "valid", "ground_ratio")}
     if method == "paper":
         out["mask"], out["normals"] = np.asarray(res.ground_mask), np.asarray(res.normals)
@@ -241,16 +252,20 @@ def score(records: list[dict], scored: Sequence[tuple[np.ndarray, np.ndarray]]) 
         raw = np.array([r[f"{m}_scale"] for r in records])
         scales[m], fallback = fill_invalid(raw, valid)
         scales[f"{m}_drive"] = drive_medians(np.where(valid, raw, np.nan), names, fallback)
+        if not valid.any():  # no scale to fill with: no score, rather than the fallback's 1.0
+            scales[m] = scales[f"{m}_drive"] = np.full(len(records), np.nan)
     for r, s in zip(records, scales["gt_drive"]):
         r["drive_gt_scale"] = float(s)
     means = {}
     for name in SCALINGS:
         vals = []
         for r, (g, p), s in zip(records, scored, scales[name]):
-            e = float(M.compute_errors(g, M.clip_depth(p * s))[0]) if g.size else float("nan")
+            ok = g.size and np.isfinite(s)
+            e = float(M.compute_errors(g, M.clip_depth(p * s))[0]) if ok else float("nan")
             r[f"abs_rel_{name}"] = e
             vals.append(e)
-        means[name] = float(np.nanmean(vals))
+        vals = np.array(vals)
+        means[name] = float(np.mean(vals[np.isfinite(vals)])) if np.isfinite(vals).any() else None
     return means
 
 
@@ -274,7 +289,7 @@ def summarise(records: Sequence[dict], means: dict) -> dict:
         "frames": len(records),
         "drives": len({r["drive"] for r in records}),
         "abs_rel": means,
-        "abs_rel_over_gt": {k: v / means["gt"] for k, v in means.items()},
+        "abs_rel_over_gt": {k: None if v is None else v / means["gt"] for k, v in means.items()},
         "scale_consistency": {
             "gt_ratio": ratio_stats(gt),
             "gt_ratio_std_within_drive_mean": float(np.mean(within)),
@@ -309,11 +324,12 @@ def summarise(records: Sequence[dict], means: dict) -> dict:
             "median": _median(records, key),
             "median_abs": _median(records, key, absolute=True),
         }
-    for m in ("paper", "robust"):
-        pairs = [(r[f"abs_rel_{m}"], r["abs_rel_gt"]) for r in records]
+    for m in ("paper", "robust"):  # over the frames DGC gives a scale
+        pairs = [(r[f"abs_rel_{m}"], r["abs_rel_gt"]) for r in records if r[f"{m}_valid"]]
         ok = [(a, b) for a, b in pairs if np.isfinite(a) and np.isfinite(b)]
         better = sum(a < b for a, b in ok)
         out["dgc_better_than_gt_abs_rel"][m] = better / len(ok) if ok else None
+        out["dgc_better_than_gt_abs_rel"][f"{m}_frames"] = len(ok)
     return out
 
 
@@ -430,16 +446,20 @@ def main(argv=None) -> int:
 
 
 def means_of(records: Sequence[dict], drive: str) -> dict:
-    """The mean abs_rel per scaling over one drive's records."""
-    sel = [r for r in records if r["drive"] == drive]
-    return {s: float(np.nanmean([r[f"abs_rel_{s}"] for r in sel])) for s in SCALINGS}
+    """The mean abs_rel per scaling over one drive's records (None where none has one)."""
+    out = {}
+    for s in SCALINGS:
+        v = np.array([r[f"abs_rel_{s}"] for r in records if r["drive"] == drive])
+        out[s] = float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else None
+    return out
 
 
 def print_summary(s: dict) -> None:
     a, o = s["abs_rel"], s["abs_rel_over_gt"]
     print(f"{s['frames']} frames of {s['drives']} drives, abs_rel (x ground-truth per frame):")
     for k in SCALINGS:
-        print(f"  {k:>13}  {a[k]:.4f}  ({o[k]:.2f}x)")
+        score = "-  (no frame with a DGC scale)" if a[k] is None else f"{a[k]:.4f}  ({o[k]:.2f}x)"
+        print(f"  {k:>13}  {score}")
     sc = s["scale_consistency"]
     print(
         f"  gt ratio std {sc['gt_ratio']['std']:.3f} (within a drive, mean "
@@ -474,7 +494,10 @@ def print_summary(s: dict) -> None:
             f"{fmt(e['median_abs'])}, {e['valid_frames']} valid"
         )
     b = s["dgc_better_than_gt_abs_rel"]
-    print(f"  DGC better than gt (abs_rel): paper {fmt(b['paper'])}, robust {fmt(b['robust'])}")
+    print(
+        f"  DGC better than gt (abs_rel, frames with a DGC scale): paper {fmt(b['paper'])} of "
+        f"{b['paper_frames']}, robust {fmt(b['robust'])} of {b['robust_frames']}"
+    )
     gt, dgc_ = PT.ABSOLUTE[("DNet", "GT")][0], PT.ABSOLUTE[("DNet", "DGC")][0]
     print(
         f"  the paper ({PT.PAPER_DATA}): gt {gt:.3f}, DGC {dgc_:.3f} ({dgc_ / gt:.2f}x), DGC "

@@ -275,6 +275,24 @@ def test_dgc_gap_sees_a_tilted_road(syn, tmp_path):
     assert all(abs(r["true_road_scale_error"]) > 0.01 for r in odd)
 
 
+def test_dgc_gap_scores_a_split_without_a_dgc_scale_as_none():
+    """No frame with a paper-DGC scale: that scaling has no score (None, not the fallback's 1.0);
+    the robust one, exact on every frame, scores 0, as the frame's own ratio does."""
+    g = np.array([5.0, 10.0, 20.0], np.float32)
+    records = [
+        {"name": f"d{i % 2} {i} l", "drive": f"d{i % 2}", "gt_scale": 2.0 + i,
+         "paper_valid": False, "paper_scale": 1.0, "robust_valid": True, "robust_scale": 2.0 + i}
+        for i in range(4)
+    ]  # fmt: skip
+    scored = [(g, g / (2.0 + i)) for i in range(4)]
+    means = dgc_gap.score(records, scored)
+    assert means["paper"] is None and means["paper_drive"] is None
+    assert all(np.isnan(r["abs_rel_paper"]) for r in records)
+    assert means["gt"] == pytest.approx(0.0, abs=1e-7)
+    assert means["robust"] == pytest.approx(0.0, abs=1e-7)
+    assert means["gt_drive"] > 0.1  # one ratio for frames of ratios 2 and 4 (3 and 5)
+
+
 def test_table_object_on_kitti_needs_masks(tmp_path, capsys):
     rc = paper_eval.run_script(
         table_object.main, ["--eval_split", "eigen", "--data_path", str(tmp_path)]
