@@ -48,6 +48,7 @@ from dnet_jax.evaluation.config import EvalConfig
 from dnet_jax.evaluation.disparity import load_ext_disps, resize_disp
 from dnet_jax.evaluation.scaling import drive_medians, fill_invalid, ratio_stats
 from dnet_jax.evaluation.split import EvalSplit
+from experiments import fig_ground_ratio as FG
 from experiments import paper_eval as PE
 from experiments import paper_tables as PT
 
@@ -350,13 +351,7 @@ def plot(records: Sequence[dict], path: Path, title: str, threshold: float) -> P
         ok = np.isfinite(e)
         ax.scatter(true_x, true_e, s=6, c="0.7", label="true road as the ground")
         ax.scatter(x[ok], e[ok], s=8, c="tab:blue", label=f"{m} DGC's ground")
-        ax.axvline(threshold * 100, color="k", ls="--", lw=1, label=f"{threshold:.2%} (paper)")
-        ax.axhline(0.0, color="0.5", lw=0.8)
-        ax.set_xscale("log")
-        ax.set_xlabel("ground point ratio (%)")
-        ax.set_ylabel("(DGC - GT) / GT scale (%)")
-        ax.set_title(f"{m} DGC: {int(ok.sum())} of {len(records)} frames valid", fontsize=9)
-        ax.legend(fontsize=7)
+        FG.ground_ratio_axes(ax, threshold, f"{m} DGC: {int(ok.sum())} of {len(records)} valid")
     ax = fig.add_subplot(1, 3, 3)
     bands = list(zip(DEPTH_BANDS, DEPTH_BANDS[1:]))
     for j, (lo, hi) in enumerate(bands):
@@ -370,11 +365,7 @@ def plot(records: Sequence[dict], path: Path, title: str, threshold: float) -> P
     ax.set_xlabel("true depth of the road pixel (m)")
     ax.set_ylabel("height bias r_i |n*.P| / h_R - 1 (%)")
     ax.set_title("the predicted road's height along the true normal n*, by distance", fontsize=9)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    return FG.save_figure(fig, path, title)
 
 
 def build_parser() -> argparse.ArgumentParser:

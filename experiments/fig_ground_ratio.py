@@ -86,13 +86,23 @@ def plot(panels: dict, path: Path, title: str, threshold: float) -> Path:
         above = x > threshold * 100
         ax.scatter(x[above], y[above], s=10, c="tab:blue", label=f"ground > {threshold:.2%}")
         ax.scatter(x[~above], y[~above], s=10, c="tab:red", label=f"ground <= {threshold:.2%}")
-        ax.axvline(threshold * 100, color="k", ls="--", lw=1, label=f"{threshold:.2%} (paper)")
-        ax.axhline(0.0, color="0.5", lw=0.8)
-        ax.set_xscale("log")
-        ax.set_xlabel("ground point ratio (%)")
-        ax.set_ylabel("(DGC - GT) / GT scale (%)")
-        ax.set_title(f"{method} DGC", fontsize=9)
-        ax.legend(fontsize=8)
+        ground_ratio_axes(ax, threshold, f"{method} DGC")
+    return save_figure(fig, path, title)
+
+
+def ground_ratio_axes(ax, threshold: float, title: str) -> None:
+    """The paper's figure's axes: the log ground ratio (%), the scale error (%), the threshold."""
+    ax.axvline(threshold * 100, color="k", ls="--", lw=1, label=f"{threshold:.2%} (paper)")
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("ground point ratio (%)")
+    ax.set_ylabel("(DGC - GT) / GT scale (%)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+
+
+def save_figure(fig, path: Path, title: str) -> Path:
+    """``fig`` with its title, laid out and written to ``path`` (its folder made)."""
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
