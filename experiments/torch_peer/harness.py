@@ -63,14 +63,12 @@ SINGLE_THREAD_ENV = {
 
 
 def default_jax_python() -> str:
-    """``$DNET_JAX_PYTHON``, else the repository's ``.venv``, else the main checkout's."""
+    """``$DNET_JAX_PYTHON``, else the repository's ``.venv``, else this interpreter."""
     env = os.environ.get("DNET_JAX_PYTHON")
     if env:
         return env
-    for cand in (REPO / ".venv" / "bin" / "python", Path("/work/main/.venv/bin/python")):
-        if cand.is_file():
-            return str(cand)
-    return sys.executable
+    cand = REPO / ".venv" / "bin" / "python"
+    return str(cand) if cand.is_file() else sys.executable
 
 
 # ============================================================================ flax <-> torch names
