@@ -39,6 +39,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from dnet_jax import camera, dgc
@@ -59,15 +60,10 @@ DEPTH_BANDS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0)  # metres of true depth, for th
 
 
 def road_interior(road: np.ndarray) -> np.ndarray:
-    """R°: road pixels whose 8 neighbours are road (the border rows and columns excluded).
-    (H, W) bool -> (H, W) bool."""
-    out = np.zeros_like(road)
-    inner = np.ones_like(road[1:-1, 1:-1])
-    for dv in (-1, 0, 1):
-        for du in (-1, 0, 1):
-            inner &= road[1 + dv : road.shape[0] - 1 + dv, 1 + du : road.shape[1] - 1 + du]
-    out[1:-1, 1:-1] = inner
-    return out
+    """R°: road pixels whose 8 neighbours are road (the border rows and columns excluded): the
+    road eroded by a 3×3 square. (H, W) bool -> (H, W) bool."""
+    kernel = np.ones((3, 3), np.uint8)
+    return cv2.erode(road.astype(np.uint8), kernel, borderValue=0).astype(bool)
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
