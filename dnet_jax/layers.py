@@ -13,3 +13,10 @@ def reflect_pad1(x: jnp.ndarray, axes: tuple[int, int] = (1, 2)) -> jnp.ndarray:
     for a in axes:
         pad[a] = (1, 1)
     return jnp.pad(x, pad, mode="reflect")
+
+
+def upsample_nearest2x(x: jnp.ndarray) -> jnp.ndarray:
+    """Nearest-neighbour ×2: y[b, 2i+a, 2j+c] = x[b, i, j] for a, c ∈ {0, 1}; (B,H,W,C) → (B,2H,2W,C)."""
+    b, h, w, c = x.shape
+    y = jnp.broadcast_to(x[:, :, None, :, None, :], (b, h, 2, w, 2, c))
+    return y.reshape(b, 2 * h, 2 * w, c)

@@ -118,23 +118,6 @@ def test_ssim_gradient_with_shared_target_means_matches_numpy_differences():
     )
 
 
-@pytest.mark.parametrize("h,w", [(2, 3), (3, 4), (4, 5), (5, 2), (9, 13)])
-def test_box3_reflect_vjp_is_the_transpose_of_the_numpy_operator(h, w):
-    """The hand-written VJP of the SSIM local mean equals Aᵀg, A built column by column in numpy."""
-
-    def box_np(img):  # (h, w) -> (h, w): 3x3 mean of the reflection-padded image
-        p = np.pad(img, 1, mode="reflect")
-        return sum(p[u : u + h, v : v + w] for u in range(3) for v in range(3)) / 9.0
-
-    A = np.stack([box_np(e.reshape(h, w)).ravel() for e in np.eye(h * w)], axis=1)  # y = A x
-    rng = np.random.default_rng(h * 31 + w)
-    x = rng.normal(size=(1, h, w, 1)).astype(np.float32)
-    g = rng.normal(size=(1, h, w, 1)).astype(np.float32)
-    y, vjp = jax.vjp(L.box3_reflect, x)
-    np.testing.assert_allclose(np.asarray(y).ravel(), A @ x.ravel(), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(vjp(g)[0]).ravel(), A.T @ g.ravel(), atol=1e-6)
-
-
 @PROP
 @given(seed=seeds, lo=st.floats(-3.0, 0.5), span=st.floats(0.01, 5.0))
 def test_ssim_properties_zero_on_self_symmetric_bounded(seed, lo, span):

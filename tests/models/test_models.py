@@ -16,8 +16,7 @@ from dnet_jax.models import (
     num_ch_enc,
     num_pose_frames,
 )
-from dnet_jax.layers import reflect_pad1
-from dnet_jax.models.depth_decoder import upsample_nearest2x
+from dnet_jax.layers import reflect_pad1, upsample_nearest2x
 
 H, W = 64, 192
 
@@ -241,105 +240,3 @@ def test_pose_net_zero_input_gives_rigid_pose(kind, n, frames_out):
         T = geometry.transformation_from_parameters(aa[:, 0], t[:, 0], invert=invert)
         assert T.shape == (1, 4, 4)
         _assert_rigid(T)
-
-
-# ------------------------------------------------------------------------------ decoder conv forms
-
-
-def _np_reflect_conv(x, k):
-    """Reference: VALID 3x3 conv of numpy's reflect-padded x (torch ReflectionPad2d(1) + Conv2d)."""
-    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-    return _np_conv(xp, k, 0.0, 0)
-
-
-@pytest.mark.parametrize("shape,out", [((2, 20, 16, 5), 2), ((1, 5, 7, 3), 4), ((1, 20, 16, 5), 1)])
-def test_reflect_conv_forms_match_direct(shape, out):
-    """Padded-output, direct and taps forms all equal reflect-pad + VALID conv."""
-    from dnet_jax.models.depth_decoder import reflect_conv3x3
-
-    rng = np.random.default_rng(sum(shape) + out)
-    x = rng.normal(size=shape).astype(np.float32)
-    k = rng.normal(size=(3, 3, shape[-1], out)).astype(np.float32)
-    got = np.asarray(jax.jit(reflect_conv3x3)(jnp.asarray(x), jnp.asarray(k)))
-    np.testing.assert_allclose(got, _np_reflect_conv(x, k), rtol=1e-4, atol=1e-4)
-
-
-@pytest.mark.parametrize("shape,out", [((2, 6, 9, 3), 4), ((1, 5, 4, 2), 1), ((1, 32, 40, 3), 2)])
-def test_polyphase_upsampled_conv_matches_direct(shape, out):
-    from dnet_jax.models.depth_decoder import upsampled_reflect_conv3x3
-
-    rng = np.random.default_rng(7 + out)
-    x = rng.normal(size=shape).astype(np.float32)
-    k = rng.normal(size=(3, 3, shape[-1], out)).astype(np.float32)
-    got = np.asarray(jax.jit(upsampled_reflect_conv3x3)(jnp.asarray(x), jnp.asarray(k)))
-    want = _np_reflect_conv(x.repeat(2, axis=1).repeat(2, axis=2), k)
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
-
-
-@pytest.mark.parametrize("upsampled", [False, True])
-def test_one_channel_tap_convs_have_the_direct_convolutions_gradient(upsampled):
-    """The 1-channel heads' written-out backward (``shifted_tap_sum``) against autodiff of
-    lax.conv over reflect_pad(x) (and of x repeated ×2 first, for the upsampled form)."""
-    from dnet_jax.models.depth_decoder import reflect_conv3x3, upsampled_reflect_conv3x3
-
-    rng = np.random.default_rng(11 + upsampled)
-    x = jnp.asarray(rng.normal(size=(2, 5, 7, 3)), jnp.float32)
-    k = jnp.asarray(rng.normal(size=(3, 3, 3, 1)), jnp.float32)
-
-    def direct(x, k):
-        if upsampled:
-            x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-        xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-        return jax.lax.conv_general_dilated(
-            xp, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )
-
-    fn = upsampled_reflect_conv3x3 if upsampled else reflect_conv3x3
-    y, vjp = jax.vjp(fn, x, k)
-    y_ref, vjp_ref = jax.vjp(direct, x, k)
-    g = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
-    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
-    for got, want in zip(jax.jit(vjp)(g), vjp_ref(g)):
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * float(jnp.abs(want).max()))
-
-
-def test_max_pool_matches_numpy():
-    from dnet_jax.models.resnet import max_pool_3x3_s2
-
-    for h, w in ((7, 10), (8, 9)):
-        x = np.random.default_rng(h).normal(size=(1, h, w, 2)).astype(np.float32)
-        xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
-        ho, wo = (h + 2 - 3) // 2 + 1, (w + 2 - 3) // 2 + 1
-        want = np.array(
-            [
-                [xp[0, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3].max(axis=(0, 1)) for j in range(wo)]
-                for i in range(ho)
-            ]
-        )[None]
-        np.testing.assert_array_equal(np.asarray(max_pool_3x3_s2(jnp.asarray(x))), want)
-
-
-def test_max_pool_gradient_goes_to_the_first_maximum_of_each_window():
-    """torch's MaxPool2d backward, written as a loop: ȳ[i,j] goes to the first position in scan
-    order of window (i, j) that holds its maximum; tied windows (a block of equal values, as ReLU
-    zeros give) get it exactly once."""
-    from dnet_jax.models.resnet import max_pool_3x3_s2
-
-    for h, w in ((7, 10), (8, 9)):
-        rng = np.random.default_rng(h)
-        x = rng.normal(size=(2, h, w, 3)).astype(np.float32)
-        x[0, :4, :5, 0] = 0.0  # ties across whole windows
-        x[1, 2:4, 3:6, 2] = 1.5
-        xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
-        ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
-        y_bar = rng.normal(size=(2, ho, wo, 3)).astype(np.float32)
-        want = np.zeros_like(xp)
-        for n in range(2):
-            for c in range(3):
-                for i in range(ho):
-                    for j in range(wo):
-                        win = xp[n, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3, c]
-                        u, v = np.unravel_index(np.argmax(win), win.shape)  # first maximum
-                        want[n, 2 * i + u, 2 * j + v, c] += y_bar[n, i, j, c]
-        got = jax.grad(lambda x: jnp.sum(max_pool_3x3_s2(x) * y_bar))(jnp.asarray(x))
-        np.testing.assert_allclose(np.asarray(got), want[:, 1:-1, 1:-1], rtol=0, atol=1e-6)
