@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+# KITTI's camera height above the road, h_R in metres (DNet's DGC; the synthetic rig's too).
+KITTI_CAMERA_HEIGHT = 1.65
+
 # (3, 3) f_x/W, f_y/H, c_x/W, c_y/H averaged over KITTI by Monodepth2.
 MONODEPTH2_K_NORMALISED = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]])
 

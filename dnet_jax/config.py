@@ -16,6 +16,9 @@ from typing import Any
 
 from dnet_jax.cli import help_text
 from dnet_jax.data.splits import resolve_splits_dir
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
+from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
+from dnet_jax.image_size import size_error
 
 DEFAULT_DATA_ROOT = Path(
     os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic")
@@ -139,7 +142,9 @@ class Config:
         "resolution (default: DNet's per-scale loss weighted v_s=1/2^s)",
     )
     dgc_loss_weight: float = _f(0.0, "new: weight of the DGC metric-scale loss (0 = off)")
-    cam_height: float = _f(1.65, "new: real camera height h_R in metres, for the DGC loss")
+    cam_height: float = _f(
+        KITTI_CAMERA_HEIGHT, "new: real camera height h_R in metres, for the DGC loss"
+    )
     dgc_loss_s_max_deg: float = _f(
         5.0,
         "new: ground-normal angle S_max (degrees) of the DGC loss's soft "
@@ -151,7 +156,7 @@ class Config:
         "map (not only its ground pixels)",
     )
     dgc_loss_min_ground_ratio: float = _f(
-        0.0103,
+        DEFAULT_MIN_GROUND_RATIO,
         "new: a frame enters the DGC loss only when its soft ground ratio reaches this "
         "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
         "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)",
@@ -306,12 +311,8 @@ class Config:
                 f"{self.dataset} (leave out --preset)"
             )
         for name in ("height", "width"):
-            v = getattr(self, name)
-            if v <= 0 or v % 32:
-                lo, hi = max(32, v // 32 * 32), (v // 32 + 1) * 32
-                raise ConfigError(
-                    f"--{name} {v} is not a positive multiple of 32 (nearest: {lo} or {hi})"
-                )
+            if msg := size_error(f"--{name}", getattr(self, name)):
+                raise ConfigError(msg)
         if not self.frame_ids or self.frame_ids[0] != 0:
             raise ConfigError(
                 f"--frame_ids {' '.join(map(str, self.frame_ids))} must start with 0 "

@@ -7,13 +7,12 @@ For ground truth ``D*`` and prediction ``D`` over the ``n`` valid pixels of one 
   a_k      = mean(max(D*/D, D/D*) < 1.25^k),   k = 1, 2, 3
 
 averaged over frames; gt scaling ``r = median(D*) / median(D)``, the scaled ``D`` clipped to
-``[MIN_DEPTH, MAX_DEPTH]``; crop ``GARG_CROP_FRACTIONS`` of (H, H, W, W). Numpy on the host;
-``masked_errors`` is the jittable ``jax.numpy`` form with a mask. Protocol: docs/evaluation.md.
+``[MIN_DEPTH, MAX_DEPTH]``; crop ``GARG_CROP_FRACTIONS`` of (H, H, W, W). Numpy on the host.
+Protocol: docs/evaluation.md.
 """
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -110,41 +109,6 @@ def median_scale(gt, pred) -> float:
 def clip_depth(pred, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH) -> np.ndarray:
     """Clip the (already scaled) prediction to ``[min_depth, max_depth]``."""
     return np.clip(np.asarray(pred), min_depth, max_depth)
-
-
-def masked_errors(gt, pred, mask):
-    """``jax.numpy`` form of ``compute_errors`` over the pixels where ``mask`` is True.
-
-    Args:
-      gt, pred: (..., H, W[, 1]) arrays; ``pred`` must be positive where ``mask`` is set.
-      mask: boolean array of the same shape.
-    Returns:
-      (7,) float32 array over all masked pixels pooled (for one frame pass one frame).
-      With no masked pixel the result is NaN (callers check the mask count).
-    """
-    mask = jnp.asarray(mask, bool)
-    m = mask.astype(jnp.float32)
-    n = jnp.sum(m)
-    safe_gt = jnp.where(mask, gt, 1.0)
-    safe_pred = jnp.where(mask, pred, 1.0)
-
-    def mean(x):
-        return jnp.sum(jnp.where(mask, x, 0.0)) / n
-
-    ratio = jnp.maximum(safe_gt / safe_pred, safe_pred / safe_gt)
-    diff = safe_gt - safe_pred
-    log_diff = jnp.log(safe_gt) - jnp.log(safe_pred)
-    return jnp.stack(
-        [
-            mean(jnp.abs(diff) / safe_gt),
-            mean(diff**2 / safe_gt),
-            jnp.sqrt(mean(diff**2)),
-            jnp.sqrt(mean(log_diff**2)),
-            mean((ratio < 1.25).astype(jnp.float32)),
-            mean((ratio < 1.25**2).astype(jnp.float32)),
-            mean((ratio < 1.25**3).astype(jnp.float32)),
-        ]
-    )
 
 
 def metrics_dict(values) -> dict[str, float]:

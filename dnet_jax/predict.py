@@ -12,6 +12,8 @@ import sys
 
 from dnet_jax.cli import run_or_exit_2
 from dnet_jax.inference.files import PredictError, predict_path
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
+from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
 
 FLAGS = [  # (flag, default, help); a bool default is a store_true switch, a tuple its choices
     ("--image_path", None, "image file, folder of images, or video file"),
@@ -25,7 +27,7 @@ FLAGS = [  # (flag, default, help); a bool default is a store_true switch, a tup
     ("--height", 0, "network input height (default: the weights')"),
     ("--width", 0, "network input width (default: the weights')"),
     ("--num_layers", 18, "ResNet depth of the random network without --load_weights_folder"),
-    ("--cam_height", 1.65, "camera height h_R in metres"),
+    ("--cam_height", KITTI_CAMERA_HEIGHT, "camera height h_R in metres"),
     (
         "--dgc_method",
         ("paper", "robust"),
@@ -36,7 +38,7 @@ FLAGS = [  # (flag, default, help); a bool default is a store_true switch, a tup
     ("--s_max_deg", 5.0, "the paper method's S_max"),
     (
         "--dgc_min_ground_ratio",
-        0.0103,
+        DEFAULT_MIN_GROUND_RATIO,
         "frames with fewer ground points (fraction of the image) have no DGC scale",
     ),
     (

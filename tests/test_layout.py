@@ -1,5 +1,5 @@
 """The package's layout rules: no module over 600 lines; ``main()`` only in the top-level command
-modules, each at most 150 lines; ``tests/`` mirrors the package's subpackages."""
+modules, each at most 150 lines; ``tests/`` mirrors the package's subpackages, both ways."""
 
 from __future__ import annotations
 
@@ -37,3 +37,4 @@ def test_tests_mirror_the_subpackages():
         p.name for p in (REPO / "tests").iterdir() if p.is_dir() and p.name != "__pycache__"
     }
     assert test_dirs - {"experiments"} <= subpackages, test_dirs - subpackages
+    assert subpackages <= test_dirs, f"subpackages without a test folder: {subpackages - test_dirs}"

@@ -41,19 +41,6 @@ def test_metrics_perfect_prediction():
     np.testing.assert_allclose(metrics.compute_errors(gt, gt), [0, 0, 0, 0, 1, 1, 1], atol=1e-15)
 
 
-def test_masked_jnp_errors_match_numpy():
-    rng = np.random.default_rng(3)
-    gt = rng.uniform(1.0, 80.0, (1, 12, 20, 1)).astype(np.float32)
-    pred = (gt * rng.lognormal(0.0, 0.3, gt.shape)).astype(np.float32)
-    mask = rng.uniform(size=gt.shape) < 0.6
-    got = np.asarray(metrics.masked_errors(gt, pred, mask))
-    np.testing.assert_allclose(
-        got,
-        _reference_errors(gt[mask].astype(np.float64), pred[mask].astype(np.float64)),
-        rtol=2e-5,
-    )
-
-
 def test_garg_crop_indices_at_kitti_size():
     h, w = 375, 1242
     expected = (int(0.40810811 * h), int(0.99189189 * h), int(0.03594771 * w), int(0.96405229 * w))

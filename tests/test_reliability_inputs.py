@@ -1185,10 +1185,19 @@ def test_bad_input(case: Case, world: World, capsys, tmp_path):
     RESULTS.append(record)
 
 
-def test_write_the_record(tmp_path_factory):
-    """The table's outcomes as JSON (for the README's Reliability section); runs last."""
-    if not RESULTS:
-        pytest.skip("no row ran")
+def test_the_record_holds_every_row_that_ran_with_one_line_each(request, tmp_path_factory):
+    """The table's outcomes as JSON (for the README's Reliability section); runs last. Every
+    collected row must have left its record (a row that failed did not), each a single non-empty
+    line without a traceback, an ``error`` row's an ``error:`` line or an exception's name."""
+    ran = [i for i in request.session.items if i.originalname == "test_bad_input"]
+    if not ran:
+        pytest.skip("no row was collected")
+    assert len(RESULTS) == len(ran), f"{len(ran) - len(RESULTS)} rows left no record (failed)"
+    for r in RESULTS:
+        msg = r["message"].strip()
+        assert msg and "\n" not in msg and "Traceback" not in msg, r
+        if r["expect"] == "error":
+            assert ERROR_LINE.match(msg) or msg.startswith(("ValueError:", "FileNotFoundError:")), r
     out = tmp_path_factory.getbasetemp() / "bad_inputs_record.json"
     out.write_text(json.dumps(RESULTS, indent=1))
     print(f"\n{len(RESULTS)} bad-input rows -> {out}")

@@ -19,6 +19,7 @@ from dnet_jax.camera import intrinsics
 from dnet_jax.inference import video
 from dnet_jax.inference.files import iter_frames
 from dnet_jax.inference.predictor import make_predictor
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 VIDEO_HW = (375, 1242)
 
@@ -80,7 +81,9 @@ def predict_throughput(height: int, width: int, batch: int, frames: int, repeats
     depth = jax.block_until_ready(net(x)[1])
     t_enc = timed(lambda: enc(v, x), repeats)["median_ms"]
     t_net = timed(lambda: net(x), repeats)["median_ms"]
-    t_dgc = timed(lambda: dgc.dgc_scale(depth, K, 1.65, method="robust"), repeats)["median_ms"]
+    t_dgc = timed(lambda: dgc.dgc_scale(depth, K, KITTI_CAMERA_HEIGHT, method="robust"), repeats)[
+        "median_ms"
+    ]
     return {
         "input": f"{len(items)} frames of {VIDEO_HW[0]}x{VIDEO_HW[1]} mp4",
         "network": f"{height}x{width}, batch {batch}",

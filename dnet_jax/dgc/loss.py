@@ -30,6 +30,7 @@ from dnet_jax.dgc.validity import (
     check_method,
     squeeze_depth,
 )
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 KINDS = ("log_l1", "rel_l2")
 
@@ -129,7 +130,7 @@ def _robust_loss_batch(depth, K3, h_real, min_ratio, kind, scale_only, max_tilt_
 def dgc_scale_loss(
     depth,
     K,
-    h_real=1.65,
+    h_real=KITTI_CAMERA_HEIGHT,
     *,
     s_max_deg: float = 5.0,
     temperature: float = 1e-3,

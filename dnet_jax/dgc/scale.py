@@ -46,6 +46,7 @@ from dnet_jax.dgc.validity import (
     squeeze_depth,
 )
 from dnet_jax.layers import reflect_pad1
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 
 class DGCResult(NamedTuple):
@@ -259,7 +260,7 @@ def _dgc_robust_batch(depth, K3, h_real, min_ratio, max_tilt_deg, return_normals
 def dgc_scale(
     depth,
     K,
-    cam_height=1.65,
+    cam_height=KITTI_CAMERA_HEIGHT,
     *,
     s_max_deg: float = 5.0,
     min_ground_ratio: float = DEFAULT_MIN_GROUND_RATIO,

@@ -11,6 +11,8 @@ from typing import Any, Callable, ClassVar
 from dnet_jax.cli import parser_from_dataclass, run_or_exit_2
 from dnet_jax.models import PRECISIONS
 from dnet_jax.ops import conv
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
+from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
 
 STEREO_SCALE_FACTOR = 5.4  # KITTI baseline 0.54 m over the nominal 0.1 of stereo training
 SYNTHETIC_SPLITS = ("synthetic", "synthetic_jam")  # the synthetic set's test drives; its jam drive
@@ -46,7 +48,7 @@ class SplitConfig:
     batch_size: int = 16
     min_depth: float = 0.1
     max_depth: float = 100.0
-    cam_height: float = 1.65
+    cam_height: float = KITTI_CAMERA_HEIGHT
     dgc_intrinsics: str = "average"
     s_max_deg: float = 5.0
     dgc_min_ground_ratio: float = 0.0
@@ -160,7 +162,7 @@ class PoseEvalConfig(SplitConfig):
     """``python -m dnet_jax.evaluate_pose``'s flags (Monodepth2 ``evaluate_pose.py`` names)."""
 
     batch_size: int = 8
-    dgc_min_ground_ratio: float = 0.0103
+    dgc_min_ground_ratio: float = DEFAULT_MIN_GROUND_RATIO
     dgc: bool = False
     no_metric_scale: bool = False
     track_length: int = TRACK_LENGTH

@@ -29,6 +29,8 @@ from dnet_jax.evaluation.network import input_size, load_weights, predict_dispar
 from dnet_jax.evaluation.results import print_results, write_results
 from dnet_jax.evaluation.scaling import dgc_pass, drive_medians, fill_invalid, ratio_stats
 from dnet_jax.evaluation.split import EvalSplit
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
+from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
 
 CROP_SPLITS = ("eigen", *SYNTHETIC_SPLITS)  # scored with the Eigen protocol (range + Garg crop)
 
@@ -71,7 +73,7 @@ def _dgc_summary(dgc_scale, dgc_valid, ground_ratio, gt_ratios, fallback) -> dic
         "scale_stats": ratio_stats(dgc_scale[dgc_valid]),
         "ground_ratio_median": float(np.nanmedian(ground_ratio)),
         "ground_ratio_min": float(np.nanmin(ground_ratio)),
-        "frames_over_1.03pct": int(np.sum(ground_ratio > 0.0103)),
+        "frames_over_1.03pct": int(np.sum(ground_ratio > DEFAULT_MIN_GROUND_RATIO)),
         "median_abs_rel_scale_error_vs_gt": float(np.nanmedian(rel))
         if np.isfinite(rel).any()
         else float("nan"),
@@ -87,7 +89,7 @@ def evaluate_predictions(
     pred_depth_scale_factor: float = 1.0,
     object_masks=None,
     intrinsics=None,
-    cam_height: float = 1.65,
+    cam_height: float = KITTI_CAMERA_HEIGHT,
     report_dgc: bool | None = None,
     s_max_deg: float = 5.0,
     dgc_min_ground_ratio: float = 0.0,

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dnet_jax.inference.predictor import Predictor, check_size
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
 
@@ -129,7 +130,7 @@ class ExportedPredictor:
             raise ValueError(f"cam_height must be positive metres, got {cam_height}")
         return images, np.ascontiguousarray(K), np.ascontiguousarray(h)
 
-    def __call__(self, images, K=None, cam_height=1.65):
+    def __call__(self, images, K=None, cam_height=KITTI_CAMERA_HEIGHT):
         return self.exported.call(*self._check(images, K, cam_height))
 
 

@@ -27,18 +27,14 @@ from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models import PRECISIONS, DepthNet, cast_params, depth_forward
 from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
+from dnet_jax.image_size import size_error
 
 
 def check_size(height: int, width: int) -> None:
     """Raise ValueError naming the nearest valid sizes when H or W is not a multiple of 32."""
-    bad = [(n, v) for n, v in (("height", height), ("width", width)) if v % 32 or v <= 0]
-    if bad:
-
-        def near(v):
-            lo = max(32, v // 32 * 32)
-            return f"{lo} or {lo + 32}" if lo < v else f"{lo}"
-
-        msg = "; ".join(f"{n} {v} is not a multiple of 32 (nearest: {near(v)})" for n, v in bad)
+    msg = "; ".join(m for n, v in (("height", height), ("width", width)) if (m := size_error(n, v)))
+    if msg:
         raise ValueError(f"image size {height}x{width}: {msg}")
 
 
@@ -99,12 +95,10 @@ class Predictor:
         if metric_scale is not None and not (np.isfinite(metric_scale) and metric_scale > 0):
             raise ValueError(f"metric_scale must be a positive number, got {metric_scale}")
         self.metric_scale = metric_scale  # learned in training (--dgc_loss_target scale) or None
-        self.traces = 0  # number of times the functions were traced (for the no-recompile check)
         self._relative = jax.jit(self._relative_impl)
         self._metric = jax.jit(self._metric_impl)
 
     def _relative_impl(self, variables, images):
-        self.traces += 1
         with conv.backend(self.conv_backend):
             disps, _ = depth_forward(self.net, variables, images, self.dtype)
         disp = disps[0]
@@ -124,7 +118,7 @@ class Predictor:
         metric = dgc.apply_scale(depth, res.scale)
         return disp, depth, metric, res
 
-    def __call__(self, images, K=None, cam_height: float = 1.65) -> dict[str, Any]:
+    def __call__(self, images, K=None, cam_height: float = KITTI_CAMERA_HEIGHT) -> dict[str, Any]:
         x = to_float_images(images)
         check_size(x.shape[1], x.shape[2])
         if K is None:

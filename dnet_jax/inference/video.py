@@ -24,6 +24,7 @@ from dnet_jax import dgc
 from dnet_jax.dgc import scale_filter
 from dnet_jax.data.pipeline import pad_batch, resize_pyramid
 from dnet_jax.training.run_log import colormap_disparity
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 CSV_FIELDS = (
     "frame",
@@ -120,7 +121,7 @@ def predict_sequence(
     width: int,
     batch_size: int = 8,
     resize_filter: str = "lanczos",
-    cam_height: float = 1.65,
+    cam_height: float = KITTI_CAMERA_HEIGHT,
     dgc_method: str = "paper",
     s_max_deg: float = 5.0,
     min_ground_ratio: float = dgc.DEFAULT_MIN_GROUND_RATIO,

@@ -26,7 +26,6 @@ __all__ = [
     "PoseCNN",
     "PoseNet",
     "num_pose_frames",
-    "DepthNet",
     "depth_forward",
     "random_depth_variables",
     "random_variables",

@@ -129,12 +129,15 @@ def _run(cfg: Config) -> dict:
     tx = make_optimizer(cfg, steps_per_epoch)
     mesh = make_mesh()
     variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed), imagenet)
-    state = replicate(create_state(variables, tx, cfg.seed), mesh)
+    state = create_state(variables, tx, cfg.seed)
+    base_key = np.asarray(state.key)  # per-step keys: fold_in(base_key, step)
+    state = replicate(state, mesh)
     ckpt = Checkpointer(log_path / "models", keep=cfg.keep_checkpoints)
     restored = ckpt.restore_latest(abstract_like(state))
     start = 0
     if restored is not None:
         state, meta, start = restored
+        base_key = np.asarray(state.key)  # the key the run started with
         state = replicate(state, mesh)  # restored as host numpy on every process
         print(f"resuming from step {start} ({ckpt.directory})")
     elif primary:
@@ -189,7 +192,7 @@ def _run(cfg: Config) -> dict:
             for batch in loader:
                 if step >= total_steps:
                     break
-                key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
+                key = jax.random.fold_in(base_key, step)
                 gb = shard_batch(batch, mesh)
                 state, m = step_fn(state, gb, key)
                 step += 1

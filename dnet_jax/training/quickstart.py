@@ -31,6 +31,7 @@ from dnet_jax.evaluation import depth as ev
 from dnet_jax.evaluation.config import EvalConfig
 from dnet_jax.inference.predictor import make_predictor
 from dnet_jax.training.run_log import colormap_disparity
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 
 def _evaluate(cfg: Config, out: Path, scaling: str, weights: Path | None, ext: Path | None):
@@ -85,7 +86,9 @@ def _test_frames(cfg: Config) -> list[tuple[np.ndarray, float, str]]:
         bgr = cv2.imread(str(path))
         if bgr is None:
             raise FileNotFoundError(f"cannot read the test frame {path}")
-        frames.append((bgr[..., ::-1], float(heights.get(folder, 1.65)), f"{folder} {frame}"))
+        frames.append(
+            (bgr[..., ::-1], float(heights.get(folder, KITTI_CAMERA_HEIGHT)), f"{folder} {frame}")
+        )
     return frames
 
 

@@ -48,10 +48,10 @@ def test_matches_direct_forward_and_uint8_equals_float(predictor, variables):
 def test_second_call_does_not_recompile(predictor):
     img = np.zeros((2, H, W, 3), np.float32)
     predictor(img)
-    n = predictor.traces
+    compiled = predictor._relative._cache_size(), predictor._metric._cache_size()
     predictor(img + 0.5)
     predictor(img + 0.25)
-    assert predictor.traces == n
+    assert (predictor._relative._cache_size(), predictor._metric._cache_size()) == compiled
 
 
 def test_metric_depth_is_scale_times_relative(predictor):
@@ -71,8 +71,8 @@ def test_metric_depth_is_scale_times_relative(predictor):
 @pytest.mark.parametrize(
     "shape,needle",
     [
-        ((100, 300, 3), "height 100 is not a multiple of 32 (nearest: 96 or 128)"),
-        ((64, 300, 3), "width 300 is not a multiple of 32 (nearest: 288 or 320)"),
+        ((100, 300, 3), "height 100 is not a positive multiple of 32 (nearest: 96 or 128)"),
+        ((64, 300, 3), "width 300 is not a positive multiple of 32 (nearest: 288 or 320)"),
     ],
 )
 def test_size_not_multiple_of_32_is_a_clear_error(predictor, shape, needle):

@@ -18,6 +18,7 @@ import numpy as np
 
 from dnet_jax.data.synthetic.drive import Drive, date_name, drive_folder, render_drive
 from dnet_jax.data.synthetic.rig import date_calib, write_date_calib
+from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 VERSION = 2
 MARKER = "synthetic_dataset.json"
@@ -29,7 +30,7 @@ DEFAULTS = dict(
     height=188,
     width=620,
     seed=0,
-    camera_height=1.65,
+    camera_height=KITTI_CAMERA_HEIGHT,
     png=False,
     test_drives=8,
 )
