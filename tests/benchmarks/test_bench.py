@@ -24,6 +24,8 @@ from dnet_jax.benchmarks.peer import peer_ratios
 from dnet_jax.benchmarks.suite import plan
 from dnet_jax.benchmarks.xla_analysis import flops_of, hlo_census, memory_of
 
+pytestmark = pytest.mark.slow  # runs the benchmark suite at CI sizes in child processes
+
 HLO = """HloModule m
 
 %fused_computation (p: f32[2,2]) -> f32[4,2] {

@@ -12,6 +12,8 @@ import pytest
 
 from _train_helpers import REPO, env_with_cache
 
+pytestmark = pytest.mark.slow  # runs the GPU check's dry run (benchmarks in a child)
+
 SCRIPT = REPO / "experiments" / "gpu_check.sh"
 FILES = {"gpu_check.log", "nvidia-smi.txt", "bench_infer.json", "bench_train.json", "summary.json"}
 

@@ -12,6 +12,8 @@ from dnet_jax.camera import intrinsics
 from dnet_jax.models import DepthNet
 from dnet_jax.weights.store import save_weights
 
+pytestmark = pytest.mark.slow  # compiles and serialises exported programs
+
 H, W = 64, 192
 
 

@@ -23,6 +23,8 @@ from dnet_jax.models.pose import POSE_MODEL_TYPES
 from dnet_jax.models.networks import Networks
 from dnet_jax.training.step import loss_config, objective
 
+pytestmark = pytest.mark.slow  # compiles the objective with each pose network
+
 B, H, W = 2, 32, 96
 SCALES = (0, 1, 2, 3)
 FRAMES = (0, -1, 1, "s")

@@ -19,6 +19,8 @@ from dnet_jax.models.networks import Networks
 from dnet_jax.training.state import create_state, make_optimizer
 from dnet_jax.training.step import compile_train_step, make_mesh, replicate, shard_batch
 
+pytestmark = pytest.mark.slow  # compiles bf16 and f32 train steps
+
 H, W, B, STEPS = 64, 192, 2, 3
 REL_TOL = 0.02
 

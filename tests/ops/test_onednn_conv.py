@@ -183,6 +183,7 @@ def test_bf16_without_a_bf16_kernel_stays_on_xla(onednn_ready, monkeypatch):
     assert "dnet_onednn_conv_forward" in hlo32.as_text()
 
 
+@pytest.mark.slow  # traces the whole train step
 def test_traced_under_onednn_the_step_has_no_xla_convolution(onednn_ready):
     x = jnp.ones((1, 16, 16, 4))
     w = jnp.ones((3, 3, 4, 8))
@@ -209,6 +210,7 @@ def test_reference_fixture_disparities_through_onednn(onednn_ready, fixtures_dir
         assert np.abs(np.asarray(disps[s][0, ..., 0]) - expected[f"disp_{s}"]).max() <= 1e-4
 
 
+@pytest.mark.slow  # compiles the networks' gradients twice
 def test_network_gradients_equal_xla_ones(onednn_ready):
     """Depth and pose nets at 64x192: every parameter's gradient under oneDNN against XLA's
     convolutions (themselves checked against the reference's gradients elsewhere). BatchNorm in
@@ -257,6 +259,7 @@ def test_train_with_unavailable_onednn_is_one_line(monkeypatch, tmp_path, capsys
     assert conv.get_backend() == "xla"
 
 
+@pytest.mark.slow  # trains in child processes
 def test_train_cli_runs_on_onednn_and_matches_xla(onednn_ready, tmp_path):
     """``python -m dnet_jax.train --conv_backend onednn``: two steps of the full monocular model
     on the synthetic set, against the same two steps with XLA's convolutions. The last loss is

@@ -31,6 +31,8 @@ from dnet_jax.training.step import (
     shard_batch,
 )
 
+pytestmark = pytest.mark.slow  # compiles train steps with the metric-scale loss
+
 H, W, B = 64, 192, 2
 MIN_D, MAX_D = 0.1, 100.0
 

@@ -16,6 +16,8 @@ from _train_helpers import env_with_cache, run_module
 from dnet_jax.config import PRESETS, Config, ConfigError
 from dnet_jax.data import synthetic
 
+pytestmark = pytest.mark.slow  # trains the quickstart in a child process
+
 NATIVE = (96, 320)
 
 

@@ -62,6 +62,7 @@ def uninterrupted(data_root, env, tmp_path_factory):
     return log_dir / "a"
 
 
+@pytest.mark.slow  # trains in a child process
 def test_end_to_end_writes_checkpoint_and_events(uninterrupted):
     run = uninterrupted
     assert sorted(p.name for p in (run / "models").iterdir() if p.name.isdigit()) == ["2", "4"]
@@ -82,6 +83,7 @@ def test_end_to_end_writes_checkpoint_and_events(uninterrupted):
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves(run / "weights"))
 
 
+@pytest.mark.slow  # trains, kills and resumes child processes
 def test_sigkill_then_rerun_resumes_and_matches(uninterrupted, data_root, env, tmp_path):
     """SIGKILL after the step-2 checkpoint; the rerun resumes and ends equal to the uninterrupted run."""
     args = train_args(data_root, tmp_path, "b", 4)

@@ -59,6 +59,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # two devices in a child process
 def test_two_devices_equal_one_device(tmp_path):
     """One step on 2 CPU devices == the same global batch on 1 device.
 
@@ -176,6 +177,7 @@ def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup
         assert float(m["loss"]) == pytest.approx(expected, rel=1e-5), at
 
 
+@pytest.mark.slow  # compiles a second train step
 def test_pose_warmup_freezes_depth_then_releases_it():
     """--pose_warmup_steps 1: step 0 moves only the pose net (depth params and BN stats bit-equal),
     step 1 moves the depth net too, by a fresh Adam's first update: m̂ = g, v̂ = g², so
