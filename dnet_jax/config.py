@@ -66,7 +66,7 @@ class Config:
     preset: str = _f(
         "",
         "quickstart: a short monocular run on the synthetic set, then its scores and images "
-        "(dnet_jax.training.quickstart); flags given with it override its values",
+        "(dnet_jax.quickstart); flags given with it override its values",
         choices=["", *PRESETS],
     )
     log_dir: str = _f(str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>")

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from dnet_jax.cli import run_or_exit_2
-from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.inference.exported import export_predictor
 from dnet_jax.inference.predictor import make_predictor
 

@@ -34,7 +34,7 @@ def _train(argv) -> None:
     summary = run(cfg)
     if cfg.preset == "quickstart":
         # evaluation and matplotlib: imported only for this preset
-        from dnet_jax.training import quickstart
+        from dnet_jax import quickstart
 
         summary["quickstart"] = quickstart.report(cfg)
     print(json.dumps(summary))

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from dnet_jax import dgc
-    from dnet_jax.training.checkpoint import load_weights_checked
+    from dnet_jax.weights.checked import load_weights_checked
     from dnet_jax.config import Config
     from dnet_jax.data import splits
     from dnet_jax.inference.predictor import make_predictor

@@ -12,9 +12,17 @@ from dnet_jax.evaluation.config import EvalError
 from dnet_jax.evaluation.disparity import batch_post_process_disparity
 from dnet_jax.evaluation.scaling import dgc_batch
 from dnet_jax.geometry import disp_to_depth, transformation_from_parameters
-from dnet_jax.inference.predictor import Predictor, check_size
-from dnet_jax.models import DepthNet, PoseNet, depth_forward
-from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.image_size import check_size
+from dnet_jax.models import (
+    PRECISIONS,
+    DepthNet,
+    PoseNet,
+    cast_params,
+    depth_forward,
+    relative_depth,
+)
+from dnet_jax.ops import conv
+from dnet_jax.weights.checked import load_weights_checked
 
 
 def load_weights(folder: str, num_layers: int = 0, decoder: str = "") -> dict:
@@ -66,16 +74,15 @@ def predict_disparities(
 
     One jitted forward per batch (padded to ``batch_size``); with ``post_process`` the flipped
     batch runs alongside and Monodepth's flip averaging combines them. ``precision`` and
-    ``conv_backend`` as for :class:`Predictor`.
+    ``conv_backend`` as for :class:`dnet_jax.inference.Predictor`.
     """
-    predictor = Predictor(
-        weights["depth"],
-        num_layers=num_layers,
-        dcp=dcp,
-        min_depth=min_depth,
-        max_depth=max_depth,
-        precision=precision,
-        conv_backend=conv_backend,
+    reason = conv.backend_error(conv_backend)
+    if reason is not None:
+        raise EvalError(reason)
+    net, dtype = DepthNet(num_layers, dcp), PRECISIONS[precision]
+    variables = cast_params(jax.tree_util.tree_map(jnp.asarray, weights["depth"]), dtype)
+    forward = jax.jit(
+        lambda v, x: relative_depth(net, v, x, dtype, min_depth, max_depth, conv_backend)[1]
     )
     out = []
     n = len(dataset)
@@ -89,7 +96,7 @@ def predict_disparities(
             (imgs,) = pad_batch(batch_size, imgs)
         if post_process:
             imgs = np.concatenate([imgs, imgs[:, :, ::-1]])
-        depth = np.asarray(predictor(imgs)["depth"])[..., 0]
+        depth = np.asarray(forward(variables, jnp.asarray(imgs)))[..., 0]
         disp = 1.0 / depth
         if post_process:
             half = disp.shape[0] // 2

@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dnet_jax.inference.predictor import Predictor, check_size
+from dnet_jax.image_size import check_size
+from dnet_jax.inference.predictor import Predictor
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")

@@ -17,11 +17,12 @@ from dnet_jax.camera import intrinsics
 from dnet_jax.data.intrinsics_file import parse_intrinsics
 from dnet_jax.data.kitti import read_image
 from dnet_jax.data.pipeline import BadSampleError
-from dnet_jax.inference.predictor import check_size, make_predictor
+from dnet_jax.image_size import check_size
+from dnet_jax.inference.predictor import make_predictor
 from dnet_jax.inference.video import SequenceError, predict_sequence
 from dnet_jax.models import DepthNet
 from dnet_jax.ops import conv
-from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.weights.checked import load_weights_checked
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv"}

@@ -23,19 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dnet_jax import dgc
-from dnet_jax.geometry import disp_to_depth
-from dnet_jax.models import PRECISIONS, DepthNet, cast_params, depth_forward
+from dnet_jax.models import PRECISIONS, DepthNet, cast_params, relative_depth
 from dnet_jax.ops import conv
-from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
-from dnet_jax.image_size import size_error
-
-
-def check_size(height: int, width: int) -> None:
-    """Raise ValueError naming the nearest valid sizes when H or W is not a multiple of 32."""
-    msg = "; ".join(m for n, v in (("height", height), ("width", width)) if (m := size_error(n, v)))
-    if msg:
-        raise ValueError(f"image size {height}x{width}: {msg}")
+from dnet_jax.image_size import check_size
 
 
 def to_float_images(images) -> np.ndarray:
@@ -99,10 +91,10 @@ class Predictor:
         self._metric = jax.jit(self._metric_impl)
 
     def _relative_impl(self, variables, images):
-        with conv.backend(self.conv_backend):
-            disps, _ = depth_forward(self.net, variables, images, self.dtype)
-        disp = disps[0]
-        return disp, disp_to_depth(disp, self.min_depth, self.max_depth)[1]
+        return relative_depth(
+            self.net, variables, images, self.dtype, self.min_depth, self.max_depth,
+            self.conv_backend,
+        )  # fmt: skip
 
     def _metric_impl(self, variables, images, K, cam_height):
         disp, depth = self._relative_impl(variables, images)

@@ -13,9 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models.depth_decoder import DepthDecoder
 from dnet_jax.models.pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
 from dnet_jax.models.resnet import ResnetEncoder, num_ch_enc
+from dnet_jax.ops import conv
 
 __all__ = [
     "DepthNet",
@@ -27,6 +29,7 @@ __all__ = [
     "PoseNet",
     "num_pose_frames",
     "depth_forward",
+    "relative_depth",
     "random_depth_variables",
     "random_variables",
     "PRECISIONS",
@@ -70,6 +73,23 @@ def depth_forward(net: DepthNet, variables: dict, image, dtype=jnp.float32):
     variables, image = cast_params(variables, dtype), image.astype(dtype)
     disps, features = net.apply(variables, image, train=False)
     return tuple(d.astype(jnp.float32) for d in disps), features
+
+
+def relative_depth(
+    net: DepthNet,
+    variables: dict,
+    image,
+    dtype=jnp.float32,
+    min_depth: float = 0.1,
+    max_depth: float = 100.0,
+    conv_backend: str = "xla",
+):
+    """disp_0 and D_rel = 1 / (1/max + (1/min − 1/max)·disp_0) of :func:`depth_forward`, its
+    convolutions traced with ``conv_backend``; image (B, H, W, 3) → two (B, H, W, 1) float32.
+    What the inference and evaluation paths both run."""
+    with conv.backend(conv_backend):
+        disps, _ = depth_forward(net, variables, image, dtype)
+    return disps[0], disp_to_depth(disps[0], min_depth, max_depth)[1]
 
 
 def random_variables(module: nn.Module, example, rng: np.random.Generator) -> dict:

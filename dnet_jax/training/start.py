@@ -12,7 +12,7 @@ import numpy as np
 from dnet_jax.config import Config
 from dnet_jax.data import kitti, splits, synthetic
 from dnet_jax.models.networks import Networks
-from dnet_jax.training.checkpoint import load_weights_checked
+from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.weights import from_torch, torch_pickle
 
 
