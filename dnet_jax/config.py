@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from dnet_jax.cli import help_text
-from dnet_jax.data.splits import resolve_splits_dir
+from dnet_jax.data.split_files import resolve_splits_dir
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
 from dnet_jax.image_size import size_error

@@ -1,7 +1,7 @@
 """Export ground-truth depth for a test split to ``gt_depths.npz`` (as Monodepth2 does).
 
 ``python -m dnet_jax.export_gt --data_path DATA --split eigen|eigen_benchmark|synthetic
-[--splits_dir DIR] [--output FILE]``: :func:`dnet_jax.data.export_gt.export`, whose module
+[--splits_dir DIR] [--output FILE]``: :func:`dnet_jax.data.gt_depths.export`, whose module
 documents the sources of each split and the file's keys.
 """
 
@@ -12,7 +12,7 @@ import sys
 from typing import Sequence
 
 from dnet_jax.cli import run_or_exit_2
-from dnet_jax.data.export_gt import export
+from dnet_jax.data.gt_depths import export
 
 
 def main(argv: Sequence[str] | None = None) -> int:

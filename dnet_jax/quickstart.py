@@ -25,7 +25,7 @@ import numpy as np
 from dnet_jax import dgc
 from dnet_jax.camera import intrinsics
 from dnet_jax.config import Config
-from dnet_jax.data import splits, synthetic
+from dnet_jax.data import split_files, synthetic
 from dnet_jax.data.pipeline import resize_pyramid
 from dnet_jax.evaluation import depth as ev
 from dnet_jax.evaluation.config import EvalConfig
@@ -55,7 +55,7 @@ def _evaluate(cfg: Config, out: Path, scaling: str, weights: Path | None, ext: P
 
 def scores(cfg: Config, weights: Path, out: Path) -> dict:
     """abs_rel of ``weights`` (median- and DGC-scaled) and of a constant depth (median-scaled)."""
-    lines = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")
+    lines = split_files.read_split(cfg.resolved_splits_dir, "synthetic", "test")
     n = len(lines)
     median = _evaluate(cfg, out / "eval_median", "gt", weights, None)
     dgc = _evaluate(cfg, out / "eval_dgc", "dgc", weights, None)
@@ -80,7 +80,7 @@ def _test_frames(cfg: Config) -> list[tuple[np.ndarray, float, str]]:
     ext = ".png" if marker.get("png") else ".jpg"
     heights = {d["folder"]: d["camera_height"] for d in marker.get("drives_info", [])}
     frames = []
-    for line in splits.read_split(cfg.resolved_splits_dir, "synthetic", "test"):
+    for line in split_files.read_split(cfg.resolved_splits_dir, "synthetic", "test"):
         folder, frame, _ = line.split()
         path = root / folder / "image_02" / "data" / f"{int(frame):010d}{ext}"
         bgr = cv2.imread(str(path))

@@ -2,7 +2,7 @@
 
 ``python -m dnet_jax.splits --download DIR`` fetches Monodepth2's split files into ``DIR/<split>/``
 and checks each against its sha256 pin; ``--verify DIR`` checks a local folder
-(:mod:`dnet_jax.data.splits`).
+(:mod:`dnet_jax.data.split_files`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Sequence
 
 from dnet_jax.cli import run_or_exit_2
-from dnet_jax.data.splits import BASE_URL, SHA256, SPLITS, download, verify
+from dnet_jax.data.split_files import BASE_URL, SHA256, SPLITS, download, verify
 
 
 def main(argv: Sequence[str] | None = None) -> int:

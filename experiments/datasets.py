@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-from dnet_jax.data import kitti, splits
+from dnet_jax.data import kitti, split_files
 
 
 def triplets(
@@ -15,7 +15,7 @@ def triplets(
     """Training samples: frames 0, −1, 1 at 4 scales of ``lines`` (default: the synthetic train
     split of ``root``); ``kw`` goes to ``KITTIRAWDataset`` (``is_train``, ``load_depth``, …)."""
     if lines is None:
-        lines = splits.read_split(Path(root) / "splits", "synthetic", "train")
+        lines = split_files.read_split(Path(root) / "splits", "synthetic", "train")
     return kitti.KITTIRAWDataset(
         str(root), lines, height, width, frame_ids=(0, -1, 1), num_scales=4, **kw
     )

@@ -34,9 +34,9 @@ import numpy as np
 
 from dnet_jax import losses
 from dnet_jax.training import loop, start
-from dnet_jax.training.export import export_weights
+from dnet_jax.training.weights_folder import write_weights_folder
 from dnet_jax.config import Config
-from dnet_jax.data import splits, synthetic
+from dnet_jax.data import split_files, synthetic
 from dnet_jax.data.pipeline import Loader
 from dnet_jax.models.networks import Networks
 from dnet_jax.training.state import create_state, make_optimizer
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         splits_dir=str(_filtered_splits(root, args.drives_exclude_jam, tmp)), log_dir=str(tmp)
     ).validate()
     train_set, _ = start.build_datasets(cfg)
-    test_lines = splits.read_split(cfg.resolved_splits_dir, "synthetic", "test")
+    test_lines = split_files.read_split(cfg.resolved_splits_dir, "synthetic", "test")
     test_set = depth_frames(root, test_lines, cfg.height, cfg.width, num_scales=4)
     rng = np.random.default_rng(123)
     probe_idx = rng.choice(len(train_set), PROBE, replace=False)
@@ -270,7 +270,7 @@ def main(argv=None) -> int:
     if args.weights_out is not None:
         from dnet_jax.evaluation import depth as ev
 
-        export_weights(cfg, state, args.weights_out)
+        write_weights_folder(cfg, state, args.weights_out)
         final = {}
         for scaling in ("gt", "dgc"):
             res = ev.evaluate(

@@ -32,7 +32,7 @@ import numpy as np
 from dnet_jax.evaluation import depth as ev
 from dnet_jax.training.loop import run as train_run
 from dnet_jax.config import DEFAULT_DATA_ROOT, Config
-from dnet_jax.data import splits, synthetic
+from dnet_jax.data import split_files, synthetic
 from experiments import paper_eval as PE
 
 KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
@@ -135,7 +135,7 @@ def _train_stage(
 def _lr_drop_epoch(args, steps: int) -> int:
     """Monodepth2's schedule shape: lr ×0.1 after 15 of 20 epochs, i.e. at ``--lr_drop`` (0.75) of
     the step budget, in epochs of the train split (``--lr_drop 1`` keeps the rate constant)."""
-    n = len(splits.read_split(Path(args.data_path) / "splits", "synthetic", "train"))
+    n = len(split_files.read_split(Path(args.data_path) / "splits", "synthetic", "train"))
     steps_per_epoch = max(n // args.batch_size, 1)
     return (
         max(1, int(np.ceil(args.lr_drop * steps / steps_per_epoch))) if args.lr_drop < 1 else 10**6
@@ -247,7 +247,7 @@ def _drive_breakdown(args, root: Path, tag: str) -> dict:
 
 def _constant(args, root: Path, tag: str) -> dict:
     """A constant-depth predictor (one disparity everywhere), median-scaled per frame."""
-    n = len(splits.read_split(Path(root) / "splits", "synthetic", "test"))
+    n = len(split_files.read_split(Path(root) / "splits", "synthetic", "test"))
     with tempfile.TemporaryDirectory() as tmp:
         const = Path(tmp) / "const.npy"
         np.save(const, np.full((n, args.height, args.width), 0.5, np.float32))

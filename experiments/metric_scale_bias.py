@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     from dnet_jax import dgc
     from dnet_jax.weights.checked import load_weights_checked
     from dnet_jax.config import Config
-    from dnet_jax.data import splits
+    from dnet_jax.data import split_files
     from dnet_jax.inference.predictor import make_predictor
     from experiments.datasets import depth_frames
 
@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     meta = weights["meta"]
     cfg = Config(data_path=args.data_path, height=meta["height"], width=meta["width"])
     cfg = cfg.validate()
-    lines = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")
+    lines = split_files.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")
     rng = np.random.default_rng(args.seed)
     lines = [lines[i] for i in rng.choice(len(lines), min(args.frames, len(lines)), replace=False)]
     ds = depth_frames(

@@ -13,7 +13,7 @@ from dnet_jax.benchmarks.timing import timed
 from dnet_jax.benchmarks.train_step import TrainBench
 from dnet_jax.data.kitti import KITTIRAWDataset
 from dnet_jax.data.pipeline import Loader
-from dnet_jax.data.splits import read_split
+from dnet_jax.data.split_files import read_split
 from dnet_jax.data.synthetic import ensure_dataset
 
 NATIVE_HW = (375, 1242)

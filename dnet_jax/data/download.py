@@ -1,6 +1,6 @@
 """Fetch one URL into one file, checked against a sha256 pin, never leaving a partial file.
 
-Used by the split files (:mod:`dnet_jax.data.splits`, full 64-hex pins) and the torchvision
+Used by the split files (:mod:`dnet_jax.data.split_files`, full 64-hex pins) and the torchvision
 ImageNet weights (:func:`dnet_jax.weights.from_torch.resolve_imagenet_weights`, 8-hex prefixes taken from
 the file names, as ``torch.hub``'s ``check_hash`` does).
 """

@@ -15,7 +15,11 @@ import numpy as np
 
 from dnet_jax import camera
 from dnet_jax import metrics as M
-from dnet_jax.evaluation.benchmark import benchmark_scales, eigen_to_benchmark, write_benchmark_pngs
+from dnet_jax.evaluation.kitti_benchmark import (
+    benchmark_scales,
+    eigen_to_benchmark,
+    write_benchmark_pngs,
+)
 from dnet_jax.evaluation.config import (
     SCALE_SCOPES,
     STEREO_SCALE_FACTOR,

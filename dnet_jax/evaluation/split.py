@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 
 from dnet_jax.config import resolve_data_path
-from dnet_jax.data import export_gt, kitti, splits, synthetic
+from dnet_jax.data import gt_depths, kitti, split_files, synthetic
 from dnet_jax.data.calibration import calib_matrix, read_calib_file
 from dnet_jax.data.images import read_image
-from dnet_jax.evaluation.benchmark import BenchmarkImages
+from dnet_jax.evaluation.kitti_benchmark import BenchmarkImages
 from dnet_jax.evaluation.config import SYNTHETIC_SPLITS, EvalError
 
 ODOM_SPLITS = ("odom_9", "odom_10")
@@ -31,7 +31,7 @@ def read_split_lines(path: Path) -> list[str]:
             f"split file {path} does not exist (check --splits_dir / --eval_split; KITTI "
             f"splits: python -m dnet_jax.splits --download {path.parent.parent})"
         )
-    lines = splits.readlines(path)
+    lines = split_files.readlines(path)
     for i, line in enumerate(lines, 1):
         parts = line.split()
         if len(parts) < 2 or not parts[1].lstrip("-").isdigit():
@@ -128,9 +128,9 @@ class EvalSplit:
         is_synthetic = eval_split in SYNTHETIC_SPLITS
         if is_synthetic and not data_path:
             synthetic.prepare(root, default=True, log=log)
-        folder = splits.resolve_splits_dir(splits_dir, is_synthetic, root)
+        folder = split_files.resolve_splits_dir(splits_dir, is_synthetic, root)
         name = name or eval_split
-        return cls(name, root, folder, read_split_lines(splits.eval_split_file(folder, name)))
+        return cls(name, root, folder, read_split_lines(split_files.eval_split_file(folder, name)))
 
     @property
     def synthetic(self) -> bool:
@@ -199,7 +199,7 @@ class EvalSplit:
         if not self.synthetic or self.gt_path.is_file():
             return load_gt_depths(self.gt_path)
         try:
-            path = export_gt.export(self.root, self.name, self.splits_dir)
+            path = gt_depths.export(self.root, self.name, self.splits_dir)
         except OSError:  # e.g. a read-only dataset: read the truth files directly
             return [self._synthetic_depth(line) for line in self.lines]
         log(f"-> Exported the synthetic truth to {path}")

@@ -26,7 +26,7 @@ from dnet_jax.models.networks import Networks
 from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import Checkpointer, CheckpointError, abstract_like
 from dnet_jax.training.distributed import initialize, process_local
-from dnet_jax.training.export import export_weights, exported_step
+from dnet_jax.training.weights_folder import weights_folder_step, write_weights_folder
 from dnet_jax.training.run_log import RunLog
 from dnet_jax.training.start import (
     TrainError,
@@ -159,7 +159,7 @@ def _run(cfg: Config) -> dict:
                 },
             )
             if primary:
-                export_weights(cfg, state, log_path / "weights")
+                write_weights_folder(cfg, state, log_path / "weights")
         except (CheckpointError, OSError) as e:
             raise TrainError(str(e) + " (the previous checkpoint is kept)") from e
 
@@ -250,9 +250,9 @@ def _run(cfg: Config) -> dict:
                     or step == total_steps
                 ):
                     save(step, step // steps_per_epoch)
-        if primary and exported_step(log_path / "weights") != step:
+        if primary and weights_folder_step(log_path / "weights") != step:
             # e.g. killed between the checkpoint and the weights export: export what was restored
-            export_weights(cfg, state, log_path / "weights")
+            write_weights_folder(cfg, state, log_path / "weights")
     finally:
         bar.close()
         log.close()

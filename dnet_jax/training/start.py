@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 from dnet_jax.config import Config
-from dnet_jax.data import kitti, splits, synthetic
+from dnet_jax.data import kitti, split_files, synthetic
 from dnet_jax.models.networks import Networks
 from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.weights import from_torch, torch_pickle
@@ -27,8 +27,8 @@ def build_datasets(cfg: Config):
         synthetic.prepare(root, default=not cfg.data_path)
     if not root.exists():
         raise TrainError(f"--data_path {root} does not exist")
-    train_files = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")
-    val_files = splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "val")
+    train_files = split_files.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")
+    val_files = split_files.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "val")
     if cfg.use_stereo:
         folder = train_files[0].split()[0]
         if cfg.dataset != "kitti_odom" and not (root / folder / "image_03").exists():
@@ -52,7 +52,7 @@ def build_datasets(cfg: Config):
         try:
             made.append(cls(str(root), files, **kw, **common))
         except ValueError as e:  # a malformed split line: say which split file it came from
-            path = splits.split_file(cfg.resolved_splits_dir, cfg.resolved_split, name)
+            path = split_files.split_file(cfg.resolved_splits_dir, cfg.resolved_split, name)
             raise TrainError(f"{path}: {e}") from None
     train, val = made
     return train, val

@@ -322,7 +322,7 @@ def jax_steps(args) -> int:
     import jax.numpy as jnp
     from dnet_jax import losses
     from dnet_jax.training import step as train_step
-    from dnet_jax.data import splits
+    from dnet_jax.data import split_files
     from dnet_jax.models.networks import Networks
     from dnet_jax.training.state import create_state, make_optimizer
 
@@ -340,7 +340,7 @@ def jax_steps(args) -> int:
     np.savez(work / "init_torch.npz", **torch_init)
     round_trip = check_round_trip(variables, torch_init)
 
-    n_train = len(splits.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train"))
+    n_train = len(split_files.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train"))
     steps_per_epoch = max(1, n_train // cfg.batch_size)  # as train.py; lr decays after 15 epochs
     tx = make_optimizer(cfg, steps_per_epoch)
     mesh = train_step.make_mesh(jax.devices()[:1])

@@ -278,8 +278,8 @@ def test_data_side_never_imports_jax():
     import sys
 
     code = (
-        "import sys, dnet_jax.data.kitti, dnet_jax.data.pipeline, dnet_jax.data.splits, "
-        "dnet_jax.data.synthetic, dnet_jax.data.export_gt, dnet_jax.synthetic, dnet_jax.splits, "
+        "import sys, dnet_jax.data.kitti, dnet_jax.data.pipeline, dnet_jax.data.split_files, "
+        "dnet_jax.data.synthetic, dnet_jax.data.gt_depths, dnet_jax.synthetic, dnet_jax.splits, "
         "dnet_jax.export_gt; print('jax' in sys.modules)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -8,52 +8,54 @@ from pathlib import Path
 
 import pytest
 
-from dnet_jax.data import splits
+from dnet_jax.data import split_files
 from dnet_jax.data.kitti import parse_split_line
 
 
 def test_eigen_test_split_has_697_samples_and_matches_its_pin(splits_dir):
-    lines = splits.read_split(splits_dir, "eigen", "test")
+    lines = split_files.read_split(splits_dir, "eigen", "test")
     assert len(lines) == 697
     parsed = [parse_split_line(ln) for ln in lines]
     assert parsed[0] == ("2011_09_26/2011_09_26_drive_0002_sync", 69, "l")
     assert all(side == "l" for _, _, side in parsed)
     digest = hashlib.sha256((splits_dir / "eigen/test_files.txt").read_bytes()).hexdigest()
-    assert digest == splits.SHA256["eigen/test_files.txt"]
+    assert digest == split_files.SHA256["eigen/test_files.txt"]
 
 
 def test_every_pinned_file_matches(splits_dir):
-    status = splits.verify(splits_dir)
-    assert set(status) == set(splits.SHA256) and set(status.values()) == {"ok"}
-    assert len(splits.read_split(splits_dir, "eigen_zhou", "train")) == 39810
-    assert len(splits.read_split(splits_dir, "odom", "test_09")) == 1590
+    status = split_files.verify(splits_dir)
+    assert set(status) == set(split_files.SHA256) and set(status.values()) == {"ok"}
+    assert len(split_files.read_split(splits_dir, "eigen_zhou", "train")) == 39810
+    assert len(split_files.read_split(splits_dir, "odom", "test_09")) == 1590
 
 
 def test_download_from_a_mirror_checks_pins(splits_dir, tmp_path):
-    got = splits.download(tmp_path / "out", ["eigen", "odom"], base_url=splits_dir.as_uri())
+    got = split_files.download(tmp_path / "out", ["eigen", "odom"], base_url=splits_dir.as_uri())
     assert sorted(p.relative_to(tmp_path / "out").as_posix() for p in got) == sorted(
-        k for k in splits.SHA256 if k.split("/")[0] in ("eigen", "odom")
+        k for k in split_files.SHA256 if k.split("/")[0] in ("eigen", "odom")
     )
-    assert splits.read_split(tmp_path / "out", "eigen") == splits.read_split(splits_dir, "eigen")
+    assert split_files.read_split(tmp_path / "out", "eigen") == split_files.read_split(
+        splits_dir, "eigen"
+    )
     # a tampered mirror is refused and nothing is written for that file
     mirror = tmp_path / "mirror"
     shutil.copytree(splits_dir / "eigen_benchmark", mirror / "eigen_benchmark")
     p = mirror / "eigen_benchmark/test_files.txt"
     p.write_text(p.read_text().replace(" 69 l", " 70 l", 1))
     with pytest.raises(ValueError, match="sha256 .* does not match the pinned"):
-        splits.download(tmp_path / "out2", ["eigen_benchmark"], base_url=mirror.as_uri())
+        split_files.download(tmp_path / "out2", ["eigen_benchmark"], base_url=mirror.as_uri())
     assert not (tmp_path / "out2/eigen_benchmark/test_files.txt").exists()
     with pytest.raises(ValueError, match="unknown split"):
-        splits.download(tmp_path / "out3", ["eigenn"])
+        split_files.download(tmp_path / "out3", ["eigenn"])
     with pytest.raises(OSError, match="could not fetch"):
-        splits.download(tmp_path / "out4", ["eigen"], base_url=(tmp_path / "empty").as_uri())
+        split_files.download(tmp_path / "out4", ["eigen"], base_url=(tmp_path / "empty").as_uri())
 
 
 def test_read_split_errors(tmp_path):
     with pytest.raises(
         FileNotFoundError, match=r"eigen/test_files.txt does not exist .*--download"
     ):
-        splits.read_split(tmp_path, "eigen")
+        split_files.read_split(tmp_path, "eigen")
 
 
 def test_cli(splits_dir, tmp_path):
@@ -64,7 +66,7 @@ def test_cli(splits_dir, tmp_path):
     )
     assert (
         ok.returncode == 0
-        and f"{len(splits.SHA256)} of {len(splits.SHA256)} split files ok" in ok.stdout
+        and f"{len(split_files.SHA256)} of {len(split_files.SHA256)} split files ok" in ok.stdout
     )
     dl = subprocess.run(
         [
@@ -109,7 +111,7 @@ def test_cli(splits_dir, tmp_path):
 
 
 def test_eval_split_file_and_splits_dir_rules(tmp_path):
-    from dnet_jax.data.splits import eval_split_file, resolve_splits_dir
+    from dnet_jax.data.split_files import eval_split_file, resolve_splits_dir
 
     assert eval_split_file("S", "odom_9") == Path("S/odom/test_files_09.txt")
     assert eval_split_file("S", "odom_10") == Path("S/odom/test_files_10.txt")

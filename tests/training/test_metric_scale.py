@@ -102,15 +102,15 @@ def test_first_step_moves_log_s_by_the_metric_lr_towards_h_R(two_steps):
 
 
 def test_exported_weights_carry_the_learned_scale(two_steps, tmp_path):
-    from dnet_jax.training.export import export_weights
+    from dnet_jax.training.weights_folder import write_weights_folder
 
     _, out = two_steps
     cfg, _, _, new, _ = out[1.0]
-    export_weights(cfg, new, tmp_path / "weights")
+    write_weights_folder(cfg, new, tmp_path / "weights")
     pred = make_predictor(tmp_path / "weights")
     np.testing.assert_allclose(pred.metric_scale, np.exp(float(new.params["metric"]["log_s"])))
     cfg0, _, _, new0, _ = out[0.0]
-    export_weights(cfg0, new0, tmp_path / "plain")
+    write_weights_folder(cfg0, new0, tmp_path / "plain")
     assert make_predictor(tmp_path / "plain").metric_scale is None
 
 

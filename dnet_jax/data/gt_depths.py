@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from dnet_jax.data.kitti import SIDE_TO_CAM, parse_split_line
-from dnet_jax.data.splits import read_split
+from dnet_jax.data.split_files import read_split
 from dnet_jax.data.velodyne import generate_depth_map
 
 

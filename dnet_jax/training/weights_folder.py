@@ -14,7 +14,7 @@ from dnet_jax.config import Config
 from dnet_jax.weights.store import save_weights
 
 
-def export_weights(cfg: Config, state, dest: Path) -> None:
+def write_weights_folder(cfg: Config, state, dest: Path) -> None:
     """Write the current networks as a ``weights.save_weights`` checkpoint at ``dest`` (what
     predict / evaluate / convert users load), replacing the previous export atomically."""
     params = jax.device_get(state.params)
@@ -61,7 +61,7 @@ def export_weights(cfg: Config, state, dest: Path) -> None:
         shutil.rmtree(old)
 
 
-def exported_step(dest: Path) -> int | None:
+def weights_folder_step(dest: Path) -> int | None:
     """The training step recorded in the weights export at ``dest`` (None when unreadable)."""
     try:
         return json.loads((dest / "dnet_weights.json").read_text()).get("step")
