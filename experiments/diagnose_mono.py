@@ -1,11 +1,13 @@
 """Why does monocular training from scratch collapse? Train and measure the pose, mask and depth.
 
     python -m experiments.diagnose_mono --steps 456 --every 38 --seed 0 [--drives_exclude_jam]
-        [--out experiments/results/diagnose/seed0.jsonl] [--weights_out DIR] [--no_grad_share]
+        [--test_split synthetic|synthetic_jam] [--out experiments/results/diagnose/seed0.jsonl]
+        [--weights_out DIR] [--no_grad_share]
         [any train flag: --automask_warmup_steps 0 --disable_automasking --batch_size 12 ...]
 
-Runs the production train step (``train_step.compile_train_step``) on the synthetic set and,
-every ``--every`` steps, records on a fixed probe of 32 unaugmented training samples:
+Runs the production training loop (``training.loop.run``) on the synthetic set with one more
+periodic hook (``training.hooks``): before the first step and every ``--every`` steps it records,
+on a fixed probe of 32 unaugmented training samples:
 
 * the predicted target->source translation for frame +1 against the truth (from the rendered
   camera poses): direction cosine, |t_pred| / |t_true|, the lateral share |t_x| / |t|, and how
@@ -13,7 +15,9 @@ every ``--every`` steps, records on a fixed probe of 32 unaugmented training sam
 * the share of pixels the auto-mask keeps (a reprojection beats the identity), per drive;
 * the disparity: mean sigmoid output, and the share above 0.99 / below 0.01 (saturation);
 * each scale's share of the gradient norm of the total loss (depth decoder and pose net);
-* abs_rel on the held-out test drive, median scaled (the training-time validation metric).
+* abs_rel on the test split's frames (``--test_split``: the 8 test drives, or the jam drive
+  that was the test drive of the earlier 16-drive set), median scaled (the training-time
+  validation metric).
 
 One JSON line per probe goes to ``--out`` and one line is printed. With ``--weights_out`` the
 final weights are exported there and scored by ``dnet_jax.evaluate`` (median and DGC scaling).
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -34,19 +39,13 @@ import numpy as np
 
 from dnet_jax import losses
 from dnet_jax.training import loop, start
-from dnet_jax.training.weights_folder import write_weights_folder
+from dnet_jax.training.hooks import Hook, every
 from dnet_jax.config import Config
 from dnet_jax.data import split_files, synthetic
-from dnet_jax.data.pipeline import Loader
 from dnet_jax.models.networks import Networks
-from dnet_jax.training.state import create_state, make_optimizer
 from dnet_jax.training.step import (
-    compile_train_step,
     device_batch,
     loss_config,
-    make_mesh,
-    replicate,
-    shard_batch,
 )
 from experiments.datasets import depth_frames
 
@@ -85,7 +84,12 @@ def main(argv=None) -> int:
         action="store_true",
         help="train only on the drives without a traffic jam",
     )
-    ap.add_argument("--pose_lr_mult", type=float, default=1.0, help="pose net learning-rate factor")
+    ap.add_argument(
+        "--test_split",
+        default="synthetic",
+        choices=["synthetic", "synthetic_jam"],
+        help="frames the probe scores: the test split, or the jam drive (the earlier test drive)",
+    )
     ap.add_argument(
         "--no_grad_share",
         action="store_true",
@@ -120,7 +124,7 @@ def main(argv=None) -> int:
         splits_dir=str(_filtered_splits(root, args.drives_exclude_jam, tmp)), log_dir=str(tmp)
     ).validate()
     train_set, _ = start.build_datasets(cfg)
-    test_lines = split_files.read_split(cfg.resolved_splits_dir, "synthetic", "test")
+    test_lines = split_files.read_split(root / "splits", args.test_split, "test")
     test_set = depth_frames(root, test_lines, cfg.height, cfg.width, num_scales=4)
     rng = np.random.default_rng(123)
     probe_idx = rng.choice(len(train_set), PROBE, replace=False)
@@ -138,22 +142,6 @@ def main(argv=None) -> int:
     test_gt = np.stack([t["depth_gt"] for t in tb])
 
     nets = Networks(cfg)
-    steps_per_epoch = len(train_set) // cfg.batch_size
-    tx = make_optimizer(cfg, steps_per_epoch)
-    if args.pose_lr_mult != 1.0:
-        import optax
-
-        tx = optax.chain(
-            tx,
-            optax.transforms.partition(
-                {"depth": optax.identity(), "pose": optax.scale(args.pose_lr_mult)},
-                lambda p: {k: jax.tree_util.tree_map(lambda _, k=k: k, v) for k, v in p.items()},
-            ),
-        )
-    mesh = make_mesh()
-    variables = start.initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed))
-    state = replicate(create_state(variables, tx, cfg.seed), mesh)
-    step_fn = compile_train_step(nets, tx, mesh)
     lcfg = loss_config(cfg)
 
     @jax.jit
@@ -177,7 +165,7 @@ def main(argv=None) -> int:
     def depth_fn(params, stats, img):
         return nets.depth({"params": params, "batch_stats": stats}, img)[0]
 
-    def measure(step):
+    def measure(step, state):
         params, stats = jax.device_get(state.params), jax.device_get(state.batch_stats)
         key = jax.random.PRNGKey(999)
         poses, disp0, automask = jax.device_get(probe_fn(params, stats, device_batch(pb), key))
@@ -228,13 +216,11 @@ def main(argv=None) -> int:
         return rec
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    recs = []
-    step = 0
     t0 = time.time()
     with open(args.out, "w") as f:
 
-        def log(rec):
-            recs.append(rec)
+        def log(ctx):
+            rec = measure(ctx.step, ctx.state)
             f.write(json.dumps(rec) + "\n")
             f.flush()
             print(
@@ -247,30 +233,11 @@ def main(argv=None) -> int:
                 flush=True,
             )
 
-        log(measure(0))
-        epoch = 0
-        while step < cfg.steps:
-            for batch in Loader(
-                train_set,
-                batch_size=cfg.batch_size,
-                shuffle=True,
-                seed=cfg.seed,
-                epoch=epoch,
-                num_workers=cfg.num_workers,
-                drop_last=True,
-            ):
-                key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
-                state, _ = step_fn(state, shard_batch(batch, mesh), key)
-                step += 1
-                if step % args.every == 0 or step == cfg.steps:
-                    log(measure(step))
-                if step >= cfg.steps:
-                    break
-            epoch += 1
+        loop.run(cfg, hooks=[Hook(every(args.every, cfg.steps), log, at_start=True)])
     if args.weights_out is not None:
         from dnet_jax.evaluation import depth as ev
 
-        write_weights_folder(cfg, state, args.weights_out)
+        shutil.copytree(cfg.log_path / "weights", args.weights_out, dirs_exist_ok=True)
         final = {}
         for scaling in ("gt", "dgc"):
             res = ev.evaluate(

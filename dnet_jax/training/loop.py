@@ -3,6 +3,8 @@
 ``run(cfg)`` trains according to ``cfg`` and resumes from ``<log_dir>/<model_name>/models``
 (step, optimiser state, RNG and data order restored). Multi-host: every process loads its own
 slice of each global batch; only process 0 writes checkpoints, logs and the weights export.
+Validation and logging, checkpointing and any caller's probes are periodic hooks
+(:mod:`dnet_jax.training.hooks`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import jax
@@ -26,6 +29,7 @@ from dnet_jax.models.networks import Networks
 from dnet_jax.ops import conv
 from dnet_jax.training.checkpoint import Checkpointer, CheckpointError, abstract_like
 from dnet_jax.training.distributed import initialize, process_local
+from dnet_jax.training.hooks import Hook, StepContext, every
 from dnet_jax.training.weights_folder import weights_folder_step, write_weights_folder
 from dnet_jax.training.run_log import RunLog
 from dnet_jax.training.start import (
@@ -95,14 +99,17 @@ def conv_backend(name: str):
         conv.set_backend(old)
 
 
-def run(cfg: Config) -> dict:
-    """Train according to ``cfg``; returns a summary dict (final step, last loss, paths)."""
+def run(cfg: Config, hooks: Sequence[Hook] = ()) -> dict:
+    """Train according to ``cfg``; returns a summary dict (final step, last loss, paths).
+
+    ``hooks`` run after the loop's own (validation and logs, then checkpoints), in order.
+    """
     initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
     with conv_backend(cfg.conv_backend):
-        return _run(cfg)
+        return _run(cfg, tuple(hooks))
 
 
-def _run(cfg: Config) -> dict:
+def _run(cfg: Config, hooks: tuple[Hook, ...]) -> dict:
     pid, nproc = jax.process_index(), jax.process_count()
     primary = pid == 0
     log_path = cfg.log_path
@@ -146,11 +153,12 @@ def _run(cfg: Config) -> dict:
     eval_fn = compile_eval_step(nets, mesh)
     log = RunLog(log_path, enabled=primary)
 
-    def save(step, epoch):
+    def save(ctx: StepContext) -> None:
+        step, epoch = ctx.step, ctx.step // steps_per_epoch
         try:
             ckpt.save(
                 step,
-                state,
+                ctx.state,
                 {
                     "step": step,
                     "epoch": epoch,
@@ -159,11 +167,55 @@ def _run(cfg: Config) -> dict:
                 },
             )
             if primary:
-                write_weights_folder(cfg, state, log_path / "weights")
+                write_weights_folder(cfg, ctx.state, log_path / "weights")
         except (CheckpointError, OSError) as e:
             raise TrainError(str(e) + " (the previous checkpoint is kept)") from e
 
     val_iter = None
+
+    def log_and_validate(ctx: StepContext) -> None:
+        """Train scalars of the step, then one validation batch: loss, metrics, images."""
+        nonlocal val_iter, t_last, n_last
+        m, step = ctx.metrics, ctx.step
+        sps = n_last / max(time.time() - t_last, 1e-9)
+        t_last, n_last = time.time(), 0
+        vals = {
+            "loss": float(m["loss"]),
+            "samples_per_sec": sps,
+            "learning_rate": float(tx_lr(cfg, steps_per_epoch, step)),
+        }
+        for i, s in enumerate(cfg.scales):
+            vals[f"loss/scale_{s}"] = float(m["per_scale"][i])
+        for k in ("dgc_loss", "metric_scale"):
+            if k in m:
+                vals[k] = float(m[k])
+        log.scalars("train", step, vals)
+        if val_iter is None:
+            val_iter = iter(_cycle(val_set, local_bs, cfg, pid, nproc))
+        vb = next(val_iter)
+        out = eval_fn(ctx.state, shard_batch(vb, mesh), ctx.key)
+        disp0 = process_local(out["disp_0"])
+        vvals = {"loss": float(out["loss"])}
+        if "depth_gt" in vb and primary:
+            vvals.update(validation_metrics(disp0[: len(vb["depth_gt"])], vb["depth_gt"], cfg))
+        log.scalars("val", step, vvals)
+        automask = out.get("automask")
+        log.images("val", step, vb, disp0, None if automask is None else process_local(automask))
+        log.flush()
+
+    def save_due(step: int) -> bool:
+        end_of_epoch = step % steps_per_epoch == 0
+        return (
+            (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0)
+            or bool(cfg.save_step_frequency and step % cfg.save_step_frequency == 0)
+            or step == total_steps
+        )
+
+    hooks = (
+        Hook(every(cfg.log_frequency, total_steps), log_and_validate),
+        *hooks,
+        Hook(save_due, save),
+    )
     last_loss = float("nan")
     bar = tqdm(
         total=total_steps,
@@ -174,7 +226,11 @@ def _run(cfg: Config) -> dict:
     )
     step = start
     t_last, n_last = time.time(), 0
+    ctx = StepContext(cfg, step, state, {}, None, total_steps, steps_per_epoch, mesh)
     try:
+        for h in hooks:
+            if h.at_start:
+                h.fn(ctx)
         while step < total_steps:
             epoch = step // steps_per_epoch
             loader = Loader(
@@ -209,47 +265,10 @@ def _run(cfg: Config) -> dict:
                     bar.set_postfix(
                         loss=f"{loss:.4f}", sps=f"{n_last / max(time.time() - t_last, 1e-9):.1f}"
                     )
-                if step % cfg.log_frequency == 0 or step == total_steps:
-                    sps = n_last / max(time.time() - t_last, 1e-9)
-                    t_last, n_last = time.time(), 0
-                    vals = {
-                        "loss": loss,
-                        "samples_per_sec": sps,
-                        "learning_rate": float(tx_lr(cfg, steps_per_epoch, step)),
-                    }
-                    for i, s in enumerate(cfg.scales):
-                        vals[f"loss/scale_{s}"] = float(m["per_scale"][i])
-                    for k in ("dgc_loss", "metric_scale"):
-                        if k in m:
-                            vals[k] = float(m[k])
-                    log.scalars("train", step, vals)
-                    if val_iter is None:
-                        val_iter = iter(_cycle(val_set, local_bs, cfg, pid, nproc))
-                    vb = next(val_iter)
-                    out = eval_fn(state, shard_batch(vb, mesh), key)
-                    disp0 = process_local(out["disp_0"])
-                    vvals = {"loss": float(out["loss"])}
-                    if "depth_gt" in vb and primary:
-                        vvals.update(
-                            validation_metrics(disp0[: len(vb["depth_gt"])], vb["depth_gt"], cfg)
-                        )
-                    log.scalars("val", step, vvals)
-                    automask = out.get("automask")
-                    log.images(
-                        "val",
-                        step,
-                        vb,
-                        disp0,
-                        None if automask is None else process_local(automask),
-                    )
-                    log.flush()
-                end_of_epoch = step % steps_per_epoch == 0
-                if (
-                    (end_of_epoch and (step // steps_per_epoch) % cfg.save_frequency == 0)
-                    or (cfg.save_step_frequency and step % cfg.save_step_frequency == 0)
-                    or step == total_steps
-                ):
-                    save(step, step // steps_per_epoch)
+                ctx.step, ctx.state, ctx.metrics, ctx.key = step, state, m, key
+                for h in hooks:
+                    if h.due(step):
+                        h.fn(ctx)
         if primary and weights_folder_step(log_path / "weights") != step:
             # e.g. killed between the checkpoint and the weights export: export what was restored
             write_weights_folder(cfg, state, log_path / "weights")
