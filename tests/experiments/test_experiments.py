@@ -275,6 +275,21 @@ def test_dgc_gap_sees_a_tilted_road(syn, tmp_path):
     assert all(abs(r["true_road_scale_error"]) > 0.01 for r in odd)
 
 
+@pytest.mark.slow  # nine compiled objective evaluations
+def test_depth_landscape_is_lowest_at_the_true_depth_and_motion(syn, tmp_path):
+    """On rendered frames the true depth with the true motion (a = 1, k = 1) gives DNet's
+    objective its lowest value among compressed (a < 1) and stretched (a > 1) depth maps."""
+    from experiments import depth_landscape
+
+    out = tmp_path / "landscape.json"
+    argv = ["--data_path", str(syn["root"]), "--samples", "6", "--alphas", "0.5", "1", "1.5"]
+    assert depth_landscape.main([*argv, "--gains", "0.7", "1", "1.4", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["1.0"]["k"] == 1.0
+    assert res["1.0"]["loss"] < min(res["0.5"]["loss"], res["1.5"]["loss"])
+    assert res["1.0"]["photometric"] < min(res["0.5"]["photometric"], res["1.5"]["photometric"])
+
+
 def test_dgc_gap_scores_a_split_without_a_dgc_scale_as_none():
     """No frame with a paper-DGC scale: that scaling has no score (None, not the fallback's 1.0);
     the robust one, exact on every frame, scores 0, as the frame's own ratio does."""
