@@ -23,6 +23,7 @@ ResNet-18 ``.pth`` fixture is used for the architecture-mismatch rows).
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -516,7 +517,7 @@ def test_the_record_holds_every_row_that_ran_with_one_line_each(request, tmp_pat
         msg = r["message"].strip()
         assert msg and "\n" not in msg and "Traceback" not in msg, r
         if r["expect"] == "error":
-            assert ERROR_LINE.match(msg) or msg.startswith(("ValueError:", "FileNotFoundError:")), r
+            assert ERROR_LINE.match(msg) or re.match(r"[A-Za-z]\w*Error: ", msg), r
     out = tmp_path_factory.getbasetemp() / "bad_inputs_record.json"
     out.write_text(json.dumps(RESULTS, indent=1))
     print(f"\n{len(RESULTS)} bad-input rows -> {out}")

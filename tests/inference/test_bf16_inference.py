@@ -138,6 +138,7 @@ def test_evaluate_unavailable_onednn_is_one_line(monkeypatch, reference, syn, tm
     assert "--conv_backend onednn" in err and "no libdnnl.so under /x/lib" in err
 
 
+@pytest.mark.slow  # compiles the bf16 network for a command line
 @pytest.mark.parametrize("backend", PATHS)
 def test_predict_cli_bf16_depth_tracks_f32(reference, backend, tmp_path):
     """``predict --precision bf16 --conv_backend B`` on the fixture image: its relative depth

@@ -127,6 +127,7 @@ def test_predict_cli_on_synthetic_image(tmp_path, capsys):
     assert (m.group(4) == "True") == (m.group(5) == "m")
 
 
+@pytest.mark.slow  # a predict command line (the bad-input table has its errors)
 def test_predict_cli_unreadable_image(tmp_path, capsys):
     from dnet_jax import predict
 

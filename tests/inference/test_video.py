@@ -171,6 +171,7 @@ def test_learned_scale_makes_every_frame_metric(drive, tmp_path):
             assert abs(r["raw_scale"] / REL - 1) < 0.05
 
 
+@pytest.mark.slow  # a second video command line
 def test_scale_source_learned_needs_a_learned_scale(drive, tmp_path, capsys):
     rc = predict.main(
         ["--image_path", str(drive["path"]), "--height", str(NET_H), "--width", str(NET_W)]

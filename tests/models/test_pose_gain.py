@@ -12,6 +12,7 @@ from dnet_jax.config import Config, ConfigError
 from dnet_jax.models.networks import Networks
 
 
+@pytest.mark.slow  # compiles the objective twice
 def test_gain_scales_the_translation_only():
     cfg = Config(height=64, width=64, batch_size=2, weights_init="scratch")
     base = Networks(cfg)
