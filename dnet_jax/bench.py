@@ -84,9 +84,9 @@ def main(argv=None) -> int:
             print(f"error: --{flag} {getattr(args, flag)} must be {need}", file=sys.stderr)
             return 2
     try:
-        conv.set_backend(args.conv_backend)
-    except RuntimeError as e:
-        print(f"error: --conv_backend: {e}", file=sys.stderr)
+        conv.parse_backend(args.conv_backend, os.environ)
+    except ValueError as e:
+        print(f"error: --conv_backend {args.conv_backend}: {e}", file=sys.stderr)
         return 2
     try:
         res = run(args)

@@ -14,7 +14,7 @@ from dnet_jax.benchmarks.xla_analysis import flops_of
 from dnet_jax.config import Config
 from dnet_jax.models import DepthNet, cast_params, depth_forward
 from dnet_jax.models.networks import Networks
-from dnet_jax.ops import conv
+from dnet_jax.ops.conv import XLA, ConvBackend
 
 
 def scratch_config(**fields) -> Config:
@@ -22,9 +22,10 @@ def scratch_config(**fields) -> Config:
     return Config(weights_init="scratch", **fields)
 
 
-def depth_model(num_layers: int = 18, precision: str = "f32"):
-    """``(nets, variables)``: random-weight depth network of a scratch config."""
-    nets = Networks(scratch_config(num_layers=num_layers, precision=precision))
+def depth_model(num_layers: int = 18, precision: str = "f32", conv: ConvBackend = XLA):
+    """``(nets, variables)``: random-weight depth network of a scratch config, its convolutions
+    computed by ``conv``."""
+    nets = Networks(scratch_config(num_layers=num_layers, precision=precision), conv)
     return nets, jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
 
 
@@ -47,6 +48,7 @@ def depth_inference(
     precision: str = "f32",
     peer_round=None,
     rounds: int = 0,
+    conv: ConvBackend = XLA,
 ) -> dict:
     """Latency and achieved GFLOP/s of ``Networks.depth`` (eval mode) per batch size.
 
@@ -58,22 +60,18 @@ def depth_inference(
     ours (``alternated``): per round and batch the speedup is the peer's median over ours, and
     ``speedup_median`` their median, so that both sides see every stretch of the machine's load.
     """
-    nets, variables = depth_model(precision=precision)
+    nets, variables = depth_model(precision=precision, conv=conv)
     # the weights in the compute dtype once, as the Predictor holds them
     variables = jax.device_put(cast_params(variables, nets.compute_dtype))
 
-    def forward(v, x):
-        with conv.backend(conv.get_backend()):
-            return nets.depth(v, x)
-
-    fwd = jax.jit(forward)
+    fwd = jax.jit(nets.depth)
     rng = np.random.default_rng(0)
     out = {
         "height": height,
         "width": width,
         "precision": precision,
         "model": "ResNet-18 DCP",
-        "conv_backend": conv.get_backend(),
+        "conv_backend": conv.name,
         "batches": {},
     }
     runs = {}
@@ -81,9 +79,9 @@ def depth_inference(
         x = jnp.asarray(rng.uniform(size=(b, height, width, 3)), jnp.float32)
         compiled, compile_s = compile_timed(fwd, variables, x)
         flops = flops_of(compiled)
-        if conv.get_backend() != "xla":  # XLA counts no flops in a custom call: count its own
-            with conv.backend("xla"):
-                flops = flops_of(jax.jit(nets.depth).lower(variables, x))
+        if conv.onednn:  # XLA counts no flops in a custom call: count its own convolutions
+            xla_nets = Networks(nets.cfg)
+            flops = flops_of(jax.jit(xla_nets.depth).lower(variables, x))
         runs[b] = (lambda c=compiled, x=x: c(variables, x)), max(3, repeats // max(1, b // 2))
         t = timed(*runs[b])
         rec = {

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 
 from dnet_jax import dgc
+from dnet_jax.ops.conv import XLA, ConvBackend
 from dnet_jax.benchmarks.depth_inference import depth_model, depth_variables, encoder_features
 from dnet_jax.benchmarks.timing import timed
 from dnet_jax.camera import intrinsics
@@ -35,12 +36,15 @@ def write_moving_video(path: Path, frames: int, seed: int = 0) -> None:
     out.close()
 
 
-def predict_throughput(height: int, width: int, batch: int, frames: int, repeats: int) -> dict:
+def predict_throughput(
+    height: int, width: int, batch: int, frames: int, repeats: int, conv: ConvBackend = XLA
+) -> dict:
     """``predict`` on a video: frames/s of ``video.predict_sequence`` on a ``frames``-frame
     375×1242 mp4 at network size (height, width), and the per-batch split in ms."""
     _, variables = depth_model()
     pred = make_predictor(
-        {"depth": depth_variables(variables), "meta": {"num_layers": 18, "dcp": True}}
+        {"depth": depth_variables(variables), "meta": {"num_layers": 18, "dcp": True}},
+        conv_backend=conv,
     )
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "in.mp4"

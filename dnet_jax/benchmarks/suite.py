@@ -19,6 +19,7 @@ from dnet_jax.benchmarks.layout import layout_comparison, loss_path_census
 from dnet_jax.benchmarks.machine import load_average, machine_info, matmul_peak
 from dnet_jax.benchmarks.peer import PeerError, peer_ratios, run_peer
 from dnet_jax.benchmarks.predict_video import predict_throughput
+from dnet_jax.ops.conv import parse_backend
 from dnet_jax.benchmarks.train_step import (
     TrainBench,
     alternated_with_peer,
@@ -72,8 +73,10 @@ def plan(args) -> dict:
 
 
 def run(args) -> dict:
-    """The result object of a run with the flags ``args`` (``--only`` picks the sections)."""
+    """The result object of a run with the flags ``args`` (``--only`` picks the sections);
+    ValueError (one line) when ``--conv_backend`` cannot run here."""
     p = plan(args)
+    conv = parse_backend(p["conv_backend"], os.environ)
     res = {"benchmark": "dnet_jax", "machine": machine_info(), "config": p, "targets": TARGETS}
     t_all = time.perf_counter()
     sections = set(args.only or SECTIONS)
@@ -98,6 +101,7 @@ def run(args) -> dict:
                 else None
             ),
             rounds=p["train_rounds"],
+            conv=conv,
         )
     if "layout" in sections:
         res["layout"] = layout_comparison(*p["layout_hw"], p["layout_repeats"])
@@ -107,7 +111,7 @@ def run(args) -> dict:
         res["dgc_robust"] = dgc_latency(p["dgc_sizes"], p["dgc_repeats"], method="robust")
     if "predict" in sections:
         res["predict_video"] = predict_throughput(
-            *p["inference_hw"], 8, p["predict_frames"], p["dgc_repeats"]
+            *p["inference_hw"], 8, p["predict_frames"], p["dgc_repeats"], conv
         )
     tb = None
     if "train" in sections:
@@ -117,6 +121,7 @@ def run(args) -> dict:
             p["train_repeats"],
             tuple(p["dgc_loss_weights"]),
             args.precision,
+            conv,
         )
         if args.peer:  # the two steps alternated, round by round, under the same load
             res["train_alternated"] = alternated_with_peer(
@@ -128,7 +133,7 @@ def run(args) -> dict:
             )
     if "pipeline" in sections:
         ds = pipeline_dataset(*p["train_hw"], args.cache, frames=p["pipeline_frames"])
-        tb = tb or TrainBench(*p["train_hw"], p["train_batch"], 0.0, args.precision)
+        tb = tb or TrainBench(*p["train_hw"], p["train_batch"], 0.0, args.precision, conv)
         res["input_pipeline"] = input_pipeline(
             ds,
             p["train_batch"],

@@ -9,6 +9,7 @@ import cv2
 import jax
 import numpy as np
 
+from dnet_jax.ops.conv import XLA, ConvBackend
 from dnet_jax.benchmarks.depth_inference import scratch_config
 from dnet_jax.benchmarks.timing import compile_timed, timed
 from dnet_jax.benchmarks.xla_analysis import hlo_census, memory_of
@@ -56,6 +57,7 @@ class TrainBench:
         batch: int,
         dgc_loss_weight: float = 0.0,
         precision: str = "f32",
+        conv: ConvBackend = XLA,
     ):
         self.cfg = scratch_config(
             height=height,
@@ -64,7 +66,7 @@ class TrainBench:
             dgc_loss_weight=dgc_loss_weight,
             precision=precision,
         )
-        self.nets = Networks(self.cfg)
+        self.nets = Networks(self.cfg, conv)
         self.tx = make_optimizer(self.cfg, 1000)
         devices = jax.devices()
         n = max(d for d in range(1, len(devices) + 1) if batch % d == 0)
@@ -95,16 +97,18 @@ def train_step_bench(
     repeats: int,
     dgc_weights=(0.0, 0.1),
     precision: str = "f32",
+    conv: ConvBackend = XLA,
 ) -> tuple[dict, TrainBench]:
     """samples/s of the train step on a cached batch, per DGC loss weight, with memory analysis.
 
     Returns the result and the compiled bench of the first weight (reused by the pipeline section).
     """
     host = synthetic_batch(batch, height, width)
-    out = {"height": height, "width": width, "batch": batch, "precision": precision, "runs": {}}
+    out = {"height": height, "width": width, "batch": batch, "precision": precision,
+           "conv_backend": conv.name, "runs": {}}  # fmt: skip
     first = None
     for w in dgc_weights:
-        tb = TrainBench(height, width, batch, w, precision)
+        tb = TrainBench(height, width, batch, w, precision, conv)
         gb = tb.shard(host)
         compile_s = tb.compile(gb)
         t = timed(lambda: tb.step(gb), repeats, warmup=2)

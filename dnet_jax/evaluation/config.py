@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 from typing import Any, Callable, ClassVar
 
 from dnet_jax.cli import parser_from_dataclass, run_or_exit_2
@@ -226,9 +227,10 @@ def check_eval_config(cfg: EvalConfig) -> EvalConfig:
         raise EvalError(
             "--eval_eigen_to_benchmark needs --ext_disp_to_eval (eigen-split predictions)"
         )
-    reason = conv.backend_error(cfg.conv_backend)
-    if reason is not None:
-        raise EvalError(f"--conv_backend {cfg.conv_backend}: {reason}")
+    try:
+        conv.parse_backend(cfg.conv_backend, os.environ)
+    except ValueError as e:
+        raise EvalError(f"--conv_backend {cfg.conv_backend}: {e}") from None
     if cfg.eval_stereo:
         cfg = cfg.replace(scaling="disable", pred_depth_scale_factor=STEREO_SCALE_FACTOR)
     return cfg

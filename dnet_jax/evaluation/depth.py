@@ -8,6 +8,7 @@ median, DGC or the learned metric scale) -> the seven metrics -> result files.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -33,6 +34,7 @@ from dnet_jax.evaluation.network import input_size, load_weights, predict_dispar
 from dnet_jax.evaluation.results import print_results, write_results
 from dnet_jax.evaluation.scaling import dgc_pass, drive_medians, fill_invalid, ratio_stats
 from dnet_jax.evaluation.split import EvalSplit
+from dnet_jax.ops.conv import parse_backend
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
 
@@ -40,8 +42,7 @@ CROP_SPLITS = ("eigen", *SYNTHETIC_SPLITS)  # scored with the Eigen protocol (ra
 
 
 # the flags predict_disparities takes under their own names
-NETWORK_FLAGS = ("batch_size", "post_process", "min_depth", "max_depth", "precision",
-                 "conv_backend")  # fmt: skip
+NETWORK_FLAGS = ("batch_size", "post_process", "min_depth", "max_depth", "precision")
 # the flags evaluate_predictions takes under their own names
 SCALING_FLAGS = ("scaling", "pred_depth_scale_factor", "cam_height", "s_max_deg",
                  "dgc_min_ground_ratio", "dgc_method", "batch_size", "scale_scope")  # fmt: skip
@@ -262,6 +263,7 @@ def _network_disparities(
         height=height,
         width=width,
         **{k: getattr(cfg, k) for k in NETWORK_FLAGS},
+        conv_backend=parse_backend(cfg.conv_backend, os.environ),  # $DNET_ONEDNN_*: read here
         num_layers=meta["num_layers"],
         dcp=meta["dcp"],
     )

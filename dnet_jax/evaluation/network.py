@@ -21,7 +21,7 @@ from dnet_jax.models import (
     depth_forward,
     relative_depth,
 )
-from dnet_jax.ops import conv
+from dnet_jax.ops.conv import ConvBackend, parse_backend
 from dnet_jax.weights.checked import load_weights_checked
 
 
@@ -68,7 +68,7 @@ def predict_disparities(
     num_layers: int,
     dcp: bool,
     precision: str = "f32",
-    conv_backend: str = "xla",
+    conv_backend: str | ConvBackend = "xla",
 ) -> np.ndarray:
     """Network disparities ``1/D_rel`` (N, height, width) for every sample of ``dataset``.
 
@@ -76,14 +76,13 @@ def predict_disparities(
     batch runs alongside and Monodepth's flip averaging combines them. ``precision`` and
     ``conv_backend`` as for :class:`dnet_jax.inference.Predictor`.
     """
-    reason = conv.backend_error(conv_backend)
-    if reason is not None:
-        raise EvalError(reason)
-    net, dtype = DepthNet(num_layers, dcp), PRECISIONS[precision]
+    try:
+        conv = parse_backend(conv_backend)
+    except ValueError as e:
+        raise EvalError(f"--conv_backend: {e}") from None
+    net, dtype = DepthNet(num_layers, dcp, conv), PRECISIONS[precision]
     variables = cast_params(jax.tree_util.tree_map(jnp.asarray, weights["depth"]), dtype)
-    forward = jax.jit(
-        lambda v, x: relative_depth(net, v, x, dtype, min_depth, max_depth, conv_backend)[1]
-    )
+    forward = jax.jit(lambda v, x: relative_depth(net, v, x, dtype, min_depth, max_depth)[1])
     out = []
     n = len(dataset)
     for start in range(0, n, batch_size):

@@ -5,6 +5,7 @@ per-frame depths, ``scales.csv`` and the side-by-side metric video out
 from __future__ import annotations
 
 import itertools
+import os
 import sys
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from dnet_jax.image_size import check_size
 from dnet_jax.inference.predictor import make_predictor
 from dnet_jax.inference.video import SequenceError, predict_sequence
 from dnet_jax.models import DepthNet
-from dnet_jax.ops import conv
+from dnet_jax.ops.conv import parse_backend
 from dnet_jax.weights.checked import load_weights_checked
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp"}
@@ -141,15 +142,16 @@ def predict_path(args) -> int:
         check_size(height, width)
     except ValueError as e:
         raise PredictError(f"--height/--width: {e}") from e
-    reason = conv.backend_error(args.conv_backend)
-    if reason is not None:
-        raise PredictError(f"--conv_backend {args.conv_backend}: {reason}")
+    try:
+        backend = parse_backend(args.conv_backend, os.environ)
+    except ValueError as e:
+        raise PredictError(f"--conv_backend {args.conv_backend}: {e}") from None
     predictor = make_predictor(
         weights,
         min_depth=args.min_depth,
         max_depth=args.max_depth,
         precision=args.precision,
-        conv_backend=args.conv_backend,
+        conv_backend=backend,
     )
     if args.scale_source == "learned" and predictor.metric_scale is None:
         raise PredictError(

@@ -24,7 +24,7 @@ import numpy as np
 
 from dnet_jax import dgc
 from dnet_jax.models import PRECISIONS, DepthNet, cast_params, relative_depth
-from dnet_jax.ops import conv
+from dnet_jax.ops.conv import ConvBackend, parse_backend
 from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 from dnet_jax.image_size import check_size
@@ -68,20 +68,17 @@ class Predictor:
         min_ground_ratio: float = dgc.DEFAULT_MIN_GROUND_RATIO,
         metric_scale: float | None = None,
         precision: str = "f32",
-        conv_backend: str = "xla",
+        conv_backend: str | ConvBackend = "xla",
     ):
         if dgc_method not in dgc.METHODS:
             raise ValueError(f"dgc_method must be one of {dgc.METHODS}, got {dgc_method!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
-        reason = conv.backend_error(conv_backend)
-        if reason is not None:
-            raise ValueError(reason)
-        self.dtype, self.conv_backend = PRECISIONS[precision], conv_backend
+        self.dtype, self.conv = PRECISIONS[precision], parse_backend(conv_backend)
         self.variables = cast_params(
             jax.tree_util.tree_map(jnp.asarray, depth_variables), self.dtype
         )  # bf16 weights once, not in every call
-        self.net = DepthNet(num_layers, dcp)
+        self.net = DepthNet(num_layers, dcp, self.conv)
         self.min_depth, self.max_depth, self.s_max_deg = min_depth, max_depth, s_max_deg
         self.dgc_method, self.min_ground_ratio = dgc_method, min_ground_ratio
         if metric_scale is not None and not (np.isfinite(metric_scale) and metric_scale > 0):
@@ -92,9 +89,8 @@ class Predictor:
 
     def _relative_impl(self, variables, images):
         return relative_depth(
-            self.net, variables, images, self.dtype, self.min_depth, self.max_depth,
-            self.conv_backend,
-        )  # fmt: skip
+            self.net, variables, images, self.dtype, self.min_depth, self.max_depth
+        )
 
     def _metric_impl(self, variables, images, K, cam_height):
         disp, depth = self._relative_impl(variables, images)

@@ -17,7 +17,7 @@ from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models.depth_decoder import DepthDecoder
 from dnet_jax.models.pose import PoseCNN, PoseDecoder, PoseNet, num_pose_frames
 from dnet_jax.models.resnet import ResnetEncoder, num_ch_enc
-from dnet_jax.ops import conv
+from dnet_jax.ops.conv import XLA, ConvBackend
 
 __all__ = [
     "DepthNet",
@@ -40,15 +40,19 @@ PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16}  # --precision: the comp
 
 
 class DepthNet(nn.Module):
-    """ResnetEncoder(num_layers) followed by DepthDecoder(num_ch_enc(num_layers), dcp)."""
+    """ResnetEncoder(num_layers) followed by DepthDecoder(num_ch_enc(num_layers), dcp), their
+    convolutions computed by ``conv``."""
 
     num_layers: int = 18
     dcp: bool = True
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, image, train: bool = False):
-        features = ResnetEncoder(self.num_layers, 1, name="encoder")(image, train)
-        disps = DepthDecoder(num_ch_enc(self.num_layers), self.dcp, name="decoder")(features)
+        features = ResnetEncoder(self.num_layers, 1, self.conv, name="encoder")(image, train)
+        disps = DepthDecoder(num_ch_enc(self.num_layers), self.dcp, self.conv, name="decoder")(
+            features
+        )
         return disps, features
 
 
@@ -82,13 +86,10 @@ def relative_depth(
     dtype=jnp.float32,
     min_depth: float = 0.1,
     max_depth: float = 100.0,
-    conv_backend: str = "xla",
 ):
-    """disp_0 and D_rel = 1 / (1/max + (1/min − 1/max)·disp_0) of :func:`depth_forward`, its
-    convolutions traced with ``conv_backend``; image (B, H, W, 3) → two (B, H, W, 1) float32.
-    What the inference and evaluation paths both run."""
-    with conv.backend(conv_backend):
-        disps, _ = depth_forward(net, variables, image, dtype)
+    """disp_0 and D_rel = 1 / (1/max + (1/min − 1/max)·disp_0) of :func:`depth_forward`; image
+    (B, H, W, 3) → two (B, H, W, 1) float32. What the inference and evaluation paths both run."""
+    disps, _ = depth_forward(net, variables, image, dtype)
     return disps[0], disp_to_depth(disps[0], min_depth, max_depth)[1]
 
 

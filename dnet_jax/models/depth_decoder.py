@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from dnet_jax.layers import upsample_nearest2x
 from dnet_jax.models.torch_init import torch_conv_bias, torch_conv_kernel
+from dnet_jax.ops.conv import XLA, ConvBackend
 from dnet_jax.ops.reflect_conv import reflect_conv3x3, upsampled_reflect_conv3x3
 
 __all__ = ["DepthDecoder", "ReflectConv3x3", "NUM_CH_DEC", "DCP_CHANNELS"]
@@ -33,10 +34,12 @@ class ReflectConv3x3(nn.Module):
     """conv3x3(reflect_pad1(concat(up2(coarse), fine))) + bias, without forming the concatenation.
 
     Either input may be None. Parameters are laid out as ``nn.Conv``'s: ``kernel`` (3, 3, C_coarse +
-    C_fine, features), input channels in concatenation order, and ``bias`` (features,).
+    C_fine, features), input channels in concatenation order, and ``bias`` (features,). ``conv``:
+    the library that computes the convolutions.
     """
 
     features: int
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, fine=None, coarse=None):
@@ -49,20 +52,22 @@ class ReflectConv3x3(nn.Module):
         kernel, bias = kernel.astype(dtype), bias.astype(dtype)
         y = bias
         if coarse is not None:
-            y = y + upsampled_reflect_conv3x3(coarse, kernel[:, :, :c_coarse])
+            y = y + upsampled_reflect_conv3x3(coarse, kernel[:, :, :c_coarse], self.conv)
         if fine is not None:
-            y = y + reflect_conv3x3(fine, kernel[:, :, c_coarse:])
+            y = y + reflect_conv3x3(fine, kernel[:, :, c_coarse:], self.conv)
         return y
 
 
 class DepthDecoder(nn.Module):
     """``__call__(features: [f0..f4]) -> (disp_0, disp_1, disp_2, disp_3)``, disp_s (B, H/2^s, W/2^s, 1).
 
-    ``num_ch_enc``: channels of f0..f4 (see ``resnet.num_ch_enc``); ``dcp``: DCP (True) or baseline.
+    ``num_ch_enc``: channels of f0..f4 (see ``resnet.num_ch_enc``); ``dcp``: DCP (True) or baseline;
+    ``conv``: the library that computes the convolutions.
     """
 
     num_ch_enc: Sequence[int]
     dcp: bool = True
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, features: Sequence[jnp.ndarray]) -> tuple[jnp.ndarray, ...]:
@@ -77,20 +82,24 @@ class DepthDecoder(nn.Module):
         x = features[-1]
         trunk = {}
         for i in range(4, -1, -1):
-            x = nn.elu(ReflectConv3x3(NUM_CH_DEC[i], name=f"upconv_{i}_0")(x))
+            x = nn.elu(ReflectConv3x3(NUM_CH_DEC[i], self.conv, name=f"upconv_{i}_0")(x))
             skip = features[i - 1] if i > 0 else None
-            x = nn.elu(ReflectConv3x3(NUM_CH_DEC[i], name=f"upconv_{i}_1")(skip, coarse=x))
+            x = nn.elu(
+                ReflectConv3x3(NUM_CH_DEC[i], self.conv, name=f"upconv_{i}_1")(skip, coarse=x)
+            )
             trunk[i] = x
         disps = {}
         if self.dcp:
             stack = None
             for s in sorted(SCALES, reverse=True):
-                r = ReflectConv3x3(DCP_CHANNELS, name=f"dcpconv_{s}")(trunk[s])
-                disps[s] = nn.sigmoid(ReflectConv3x3(1, name=f"dispconv_{s}")(r, coarse=stack))
+                r = ReflectConv3x3(DCP_CHANNELS, self.conv, name=f"dcpconv_{s}")(trunk[s])
+                disps[s] = nn.sigmoid(
+                    ReflectConv3x3(1, self.conv, name=f"dispconv_{s}")(r, coarse=stack)
+                )
                 stack = (
                     r if stack is None else jnp.concatenate([upsample_nearest2x(stack), r], axis=-1)
                 )
         else:
             for s in SCALES:
-                disps[s] = nn.sigmoid(ReflectConv3x3(1, name=f"dispconv_{s}")(trunk[s]))
+                disps[s] = nn.sigmoid(ReflectConv3x3(1, self.conv, name=f"dispconv_{s}")(trunk[s]))
         return tuple(disps[s] for s in SCALES)

@@ -1,6 +1,7 @@
 """The depth and pose networks of one training config, applied as pure functions of their variables.
 
-``Networks(cfg)`` holds the Flax modules; ``init(key)`` gives the variables pytree
+``Networks(cfg, conv)`` holds the Flax modules, their convolutions computed by ``conv`` (a
+:class:`~dnet_jax.ops.conv.ConvBackend`, XLA by default); ``init(key)`` gives the variables pytree
 
     {'params':      {'depth': {'encoder', 'decoder'}, 'pose': {...}[, 'metric': {'log_s'}]},
      'batch_stats': {'depth': {'encoder'},            'pose': {...}}}
@@ -27,22 +28,23 @@ from dnet_jax.models import (
     depth_forward,
     num_ch_enc,
 )
+from dnet_jax.ops.conv import XLA, ConvBackend
 
 
 class Networks:
     """Flax modules for ``cfg`` and the pure forward pass of the whole model."""
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
-        self.encoder = ResnetEncoder(cfg.num_layers, 1)
-        self.decoder = DepthDecoder(num_ch_enc(cfg.num_layers), cfg.dcp)
-        self.depth_net = DepthNet(cfg.num_layers, cfg.dcp)  # encoder + decoder, for inference
+    def __init__(self, cfg: Config, conv: ConvBackend = XLA):
+        self.cfg, self.conv = cfg, conv
+        self.encoder = ResnetEncoder(cfg.num_layers, 1, conv)
+        self.decoder = DepthDecoder(num_ch_enc(cfg.num_layers), cfg.dcp, conv)
+        self.depth_net = DepthNet(cfg.num_layers, cfg.dcp, conv)  # encoder + decoder, inference
         self.temporal = tuple(f for f in cfg.frame_ids if f != 0)
         self.pose = None
         if self.temporal:
             n = cfg.num_pose_frames
             frames_out = 2 if cfg.pose_model_type == "separate_resnet" and n == 2 else n - 1
-            self.pose = PoseNet(cfg.pose_model_type, cfg.num_layers, n, frames_out)
+            self.pose = PoseNet(cfg.pose_model_type, cfg.num_layers, n, frames_out, conv)
         self.compute_dtype = PRECISIONS[cfg.precision]
 
     # ------------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from dnet_jax.models.resnet import ResnetEncoder, conv_kxk
 from dnet_jax.models.torch_init import torch_conv_bias, torch_conv_kernel
+from dnet_jax.ops.conv import XLA, ConvBackend
 
 __all__ = ["PoseDecoder", "PoseCNN", "PoseNet", "num_pose_frames", "POSE_MODEL_TYPES"]
 
@@ -43,11 +44,16 @@ def _split_pose(y: jnp.ndarray, frames: int) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 
 def _torch_conv(
-    features: int, k: int, c_in: int, stride: int = 1, name: str | None = None
+    features: int,
+    k: int,
+    c_in: int,
+    stride: int = 1,
+    name: str | None = None,
+    conv: ConvBackend = XLA,
 ) -> nn.Conv:
     """``nn.Conv2d(c_in, features, k, stride, padding=k // 2)`` with torch's default initialisation."""
     init = dict(kernel_init=torch_conv_kernel, bias_init=torch_conv_bias(k * k * c_in))
-    return conv_kxk(features, k, stride, name, **init)
+    return conv_kxk(features, k, stride, name, conv, **init)
 
 
 class PoseDecoder(nn.Module):
@@ -55,6 +61,7 @@ class PoseDecoder(nn.Module):
 
     num_input_features: int
     num_frames_to_predict_for: int | None = None
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, last_features: Sequence[jnp.ndarray]):
@@ -64,11 +71,11 @@ class PoseDecoder(nn.Module):
                 f"{len(last_features)} feature maps"
             )
         frames = self.num_frames_to_predict_for or self.num_input_features - 1
-        squeeze = _torch_conv(256, 1, last_features[0].shape[-1], name="squeeze")
+        squeeze = _torch_conv(256, 1, last_features[0].shape[-1], name="squeeze", conv=self.conv)
         x = jnp.concatenate([nn.relu(squeeze(f)) for f in last_features], axis=-1)
-        x = nn.relu(_torch_conv(256, 3, x.shape[-1], name="pose_0")(x))
-        x = nn.relu(_torch_conv(256, 3, 256, name="pose_1")(x))
-        x = _torch_conv(6 * frames, 1, 256, name="pose_2")(x)
+        x = nn.relu(_torch_conv(256, 3, x.shape[-1], name="pose_0", conv=self.conv)(x))
+        x = nn.relu(_torch_conv(256, 3, 256, name="pose_1", conv=self.conv)(x))
+        x = _torch_conv(6 * frames, 1, 256, name="pose_2", conv=self.conv)(x)
         return _split_pose(x, frames)
 
 
@@ -76,12 +83,15 @@ class PoseCNN(nn.Module):
     """``__call__(images (B,H,W,3N)) -> (axisangle, translation)`` each (B, N−1, 3)."""
 
     num_input_frames: int
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, x):
         for i, (c, k) in enumerate(zip(POSECNN_CHANNELS, POSECNN_KERNELS)):
-            x = nn.relu(_torch_conv(c, k, x.shape[-1], stride=2, name=f"conv_{i}")(x))
-        x = _torch_conv(6 * (self.num_input_frames - 1), 1, x.shape[-1], name="pose_conv")(x)
+            x = nn.relu(_torch_conv(c, k, x.shape[-1], 2, f"conv_{i}", self.conv)(x))
+        x = _torch_conv(
+            6 * (self.num_input_frames - 1), 1, x.shape[-1], name="pose_conv", conv=self.conv
+        )(x)
         return _split_pose(x, self.num_input_frames - 1)
 
 
@@ -92,6 +102,7 @@ class PoseNet(nn.Module):
     num_layers: int = 18
     num_input_frames: int = 2
     num_frames_to_predict_for: int | None = None
+    conv: ConvBackend = XLA
 
     def frames_out(self) -> int:
         """F: 2 for separate_resnet (Monodepth2 convention), N − 1 otherwise, unless given."""
@@ -103,18 +114,20 @@ class PoseNet(nn.Module):
     def __call__(self, inputs, train: bool = False):
         t = self.pose_model_type
         if t == "separate_resnet":
-            feats = ResnetEncoder(self.num_layers, self.num_input_frames, name="encoder")(
-                inputs, train
-            )
-            return PoseDecoder(1, self.frames_out(), name="decoder")([feats[-1]])
+            feats = ResnetEncoder(
+                self.num_layers, self.num_input_frames, self.conv, name="encoder"
+            )(inputs, train)
+            return PoseDecoder(1, self.frames_out(), self.conv, name="decoder")([feats[-1]])
         if t == "shared":
             last = [f[-1] if isinstance(f, (list, tuple)) else f for f in inputs]
-            return PoseDecoder(self.num_input_frames, self.frames_out(), name="decoder")(last)
+            return PoseDecoder(self.num_input_frames, self.frames_out(), self.conv, name="decoder")(
+                last
+            )
         if t == "posecnn":
             if self.frames_out() != self.num_input_frames - 1:
                 raise ValueError(
                     "posecnn predicts num_input_frames - 1 poses; "
                     f"num_frames_to_predict_for={self.num_frames_to_predict_for} is invalid"
                 )
-            return PoseCNN(self.num_input_frames, name="posecnn")(inputs)
+            return PoseCNN(self.num_input_frames, self.conv, name="posecnn")(inputs)
         raise ValueError(f"pose_model_type={t!r}; expected one of {POSE_MODEL_TYPES}")

@@ -16,7 +16,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from dnet_jax.models.batch_norm import BatchNorm
-from dnet_jax.ops.conv import conv_general_dilated
+from dnet_jax.ops.conv import XLA, ConvBackend
 from dnet_jax.ops.max_pool import max_pool_3x3_s2
 from dnet_jax.models.torch_init import resnet_conv_kernel
 
@@ -48,24 +48,32 @@ def _check_layers(num_layers: int) -> None:
         )
 
 
-def conv_kxk(features: int, k: int, stride: int = 1, name: str | None = None, **init) -> nn.Conv:
+def conv_kxk(
+    features: int,
+    k: int,
+    stride: int = 1,
+    name: str | None = None,
+    conv: ConvBackend = XLA,
+    **init,
+) -> nn.Conv:
     """torch's ``Conv2d(·, features, k, stride, padding=k // 2)``: a k×k convolution, zero-padded
-    by k // 2 (NHWC). ``init``: nn.Conv's initialisers (default: ResNet's, no bias)."""
+    by k // 2 (NHWC), computed by ``conv``. ``init``: nn.Conv's initialisers (default: ResNet's,
+    no bias)."""
     init = init or dict(use_bias=False, kernel_init=resnet_conv_kernel)
     p = k // 2
     return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
-                   conv_general_dilated=conv_general_dilated, name=name, **init)  # fmt: skip
+                   conv_general_dilated=conv.conv_general_dilated, name=name, **init)  # fmt: skip
 
 
 def _bn(train: bool, name: str) -> BatchNorm:
     return BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
-def _shortcut(x, out: int, stride: int, train: bool):
+def _shortcut(x, out: int, stride: int, train: bool, conv: ConvBackend):
     """The residual branch: x, or BN(conv1x1/stride(x)) when the shape changes."""
     if stride == 1 and x.shape[-1] == out:
         return x
-    return _bn(train, "downsample_bn")(conv_kxk(out, 1, stride, "downsample_conv")(x))
+    return _bn(train, "downsample_bn")(conv_kxk(out, 1, stride, "downsample_conv", conv)(x))
 
 
 class ResidualBlock(nn.Module):
@@ -76,6 +84,7 @@ class ResidualBlock(nn.Module):
     planes: int
     stride: int = 1
     bottleneck: bool = False
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -85,19 +94,21 @@ class ResidualBlock(nn.Module):
             layers = ((3, self.planes, self.stride), (3, self.planes, 1))
         y = x
         for i, (k, c, s) in enumerate(layers, 1):
-            y = _bn(train, f"bn{i}")(conv_kxk(c, k, s, f"conv{i}")(y))
+            y = _bn(train, f"bn{i}")(conv_kxk(c, k, s, f"conv{i}", self.conv)(y))
             y = nn.relu(y) if i < len(layers) else y
-        return nn.relu(y + _shortcut(x, layers[-1][1], self.stride, train))
+        return nn.relu(y + _shortcut(x, layers[-1][1], self.stride, train, self.conv))
 
 
 class ResnetEncoder(nn.Module):
     """ResNet-{18,34,50,101,152} feature pyramid for depth (n=1) or pose (n frames) input.
 
-    ``__call__(x: (B,H,W,3n), train) -> [f0, f1, f2, f3, f4]`` (see module docstring).
+    ``__call__(x: (B,H,W,3n), train) -> [f0, f1, f2, f3, f4]`` (see module docstring);
+    ``conv``: the library that computes the convolutions.
     """
 
     num_layers: int = 18
     num_input_images: int = 1
+    conv: ConvBackend = XLA
 
     @nn.compact
     def __call__(self, x, train: bool = False) -> list[jnp.ndarray]:
@@ -109,7 +120,7 @@ class ResnetEncoder(nn.Module):
             )
         bottleneck = BOTTLENECK[self.num_layers]
         x = (x - IMAGE_MEAN) / IMAGE_STD
-        x = nn.relu(_bn(train, "bn1")(conv_kxk(64, 7, 2, "conv1")(x)))
+        x = nn.relu(_bn(train, "bn1")(conv_kxk(64, 7, 2, "conv1", self.conv)(x)))
         features = [x]
         x = max_pool_3x3_s2(x)
         for stage, (n_blocks, planes) in enumerate(
@@ -117,7 +128,9 @@ class ResnetEncoder(nn.Module):
         ):
             for b in range(n_blocks):
                 stride = 2 if (stage > 0 and b == 0) else 1
-                block = ResidualBlock(planes, stride, bottleneck, name=f"layer{stage + 1}_{b}")
+                block = ResidualBlock(
+                    planes, stride, bottleneck, self.conv, name=f"layer{stage + 1}_{b}"
+                )
                 x = block(x, train)
             features.append(x)
         return features

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from dnet_jax.layers import reflect_pad1, upsample_nearest2x
-from dnet_jax.ops.conv import conv2d, get_backend
+from dnet_jax.ops.conv import XLA, ConvBackend
 from dnet_jax.ops.cotangent import materialize_cotangent
 
 __all__ = [
@@ -43,10 +43,6 @@ def upsampled_reflect_conv3x3_reference(x: jnp.ndarray, k: jnp.ndarray) -> jnp.n
     """The plain form of :func:`upsampled_reflect_conv3x3`: nearest ×2, then
     :func:`reflect_conv3x3_reference`; (B,H,W,C), (3,3,C,O) → (B,2H,2W,O)."""
     return reflect_conv3x3_reference(upsample_nearest2x(x), k)
-
-
-def _conv(x, k, padding):
-    return conv2d(x, k, (1, 1), padding)
 
 
 def _tap_sum(x, w, taps, h: int, wd: int) -> jnp.ndarray:
@@ -118,8 +114,8 @@ def conv3x3_by_taps(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
     return shifted_tap_sum(x, w, _TAPS_3X3, hp - 2, wp - 2)[0][..., None]
 
 
-def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
-    """y = conv3x3_VALID(reflect_pad1(x), k); (B,H,W,C), (3,3,C,O) → (B,H,W,O).
+def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray, conv: ConvBackend = XLA) -> jnp.ndarray:
+    """y = conv3x3_VALID(reflect_pad1(x), k); (B,H,W,C), (3,3,C,O) → (B,H,W,O), by ``conv``.
 
     1-channel outputs use :func:`conv3x3_by_taps`. Otherwise, for maps of 256+ pixels, the padded
     input is convolved with a further zero padding of 1 and the border of the result dropped: the same
@@ -129,9 +125,9 @@ def reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
     b, h, w, c = x.shape
     if k.shape[-1] == 1:
         return conv3x3_by_taps(reflect_pad1(x), k)
-    if h * w >= 256 and get_backend() == "xla":
-        return _conv(reflect_pad1(x), k, ((1, 1), (1, 1)))[:, 1:-1, 1:-1]
-    return _conv(reflect_pad1(x), k, "VALID")
+    if h * w >= 256 and not conv.onednn:
+        return conv.conv2d(reflect_pad1(x), k, (1, 1), ((1, 1), (1, 1)))[:, 1:-1, 1:-1]
+    return conv.conv2d(reflect_pad1(x), k, (1, 1), "VALID")
 
 
 def _phase_kernels(k: jnp.ndarray) -> jnp.ndarray:
@@ -153,8 +149,11 @@ def _phase_kernels(k: jnp.ndarray) -> jnp.ndarray:
     )
 
 
-def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
-    """y = conv3x3_VALID(reflect_pad1(up2(x)), k) without forming up2(x); (B,H,W,C) → (B,2H,2W,O).
+def upsampled_reflect_conv3x3(
+    x: jnp.ndarray, k: jnp.ndarray, conv: ConvBackend = XLA
+) -> jnp.ndarray:
+    """y = conv3x3_VALID(reflect_pad1(up2(x)), k) without forming up2(x); (B,H,W,C) → (B,2H,2W,O),
+    by ``conv``.
 
     Polyphase form: y[2i+a, 2j+c] = Σ_{p,q ∈ {0,1}} x_e[i+a+p, j+c+q] · K[a,p,c,q], with x_e = edge_pad1(x)
     (reflecting the upsampled map by one pixel equals repeating x's edge) and K from
@@ -173,7 +172,7 @@ def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
         k4 = jnp.concatenate(
             [kp[a, :, cc] for a in range(2) for cc in range(2)], axis=-1
         )  # (2,2,C,4O)
-        z = _conv(xe, k4, ((0, 1), (0, 1)))  # z[i, j] = Σ xe[i:i+2, j:j+2] · k4
+        z = conv.conv2d(xe, k4, (1, 1), ((0, 1), (0, 1)))  # z[i, j] = Σ xe[i:i+2, j:j+2] · k4
         rows = [
             [
                 z[:, a : a + h, cc : cc + w, (2 * a + cc) * o : (2 * a + cc + 1) * o]
@@ -183,7 +182,10 @@ def upsampled_reflect_conv3x3(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
         ]
     else:
         rows = [
-            [_conv(xe[:, a : a + h + 1, cc : cc + w + 1], kp[a, :, cc], "VALID") for cc in range(2)]
+            [
+                conv.conv2d(xe[:, a : a + h + 1, cc : cc + w + 1], kp[a, :, cc], (1, 1), "VALID")
+                for cc in range(2)
+            ]
             for a in range(2)
         ]
     y = jnp.stack([jnp.stack(r, axis=3) for r in rows], axis=2)  # (B, H, 2, W, 2, O)

@@ -9,7 +9,6 @@ Validation and logging, checkpointing and any caller's probes are periodic hooks
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import time
@@ -26,7 +25,7 @@ from dnet_jax.config import Config
 from dnet_jax.data.pipeline import Loader
 from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models.networks import Networks
-from dnet_jax.ops import conv
+from dnet_jax.ops.conv import ConvBackend, parse_backend
 from dnet_jax.training.checkpoint import Checkpointer, CheckpointError, abstract_like
 from dnet_jax.training.distributed import initialize, process_local
 from dnet_jax.training.hooks import Hook, StepContext, every
@@ -81,22 +80,16 @@ def validation_metrics(disp0: np.ndarray, depth_gt: np.ndarray, cfg: Config) -> 
     return {f"de/{k}": v for k, v in metrics.metrics_dict(np.mean(out, axis=0)).items()}
 
 
-@contextlib.contextmanager
-def conv_backend(name: str):
-    """``--conv_backend`` for the steps traced inside; oneDNN needs one CPU device."""
+def conv_backend(name: str) -> ConvBackend:
+    """``--conv_backend`` as the backend the networks are built with; oneDNN needs one CPU device."""
     if name == "onednn" and jax.device_count() > 1:
         raise TrainError(
             f"--conv_backend onednn runs on one CPU device, not on {jax.device_count()} devices"
         )
-    old = conv.get_backend()
     try:
-        conv.set_backend(name)
-    except RuntimeError as e:
-        raise TrainError(f"--conv_backend: {e}") from None
-    try:
-        yield
-    finally:
-        conv.set_backend(old)
+        return parse_backend(name, os.environ)
+    except ValueError as e:
+        raise TrainError(f"--conv_backend {name}: {e}") from None
 
 
 def run(cfg: Config, hooks: Sequence[Hook] = ()) -> dict:
@@ -105,11 +98,10 @@ def run(cfg: Config, hooks: Sequence[Hook] = ()) -> dict:
     ``hooks`` run after the loop's own (validation and logs, then checkpoints), in order.
     """
     initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
-    with conv_backend(cfg.conv_backend):
-        return _run(cfg, tuple(hooks))
+    return _run(cfg, tuple(hooks), conv_backend(cfg.conv_backend))
 
 
-def _run(cfg: Config, hooks: tuple[Hook, ...]) -> dict:
+def _run(cfg: Config, hooks: tuple[Hook, ...], conv: ConvBackend) -> dict:
     pid, nproc = jax.process_index(), jax.process_count()
     primary = pid == 0
     log_path = cfg.log_path
@@ -132,7 +124,7 @@ def _run(cfg: Config, hooks: tuple[Hook, ...]) -> dict:
     total_steps = cfg.steps or cfg.num_epochs * steps_per_epoch
     imagenet = imagenet_weights_path(cfg)  # cached or downloaded now; offline: one line, no init
 
-    nets = Networks(cfg)
+    nets = Networks(cfg, conv)
     tx = make_optimizer(cfg, steps_per_epoch)
     mesh = make_mesh()
     variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed), imagenet)

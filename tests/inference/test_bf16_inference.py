@@ -27,7 +27,8 @@ import pytest
 from dnet_jax.evaluate import main as evaluate_main
 from dnet_jax.inference.predictor import Predictor
 from dnet_jax.models import DepthNet, depth_forward
-from dnet_jax.ops import conv, onednn
+from dnet_jax.ops import onednn
+from dnet_jax.ops.conv import ConvBackend
 from dnet_jax.weights import from_torch
 
 MAX_ABS, MEAN_REL, ABS_REL = 0.02, 0.01, 0.002
@@ -57,10 +58,9 @@ def reference(fixtures_dir):
 def test_fixture_disparities_in_bf16_track_the_f32_reference(reference, backend):
     _need(backend)
     _, weights, expected = reference
-    net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"])
+    net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"], ConvBackend(backend))
     fwd = lambda v, x: depth_forward(net, v, x, jnp.bfloat16)[0]  # noqa: E731
-    with conv.backend(backend):
-        lowered = jax.jit(fwd).lower(weights["depth"], expected["image"][None])
+    lowered = jax.jit(fwd).lower(weights["depth"], expected["image"][None])
     hlo = lowered.as_text()
     if backend == "onednn":  # the convolutions are oneDNN's, in bf16
         calls = [ln for ln in hlo.splitlines() if "dnet_onednn_conv_forward" in ln]

@@ -16,6 +16,7 @@ import pytest
 
 from dnet_jax.models import DepthNet, PoseNet
 from dnet_jax.ops import conv, onednn
+from dnet_jax.ops.conv import XLA, ConvBackend, parse_backend
 from dnet_jax.train import main as train_main
 from dnet_jax.weights import from_torch
 from _train_helpers import run_module, subprocess_env, tiny_train_args
@@ -30,6 +31,9 @@ def onednn_ready():
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(msg + "; under CI=true .ci/run installs dnet_jax[onednn]")
         pytest.skip(msg)
+
+
+ONEDNN = ConvBackend("onednn")
 
 
 def np_conv(x, w, strides, pads):
@@ -87,9 +91,8 @@ def test_op_and_gradients_match_numpy(onednn_ready, case):
     w = rng.standard_normal((k, k, c, o)).astype(np.float32)
     y_want = np_conv(x, w, (s, s), pads)
     y_bar = rng.standard_normal(y_want.shape)
-    with conv.backend("onednn"):
-        y, vjp = jax.vjp(lambda a, b: conv.conv2d(a, b, (s, s), pads), x, w)
-        x_bar, w_bar = vjp(jnp.asarray(y_bar, jnp.float32))
+    y, vjp = jax.vjp(lambda a, b: ONEDNN.conv2d(a, b, (s, s), pads), x, w)
+    x_bar, w_bar = vjp(jnp.asarray(y_bar, jnp.float32))
     x_bar_want, w_bar_want = np_conv_grads(x, w, (s, s), pads, y_bar)
     for got, want in ((y, y_want), (x_bar, x_bar_want), (w_bar, w_bar_want)):
         assert got.shape == want.shape
@@ -97,21 +100,19 @@ def test_op_and_gradients_match_numpy(onednn_ready, case):
 
 
 @pytest.mark.parametrize("form", ["nhwc", "blocked", "plain"])
-def test_each_weight_gradient_form_matches_numpy(onednn_ready, monkeypatch, form):
+def test_each_weight_gradient_form_matches_numpy(onednn_ready, form):
     """``$DNET_ONEDNN_WEIGHT_GRAD`` forces one of the forms that ``tuned`` chooses among: each
     must give numpy's w̄ on every case, whichever kernel oneDNN builds for it."""
-    monkeypatch.setenv("DNET_ONEDNN_WEIGHT_GRAD", form)
+    backend = parse_backend("onednn", {"DNET_ONEDNN_WEIGHT_GRAD": form})
+    assert backend == ConvBackend("onednn", weight_grad=form)
     for n, h, w_, c, o, k, s, pads in CASES:
         rng = np.random.default_rng(k * 10 + s + 1)
         x = rng.standard_normal((n, h, w_, c)).astype(np.float32)
         w = rng.standard_normal((k, k, c, o)).astype(np.float32)
         y_bar = rng.standard_normal(np_conv(x, w, (s, s), pads).shape)
-        with conv.backend("onednn"):
-            fn = jax.jit(
-                lambda a, b, g: jax.vjp(lambda b: conv.conv2d(a, b, (s, s), pads), b)[1](g)
-            )
-            hlo = fn.lower(x, w, y_bar.astype(np.float32)).as_text()
-            (w_bar,) = fn(x, w, y_bar.astype(np.float32))
+        fn = jax.jit(lambda a, b, g: jax.vjp(lambda b: backend.conv2d(a, b, (s, s), pads), b)[1](g))
+        hlo = fn.lower(x, w, y_bar.astype(np.float32)).as_text()
+        (w_bar,) = fn(x, w, y_bar.astype(np.float32))
         assert f"weight_grad = {conv.WEIGHT_GRAD_FORMS.index(form)}" in hlo
         want = np_conv_grads(x, w, (s, s), pads, y_bar)[1]
         assert np.abs(np.asarray(w_bar) - want).max() <= 1e-4 * np.abs(want).max()
@@ -119,26 +120,25 @@ def test_each_weight_gradient_form_matches_numpy(onednn_ready, monkeypatch, form
 
 def test_threads_per_call_default_to_the_process_cores(onednn_ready, monkeypatch):
     """Each oneDNN call of a traced step asks for the cores this process may run on, unless
-    ``$DNET_ONEDNN_THREADS`` or ``backend(..., threads=)`` says otherwise."""
-    monkeypatch.delenv("DNET_ONEDNN_THREADS", raising=False)
+    ``$DNET_ONEDNN_THREADS`` (read by :func:`parse_backend` from the environment it is given)
+    or ``ConvBackend(threads=)`` says otherwise; the process environment is not read at trace
+    time."""
     x, w = np.zeros((1, 8, 8, 4), np.float32), np.zeros((3, 3, 4, 4), np.float32)
 
-    def threads_attrs():
-        fn = jax.jit(jax.grad(lambda a, b: conv.conv2d(a, b, (1, 1), "SAME").sum(), (0, 1)))
+    def threads_attrs(backend):
+        fn = jax.jit(jax.grad(lambda a, b: backend.conv2d(a, b, (1, 1), "SAME").sum(), (0, 1)))
         return set(re.findall(r"threads = (\d+)", fn.lower(x, w).as_text()))
 
-    with conv.backend("onednn"):
-        assert threads_attrs() == {str(len(os.sched_getaffinity(0)))}
-        monkeypatch.setenv("DNET_ONEDNN_THREADS", "3")
-        assert threads_attrs() == {"3"}
-    monkeypatch.delenv("DNET_ONEDNN_THREADS")
-    with conv.backend("onednn", threads=5):
-        assert threads_attrs() == {"5"}
+    monkeypatch.setenv("DNET_ONEDNN_THREADS", "7")  # not read: only parse_backend reads it
+    assert threads_attrs(ONEDNN) == {str(len(os.sched_getaffinity(0)))}
+    assert threads_attrs(parse_backend("onednn", {"DNET_ONEDNN_THREADS": "3"})) == {"3"}
+    assert threads_attrs(ConvBackend("onednn", threads=5)) == {"5"}
 
 
 def test_unknown_weight_gradient_form_is_one_line(onednn_ready, monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("DNET_ONEDNN_WEIGHT_GRAD", "fastest")
-    assert "DNET_ONEDNN_WEIGHT_GRAD" in conv.backend_error("onednn")
+    with pytest.raises(ValueError, match="DNET_ONEDNN_WEIGHT_GRAD"):
+        parse_backend("onednn", os.environ)
     code = train_main(["--conv_backend", "onednn", "--log_dir", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1
@@ -160,11 +160,10 @@ def test_bf16_op_and_gradients_match_numpy(onednn_ready, case):
     x64, w64 = np.asarray(x, np.float64), np.asarray(w, np.float64)
     y_want = np_conv(x64, w64, (s, s), pads)
     y_bar = bf(rng.standard_normal(y_want.shape))
-    with conv.backend("onednn"):
-        fn = lambda a, b: conv.conv2d(a, b, (s, s), pads)  # noqa: E731
-        assert "dnet_onednn_conv_forward" in jax.jit(fn).lower(x, w).as_text()
-        y, vjp = jax.vjp(fn, x, w)
-        x_bar, w_bar = vjp(y_bar)
+    fn = lambda a, b: ONEDNN.conv2d(a, b, (s, s), pads)  # noqa: E731
+    assert "dnet_onednn_conv_forward" in jax.jit(fn).lower(x, w).as_text()
+    y, vjp = jax.vjp(fn, x, w)
+    x_bar, w_bar = vjp(y_bar)
     x_bar_want, w_bar_want = np_conv_grads(x64, w64, (s, s), pads, np.asarray(y_bar, np.float64))
     for got, want in ((y, y_want), (x_bar, x_bar_want), (w_bar, w_bar_want)):
         assert got.dtype == jnp.bfloat16 and got.shape == want.shape
@@ -174,11 +173,10 @@ def test_bf16_op_and_gradients_match_numpy(onednn_ready, case):
 def test_bf16_without_a_bf16_kernel_stays_on_xla(onednn_ready, monkeypatch):
     monkeypatch.setattr(onednn, "bf16_supported", lambda: False)
     x, w = jnp.ones((1, 8, 8, 4), jnp.bfloat16), jnp.ones((3, 3, 4, 8), jnp.bfloat16)
-    with conv.backend("onednn"):
-        hlo = jax.jit(lambda a, b: conv.conv2d(a, b, (1, 1), "SAME")).lower(x, w).as_text()
-        hlo32 = jax.jit(lambda a, b: conv.conv2d(a, b, (1, 1), "SAME")).lower(
-            x.astype(jnp.float32), w.astype(jnp.float32)
-        )
+    hlo = jax.jit(lambda a, b: ONEDNN.conv2d(a, b, (1, 1), "SAME")).lower(x, w).as_text()
+    hlo32 = jax.jit(lambda a, b: ONEDNN.conv2d(a, b, (1, 1), "SAME")).lower(
+        x.astype(jnp.float32), w.astype(jnp.float32)
+    )
     assert "dnet_onednn_conv_" not in hlo and "convolution" in hlo
     assert "dnet_onednn_conv_forward" in hlo32.as_text()
 
@@ -187,11 +185,13 @@ def test_bf16_without_a_bf16_kernel_stays_on_xla(onednn_ready, monkeypatch):
 def test_traced_under_onednn_the_step_has_no_xla_convolution(onednn_ready):
     x = jnp.ones((1, 16, 16, 4))
     w = jnp.ones((3, 3, 4, 8))
-    f = lambda a, b: jnp.sum(conv.conv2d(a, b, (1, 1), ((1, 1), (1, 1))) ** 2)  # noqa: E731
-    with conv.backend("onednn"):
-        hlo = jax.jit(jax.grad(f, (0, 1))).lower(x, w).as_text()
+
+    def f(backend):
+        return lambda a, b: jnp.sum(backend.conv2d(a, b, (1, 1), ((1, 1), (1, 1))) ** 2)
+
+    hlo = jax.jit(jax.grad(f(ONEDNN), (0, 1))).lower(x, w).as_text()
     assert hlo.count("dnet_onednn_conv_") == 3 and "convolution(" not in hlo
-    hlo = jax.jit(jax.grad(f, (0, 1))).lower(x, w).as_text()  # the default backend again
+    hlo = jax.jit(jax.grad(f(XLA), (0, 1))).lower(x, w).as_text()  # the default backend
     assert "dnet_onednn_conv_" not in hlo
 
 
@@ -199,11 +199,10 @@ def test_reference_fixture_disparities_through_onednn(onednn_ready, fixtures_dir
     folder = fixtures_dir / "dnet_reference"
     weights = from_torch.load_pth_folder(folder)
     expected = dict(np.load(folder / "expected.npz"))
-    net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"])
-    with conv.backend("onednn"):
-        disps, feats = jax.jit(lambda v, x: net.apply(v, x, False))(
-            weights["depth"], expected["image"][None]
-        )
+    net = DepthNet(weights["meta"]["num_layers"], weights["meta"]["dcp"], ONEDNN)
+    disps, feats = jax.jit(lambda v, x: net.apply(v, x, False))(
+        weights["depth"], expected["image"][None]
+    )
     for i in range(5):
         assert np.abs(np.asarray(feats[i][0]) - expected[f"feature_{i}"]).max() <= 1e-4
     for s in range(4):
@@ -223,14 +222,20 @@ def test_network_gradients_equal_xla_ones(onednn_ready):
     depth, pose = DepthNet(18, True), PoseNet("separate_resnet", 18, 2)
     vd, vp = random_variables(depth, img, False), random_variables(pose, pair, False)
 
-    def loss(pd, pp):
-        disps, _ = depth.apply({**vd, "params": pd}, img, False)
-        axis, trans = pose.apply({**vp, "params": pp}, pair, False)
-        return sum(jnp.mean(d**2) for d in disps) + jnp.sum(axis**2) + jnp.sum(trans**2)
+    def loss(backend):
+        d_net, p_net = depth.clone(conv=backend), pose.clone(conv=backend)
 
-    want = jax.jit(jax.grad(loss, (0, 1)))(vd["params"], vp["params"])
-    with conv.backend("onednn"):
-        got = jax.jit(jax.grad(loss, (0, 1)))(vd["params"], vp["params"])
+        def f(pd, pp):
+            disps, _ = d_net.apply({**vd, "params": pd}, img, False)
+            axis, trans = p_net.apply({**vp, "params": pp}, pair, False)
+            return sum(jnp.mean(d**2) for d in disps) + jnp.sum(axis**2) + jnp.sum(trans**2)
+
+        return f
+
+    want = jax.jit(jax.grad(loss(XLA), (0, 1)))(vd["params"], vp["params"])
+    got_fn = jax.jit(jax.grad(loss(ONEDNN), (0, 1)))
+    assert got_fn.lower(vd["params"], vp["params"]).as_text().count("dnet_onednn_conv_") > 100
+    got = got_fn(vd["params"], vp["params"])
     leaves = jax.tree_util.tree_leaves_with_path(want)
     assert len(leaves) > 100
     for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(got)):
@@ -239,10 +244,18 @@ def test_network_gradients_equal_xla_ones(onednn_ready):
         assert np.abs(a - b).max() <= 1e-4 * scale + 1e-12, jax.tree_util.keystr(path)
 
 
-def test_unknown_backend_is_named():
+def test_unknown_backend_and_bad_fields_are_named():
     with pytest.raises(ValueError, match="'cudnn'"):
-        conv.set_backend("cudnn")
-    assert conv.get_backend() == "xla"
+        parse_backend("cudnn")
+    with pytest.raises(ValueError, match="'cudnn'"):
+        ConvBackend("cudnn")
+    with pytest.raises(ValueError, match="threads .* got 0"):
+        ConvBackend("onednn", threads=0)
+    with pytest.raises(ValueError, match="'fastest'"):
+        ConvBackend("onednn", weight_grad="fastest")
+    with pytest.raises(ValueError, match=r"DNET_ONEDNN_THREADS .* 'two'"):
+        parse_backend("onednn", {"DNET_ONEDNN_THREADS": "two"})
+    assert parse_backend("xla", {"DNET_ONEDNN_THREADS": "two"}) == XLA  # oneDNN's only
 
 
 def test_missing_onednn_names_the_folder(monkeypatch, tmp_path):
@@ -256,7 +269,6 @@ def test_train_with_unavailable_onednn_is_one_line(monkeypatch, tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1
     assert "--conv_backend" in err and "/nowhere" in err
-    assert conv.get_backend() == "xla"
 
 
 @pytest.mark.slow  # trains in child processes
