@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import os
 from pathlib import Path
-from typing import Any
 
-from dnet_jax.cli import help_text
+from dnet_jax.cli import check_ranges, flag, parse_dataclass, parser_from_dataclass
 from dnet_jax.data.split_files import resolve_splits_dir
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 from dnet_jax.dgc.validity import DEFAULT_MIN_GROUND_RATIO
 from dnet_jax.image_size import size_error
+from dnet_jax.models.config import ModelConfig
 
 DEFAULT_DATA_ROOT = Path(
     os.environ.get("DNET_JAX_DATA", Path.home() / ".cache" / "dnet_jax" / "synthetic")
@@ -48,67 +47,62 @@ PRESETS = {
 }
 
 
-def _f(default, help: str, **kw) -> Any:
-    meta = {"help": help, **kw}
-    if isinstance(default, (list, tuple)):
-        return dataclasses.field(default=tuple(default), metadata=meta)
-    return dataclasses.field(default=default, metadata=meta)
-
-
 @dataclasses.dataclass(frozen=True)
 class Config:
     # --- data and run -------------------------------------------------------------------------
-    data_path: str = _f(
-        "",
+    data_path: str | None = flag(
+        None,
         "dataset root (default: the synthetic set under $DNET_JAX_DATA or "
         "~/.cache/dnet_jax/synthetic, generated when absent)",
     )
-    preset: str = _f(
-        "",
+    preset: str | None = flag(
+        None,
         "quickstart: a short monocular run on the synthetic set, then its scores and images "
         "(dnet_jax.quickstart); flags given with it override its values",
-        choices=["", *PRESETS],
+        choices=list(PRESETS),
     )
-    log_dir: str = _f(str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>")
-    model_name: str = _f("mdp", "the name of the folder to save the model in")
-    split: str = _f(
-        "",
+    log_dir: str = flag(
+        str(Path.home() / "tmp"), "log directory; runs go to <log_dir>/<model_name>"
+    )
+    model_name: str = flag("mdp", "the name of the folder to save the model in")
+    split: str | None = flag(
+        None,
         "training split (default: 'synthetic' for --dataset synthetic, else eigen_zhou)",
-        choices=["", "eigen_zhou", "eigen_full", "odom", "benchmark", "synthetic"],
+        choices=["eigen_zhou", "eigen_full", "odom", "benchmark", "synthetic"],
     )
-    splits_dir: str = _f(
-        "",
+    splits_dir: str | None = flag(
+        None,
         "new: folder of split files (default: <data_path>/splits for synthetic, "
         "else ./splits as fetched by `python -m dnet_jax.splits --download`)",
     )
-    dataset: str = _f(
+    dataset: str = flag(
         "synthetic", "dataset to train on", choices=["synthetic", "kitti", "kitti_odom"]
     )
-    png: bool = _f(False, "if set, trains from raw KITTI png files (instead of jpgs)")
-    height: int = _f(192, "input image height (multiple of 32)")
-    width: int = _f(640, "input image width (multiple of 32)")
-    use_calib_intrinsics: bool = _f(
+    png: bool = flag(False, "if set, trains from raw KITTI png files (instead of jpgs)")
+    height: int = flag(192, "input image height (multiple of 32)", ge=32)
+    width: int = flag(640, "input image width (multiple of 32)", ge=32)
+    use_calib_intrinsics: bool = flag(
         False, "new: use each drive's P_rect instead of the average KITTI K"
     )
-    resize_filter: str = _f(
-        "",
+    resize_filter: str | None = flag(
+        None,
         "new: how frames are resized: area (cv2 INTER_AREA) or lanczos "
         "(PIL's antialiased Lanczos, each scale from the one above, as "
         "the reference's loader) (default: lanczos for --dataset kitti / "
         "kitti_odom, area for synthetic)",
-        choices=["", "area", "lanczos"],
+        choices=["area", "lanczos"],
     )
     # --- model --------------------------------------------------------------------------------
-    num_layers: int = _f(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
-    weights_init: str = _f(
-        "",
+    num_layers: int = flag(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
+    weights_init: str | None = flag(
+        None,
         "pretrained (ImageNet encoders) or scratch (default: pretrained "
         "for --dataset kitti / kitti_odom, scratch for synthetic, so the "
         "default synthetic run needs no download)",
-        choices=["", "pretrained", "scratch"],
+        choices=["pretrained", "scratch"],
     )
-    imagenet_weights: str = _f(
-        "",
+    imagenet_weights: str | None = flag(
+        None,
         f"new: local torchvision resnet{{N}}-*.pth, or a folder "
         f"holding it, for pretrained (or ${IMAGENET_ENV}); without "
         f"one, torchvision's file is downloaded once into "
@@ -117,51 +111,55 @@ class Config:
         f"download.pytorch.org/models) and its sha256 checked; "
         f"offline, training stops with an error",
     )
-    baseline_multiscale: bool = _f(
+    baseline_multiscale: bool = flag(
         False, "use Monodepth2's baseline multi-scale decoder instead of DCP"
     )
-    pose_model_type: str = _f(
+    pose_model_type: str = flag(
         "separate_resnet", "normal or shared", choices=["posecnn", "separate_resnet", "shared"]
     )
-    pose_model_input: str = _f(
+    pose_model_input: str = flag(
         "pairs", "how many images the pose network gets", choices=["pairs", "all"]
     )
     # --- loss ---------------------------------------------------------------------------------
-    disparity_smoothness: float = _f(1e-3, "disparity smoothness weight λ")
-    scales: tuple = _f((0, 1, 2, 3), "scales used in the loss", nargs="+", type=int)
-    min_depth: float = _f(0.1, "minimum depth")
-    max_depth: float = _f(100.0, "maximum depth")
-    frame_ids: tuple = _f((0, -1, 1), "frames to load", nargs="+", type=int)
-    use_stereo: bool = _f(False, "if set, uses stereo pair for training")
-    avg_reprojection: bool = _f(False, "if set, uses average reprojection loss")
-    disable_automasking: bool = _f(False, "if set, doesn't do auto-masking")
-    no_ssim: bool = _f(False, "if set, disables ssim in the loss")
-    full_res_multiscale: bool = _f(
+    disparity_smoothness: float = flag(1e-3, "disparity smoothness weight λ", ge=0)
+    scales: tuple = flag((0, 1, 2, 3), "scales used in the loss", nargs="+", type=int)
+    min_depth: float = flag(0.1, "minimum depth", gt=0)
+    max_depth: float = flag(100.0, "maximum depth", gt=0)
+    frame_ids: tuple = flag((0, -1, 1), "frames to load", nargs="+", type=int)
+    use_stereo: bool = flag(False, "if set, uses stereo pair for training")
+    avg_reprojection: bool = flag(False, "if set, uses average reprojection loss")
+    disable_automasking: bool = flag(False, "if set, doesn't do auto-masking")
+    no_ssim: bool = flag(False, "if set, disables ssim in the loss")
+    full_res_multiscale: bool = flag(
         False,
         "new: Monodepth2's loss on disparities upsampled to full "
         "resolution (default: DNet's per-scale loss weighted v_s=1/2^s)",
     )
-    dgc_loss_weight: float = _f(0.0, "new: weight of the DGC metric-scale loss (0 = off)")
-    cam_height: float = _f(
-        KITTI_CAMERA_HEIGHT, "new: real camera height h_R in metres, for the DGC loss"
+    dgc_loss_weight: float = flag(0.0, "new: weight of the DGC metric-scale loss (0 = off)", ge=0)
+    cam_height: float = flag(
+        KITTI_CAMERA_HEIGHT, "new: real camera height h_R in metres, for the DGC loss", gt=0
     )
-    dgc_loss_s_max_deg: float = _f(
+    dgc_loss_s_max_deg: float = flag(
         5.0,
         "new: ground-normal angle S_max (degrees) of the DGC loss's soft "
         "ground weight (DGC scale recovery keeps the paper's 5)",
+        gt=0,
+        lt=90,
     )
-    dgc_loss_scale_only: bool = _f(
+    dgc_loss_scale_only: bool = flag(
         False,
         "new: the DGC loss's gradient rescales each frame's whole depth "
         "map (not only its ground pixels)",
     )
-    dgc_loss_min_ground_ratio: float = _f(
+    dgc_loss_min_ground_ratio: float = flag(
         DEFAULT_MIN_GROUND_RATIO,
         "new: a frame enters the DGC loss only when its soft ground ratio reaches this "
         "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
         "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)",
+        ge=0,
+        lt=1,
     )
-    dgc_loss_target: str = _f(
+    dgc_loss_target: str = flag(
         "scale",
         "new: what the DGC loss trains: 'scale', a learned metric scale s of the model (metric "
         "depth = s · D; the photometric loss is invariant to s, so the depth and pose nets "
@@ -170,72 +168,83 @@ class Config:
         "Adam's small steps, which costs the relative depth)",
         choices=["scale", "depth"],
     )
-    dgc_loss_method: str = _f(
+    dgc_loss_method: str = flag(
         "robust",
         "new: the DGC loss's camera-height estimator h_est: 'robust' (the fitted ground plane "
         "of dgc_scale(method='robust'), mean N_g · P over its inliers) or 'paper' (a soft "
         "trimmed mean over the pixels whose normal is within --dgc_loss_s_max_deg of vertical)",
         choices=["robust", "paper"],
     )
-    metric_scale_lr: float = _f(
+    metric_scale_lr: float = flag(
         1e-2,
         "new: learning rate of the learned metric scale's log (--dgc_loss_target scale), "
         "following --learning_rate's schedule; Adam moves log s by about this much per step",
+        gt=0,
     )
-    automask_warmup_steps: int = _f(
-        -1,
-        "new: the first N steps train without auto-masking's identity candidates, then "
-        "with them (near zero motion they make any small pose lower the loss and lock a "
-        "pose net trained from scratch on a sideways translation; 0 = auto-mask from step "
-        f"0; -1, the default: {AUTOMASK_WARMUP_STEPS} for monocular training, 0 with "
-        "--use_stereo, whose stereo source already learns from step 0)",
+    automask_warmup_steps: int | None = flag(
+        None,
+        "new: the first N steps train without auto-masking's identity candidates, then with "
+        f"them (0: auto-mask from step 0; default: {AUTOMASK_WARMUP_STEPS} for monocular "
+        "training, 0 with --use_stereo; docs/training.md says why)",
+        type=int,
+        ge=0,
     )
-    pose_translation_gain: float = _f(
+    pose_translation_gain: float = flag(
         1.0,
         "new: the pose network's translation is multiplied by this (Monodepth2: 1, its "
         "decoder's 0.01 output factor included); a larger gain lets a monocular model's "
         "translation, and so its depth, reach metric size with small weights, e.g. with "
         "--dgc_loss_weight",
+        gt=0,
     )
-    pose_warmup_steps: int = _f(
+    pose_warmup_steps: int = flag(
         0,
         "new: for the first N steps only the pose network learns (depth "
         "frozen), e.g. after loading an M+S model's weights",
+        ge=0,
     )
     # --- optimisation -------------------------------------------------------------------------
-    batch_size: int = _f(12, "batch size (global, over all devices and hosts)")
-    learning_rate: float = _f(1e-4, "learning rate")
-    num_epochs: int = _f(20, "number of epochs")
-    scheduler_step_size: int = _f(15, "step size of the scheduler (epochs)")
-    steps: int = _f(0, "new: total optimisation steps, overriding --num_epochs (0 = use epochs)")
-    seed: int = _f(
-        0, "new: seed of every random choice (init, data order, augmentation, auto-mask noise)"
+    batch_size: int = flag(12, "batch size (global, over all devices and hosts)", ge=1)
+    learning_rate: float = flag(1e-4, "learning rate", gt=0)
+    num_epochs: int = flag(20, "number of epochs", ge=1)
+    scheduler_step_size: int = flag(15, "step size of the scheduler (epochs)", ge=1)
+    steps: int | None = flag(
+        None, "new: total optimisation steps, overriding --num_epochs", type=int, ge=1
     )
-    precision: str = _f(
+    seed: int = flag(
+        0,
+        "new: seed of every random choice (init, data order, augmentation, auto-mask noise)",
+        ge=0,
+    )
+    precision: str = flag(
         "f32",
         "new: compute precision (bf16: bf16 compute, f32 params and loss)",
         choices=["f32", "bf16"],
     )
-    conv_backend: str = _f(
+    conv_backend: str = flag(
         "xla",
         "new: convolutions by XLA or by oneDNN (CPU, one device; pip install 'dnet_jax[onednn]')",
         choices=["xla", "onednn"],
     )
     # --- loading, logging, workers ------------------------------------------------------------
-    load_weights_folder: str = _f("", "orbax checkpoint or folder of reference .pth files to load")
-    models_to_load: tuple = _f(MODEL_PARTS, "models to load", nargs="+")
-    log_frequency: int = _f(250, "number of steps between each tensorboard log and validation")
-    save_frequency: int = _f(1, "number of epochs between each save")
-    save_step_frequency: int = _f(0, "new: also save every N steps (0 = off)")
-    keep_checkpoints: int = _f(3, "new: checkpoints kept (the last k)")
-    num_workers: int = _f(12, "number of dataloader workers (threads)")
-    no_progress: bool = _f(False, "new: disable the progress bar")
-    # --- distributed --------------------------------------------------------------------------
-    coordinator_address: str = _f(
-        "", "new: host:port of process 0 for jax.distributed (multi-host)"
+    load_weights_folder: str | None = flag(
+        None, "orbax checkpoint or folder of reference .pth files to load"
     )
-    num_processes: int = _f(1, "new: number of processes for jax.distributed")
-    process_id: int = _f(0, "new: this process's id for jax.distributed")
+    models_to_load: tuple = flag(MODEL_PARTS, "models to load", nargs="+")
+    log_frequency: int = flag(
+        250, "number of steps between each tensorboard log and validation", ge=1
+    )
+    save_frequency: int = flag(1, "number of epochs between each save", ge=1)
+    save_step_frequency: int = flag(0, "new: also save every N steps (0 = off)", ge=0)
+    keep_checkpoints: int = flag(3, "new: checkpoints kept (the last k)", ge=1)
+    num_workers: int = flag(12, "number of dataloader workers (threads)", ge=0)
+    no_progress: bool = flag(False, "new: disable the progress bar")
+    # --- distributed --------------------------------------------------------------------------
+    coordinator_address: str | None = flag(
+        None, "new: host:port of process 0 for jax.distributed (multi-host)"
+    )
+    num_processes: int = flag(1, "new: number of processes for jax.distributed", ge=1)
+    process_id: int = flag(0, "new: this process's id for jax.distributed", ge=0)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -280,7 +289,7 @@ class Config:
     @property
     def resolved_automask_warmup_steps(self) -> int:
         """``--automask_warmup_steps``, or its default: 200 for monocular training, 0 for M+S."""
-        if self.automask_warmup_steps >= 0:
+        if self.automask_warmup_steps is not None:
             return self.automask_warmup_steps
         return 0 if self.use_stereo else AUTOMASK_WARMUP_STEPS
 
@@ -295,16 +304,35 @@ class Config:
         )
 
     @property
+    def model(self) -> ModelConfig:
+        """The networks' settings among these flags (what ``Networks`` takes)."""
+        return ModelConfig(
+            num_layers=self.num_layers,
+            dcp=self.dcp,
+            frame_ids=tuple(self.frame_ids),
+            use_stereo=self.use_stereo,
+            pose_model_type=self.pose_model_type,
+            pose_model_input=self.pose_model_input,
+            precision=self.precision,
+            pose_translation_gain=self.pose_translation_gain,
+            learns_metric_scale=self.learns_metric_scale,
+            height=self.height,
+            width=self.width,
+        )
+
+    @property
     def num_pose_frames(self) -> int:
-        return 2 if self.pose_model_input == "pairs" else len(self.frame_ids)
+        return self.model.num_pose_frames
 
     @property
     def loader_frame_ids(self) -> tuple:
         """Frames the data pipeline loads: ``frame_ids`` plus ``'s'`` with --use_stereo."""
-        return tuple(self.frame_ids) + (("s",) if self.use_stereo else ())
+        return self.model.loader_frame_ids
 
     def validate(self) -> "Config":
-        """Raise ``ConfigError`` with one line naming the flag, or return self."""
+        """Raise ``ConfigError`` with one line naming the flag, or return self: every declared
+        range (:func:`~dnet_jax.cli.check_ranges`), then the relations between flags."""
+        check_ranges(self, ConfigError)
         if self.preset == "quickstart" and self.dataset != "synthetic":
             raise ConfigError(
                 f"--preset quickstart trains and scores on the synthetic set, not --dataset "
@@ -338,38 +366,9 @@ class Config:
                 f"--min_depth {self.min_depth} / --max_depth {self.max_depth}: need "
                 "0 < min_depth < max_depth"
             )
-        if self.batch_size <= 0:
-            raise ConfigError(f"--batch_size {self.batch_size} must be positive")
-        if self.learning_rate <= 0:
-            raise ConfigError(f"--learning_rate {self.learning_rate} must be positive")
-        if self.cam_height <= 0:
-            raise ConfigError(f"--cam_height {self.cam_height} must be > 0 (metres)")
-        if not 0.0 < self.dgc_loss_s_max_deg < 90.0:
-            raise ConfigError(
-                f"--dgc_loss_s_max_deg {self.dgc_loss_s_max_deg} must be in (0, 90) degrees"
-            )
-        if self.automask_warmup_steps < -1:
-            raise ConfigError(
-                f"--automask_warmup_steps {self.automask_warmup_steps} must be >= 0 "
-                "(or -1 for the default)"
-            )
-        if self.pose_warmup_steps < 0:
-            raise ConfigError(f"--pose_warmup_steps {self.pose_warmup_steps} must be >= 0")
-        if not 0.0 <= self.dgc_loss_min_ground_ratio < 1.0:
-            raise ConfigError(
-                f"--dgc_loss_min_ground_ratio {self.dgc_loss_min_ground_ratio} must be in [0, 1)"
-            )
-        if not self.pose_translation_gain > 0:
-            raise ConfigError(f"--pose_translation_gain {self.pose_translation_gain} must be > 0")
-        if not (math.isfinite(self.metric_scale_lr) and self.metric_scale_lr > 0):
-            raise ConfigError(f"--metric_scale_lr {self.metric_scale_lr} must be positive")
-        if self.dgc_loss_weight < 0:
-            raise ConfigError(f"--dgc_loss_weight {self.dgc_loss_weight} must be >= 0")
-        if self.steps < 0 or self.num_epochs <= 0:
-            raise ConfigError("--steps must be >= 0 and --num_epochs > 0")
         if self.pose_model_type == "shared" and self.pose_model_input == "all":
             raise ConfigError("--pose_model_type shared works with --pose_model_input pairs only")
-        if self.num_processes < 1 or not 0 <= self.process_id < self.num_processes:
+        if not self.process_id < self.num_processes:
             raise ConfigError(
                 f"--process_id {self.process_id} must be in [0, --num_processes "
                 f"{self.num_processes})"
@@ -385,44 +384,20 @@ class Config:
         bad = [m for m in self.models_to_load if m not in MODEL_PARTS]
         if bad:
             raise ConfigError(f"--models_to_load {bad[0]!r} is not one of {' '.join(MODEL_PARTS)}")
-        for name in ("log_frequency", "save_frequency", "keep_checkpoints"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"--{name} {getattr(self, name)} must be positive")
         return self
 
     # ------------------------------------------------------------------------------------------
     @classmethod
     def parser(cls) -> argparse.ArgumentParser:
-        p = argparse.ArgumentParser(
-            prog="python -m dnet_jax.train",
-            description="Train DNet (self-supervised monocular depth).",
+        return parser_from_dataclass(
+            cls, "python -m dnet_jax.train", "Train DNet (self-supervised monocular depth)."
         )
-        for f in dataclasses.fields(cls):
-            meta = dict(f.metadata)
-            flag = "--" + f.name
-            if isinstance(f.default, bool):
-                p.add_argument(flag, action="store_true", help=help_text(meta["help"]))
-                continue
-            kw = {"help": help_text(meta["help"]), "default": f.default}
-            if "choices" in meta:
-                kw["choices"] = meta["choices"]
-            if "nargs" in meta:
-                kw["nargs"] = meta["nargs"]
-                kw["type"] = meta.get("type", str)
-            else:
-                kw["type"] = type(f.default)
-            p.add_argument(flag, **kw)
-        return p
 
     @classmethod
     def from_args(cls, argv=None) -> "Config":
         parser = cls.parser()
         preset = parser.parse_known_args(argv)[0].preset
-        if preset:
-            parser.set_defaults(**PRESETS[preset])
-        ns = parser.parse_args(argv)
-        values = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(ns).items()}
-        return cls(**values).validate()
+        return parse_dataclass(cls, parser, argv, **PRESETS.get(preset, {})).validate()
 
     def replace(self, **kw) -> "Config":
         return dataclasses.replace(self, **kw)

@@ -9,49 +9,46 @@ writes the checkpoint :func:`dnet_jax.weights.store.load_weights` reads; the key
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import sys
 
-from dnet_jax.cli import run_or_exit_2
+from dnet_jax.cli import flag, parse_dataclass, parser_from_dataclass, run_or_exit_2
 from dnet_jax.weights.from_torch import load_pth_folder
 from dnet_jax.models.resnet import BLOCKS
 from dnet_jax.weights.store import save_weights
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="python -m dnet_jax.convert",
-        description="Convert a Monodepth2/DNet .pth weights folder to an orbax checkpoint.",
+@dataclasses.dataclass(frozen=True)
+class ConvertConfig:
+    """``python -m dnet_jax.convert``'s flags."""
+
+    load_weights_folder: str | None = flag(
+        None, "folder with encoder.pth, depth.pth[, pose*.pth]", required=True
     )
-    ap.add_argument(
-        "--load_weights_folder",
-        required=True,
-        help="folder with encoder.pth, depth.pth[, pose*.pth]",
-    )
-    ap.add_argument("--out", required=True, help="output checkpoint directory")
-    ap.add_argument(
-        "--num_layers",
+    out: str | None = flag(None, "output checkpoint directory", required=True)
+    num_layers: int | None = flag(
+        None,
+        "ResNet depth (default: inferred from encoder.pth)",
         type=int,
-        default=None,
         choices=sorted(BLOCKS),
-        help="ResNet depth (default: inferred from encoder.pth)",
     )
-    ap.add_argument(
-        "--decoder",
-        choices=("dcp", "baseline"),
-        default=None,
-        help="depth decoder (default: inferred from depth.pth)",
+    decoder: str | None = flag(
+        None, "depth decoder (default: inferred from depth.pth)", choices=("dcp", "baseline")
     )
-    ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    return ap
+    overwrite: bool = flag(False, "replace --out if it exists")
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    p = parser_from_dataclass(
+        ConvertConfig,
+        "python -m dnet_jax.convert",
+        "Convert a Monodepth2/DNet .pth weights folder to an orbax checkpoint.",
+    )
+    args = parse_dataclass(ConvertConfig, p, argv)
     return run_or_exit_2(lambda: _convert(args))
 
 
-def _convert(args) -> None:
+def _convert(args: ConvertConfig) -> None:
     dcp = None if args.decoder is None else args.decoder == "dcp"
     weights = load_pth_folder(args.load_weights_folder, args.num_layers, dcp)
     save_weights(args.out, weights, overwrite=args.overwrite)

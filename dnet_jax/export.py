@@ -1,59 +1,62 @@
 """``python -m dnet_jax.export``: the metric-depth function as a portable StableHLO file.
 
     python -m dnet_jax.export --load_weights_folder W --out model.stablehlo \\
-        [--height 192 --width 640] [--dgc_method robust] [--platforms cpu,cuda] [--batch 0]
+        [--height 192 --width 640] [--dgc_method robust] [--platforms cpu,cuda] [--batch N]
         [--relative_only | --learned_metric]
 
 The artefact (:mod:`dnet_jax.inference.exported`) holds the network, disp → depth, DGC and the metric
-depth: ``load_exported(open(F, "rb").read())(images, K, cam_height)``. ``--batch 0`` (the
-default) exports a symbolic batch dimension; ``--relative_only`` exports images → (disp, D_rel);
+depth: ``load_exported(open(F, "rb").read())(images, K, cam_height)``. Without ``--batch``
+the artefact has a symbolic batch dimension; ``--relative_only`` exports images → (disp, D_rel);
 ``--learned_metric`` exports images → (disp, D_rel, s · D_rel) with the weights' learned metric
 scale s (no K or camera height needed).
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
-from dnet_jax.cli import run_or_exit_2
+from dnet_jax.cli import check_ranges, flag, parse_dataclass, parser_from_dataclass, run_or_exit_2
 from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.inference.exported import export_predictor
 from dnet_jax.inference.predictor import make_predictor
 
 
-def _parser():
-    p = argparse.ArgumentParser(
-        prog="python -m dnet_jax.export", description=__doc__.splitlines()[0]
+@dataclasses.dataclass(frozen=True)
+class ExportConfig:
+    """``python -m dnet_jax.export``'s flags."""
+
+    load_weights_folder: str | None = flag(None, "DNet checkpoint or .pth folder", required=True)
+    out: str | None = flag(None, "the artefact's file", required=True)
+    height: int | None = flag(None, "input height (default: the weights')", type=int, ge=32)
+    width: int | None = flag(None, "input width (default: the weights')", type=int, ge=32)
+    batch: int | None = flag(
+        None, "fixed batch size (default: a symbolic batch dimension)", type=int, ge=1
     )
-    p.add_argument("--load_weights_folder", required=True, help="DNet checkpoint or .pth folder")
-    p.add_argument("--out", required=True, help="the artefact's file")
-    p.add_argument("--height", type=int, default=0, help="input height (default: the weights')")
-    p.add_argument("--width", type=int, default=0, help="input width (default: the weights')")
-    p.add_argument("--batch", type=int, default=0, help="fixed batch size (0: symbolic)")
-    p.add_argument("--dgc_method", default="paper", choices=["paper", "robust"])
-    p.add_argument("--s_max_deg", type=float, default=5.0)
-    p.add_argument("--min_depth", type=float, default=0.1)
-    p.add_argument("--max_depth", type=float, default=100.0)
-    p.add_argument("--platforms", default="cpu,cuda", help="comma-separated: cpu, cuda, rocm, tpu")
-    p.add_argument("--relative_only", action="store_true", help="images -> (disp, D_rel) only")
-    p.add_argument(
-        "--learned_metric",
-        action="store_true",
-        help="images -> (disp, D_rel, s*D_rel) with the weights' learned metric scale s",
+    dgc_method: str = flag(
+        "paper", "DGC's ground: the paper's normals, or a fitted plane", choices=("paper", "robust")
     )
-    return p
+    s_max_deg: float = flag(5.0, "the paper method's S_max (degrees)", gt=0, lt=90)
+    min_depth: float = flag(0.1, "the depth at disparity 1", gt=0)
+    max_depth: float = flag(100.0, "the depth at disparity 0", gt=0)
+    platforms: str = flag("cpu,cuda", "comma-separated: cpu, cuda, rocm, tpu")
+    relative_only: bool = flag(False, "images -> (disp, D_rel) only")
+    learned_metric: bool = flag(
+        False, "images -> (disp, D_rel, s*D_rel) with the weights' learned metric scale s"
+    )
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    p = parser_from_dataclass(ExportConfig, "python -m dnet_jax.export", __doc__.splitlines()[0])
+    args = parse_dataclass(ExportConfig, p, argv)
     return run_or_exit_2(lambda: _export(args))
 
 
-def _export(args) -> None:
-    if args.batch < 0:
-        raise ValueError(f"--batch {args.batch} must be >= 0 (0: symbolic)")
+def _export(args: ExportConfig) -> None:
+    check_ranges(args)
+    if not args.min_depth < args.max_depth:
+        raise ValueError(f"--min_depth {args.min_depth} must be < --max_depth {args.max_depth}")
     if args.relative_only and args.learned_metric:
         raise ValueError("--relative_only and --learned_metric are exclusive: choose one")
     weights = load_weights_checked(args.load_weights_folder)
@@ -74,7 +77,7 @@ def _export(args) -> None:
         )
     blob = export_predictor(
         predictor,
-        args.batch or None,
+        args.batch,
         height,
         width,
         metric=not (args.relative_only or args.learned_metric),

@@ -7,28 +7,31 @@ and checks each against its sha256 pin; ``--verify DIR`` checks a local folder
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Sequence
 
-from dnet_jax.cli import run_or_exit_2
+from dnet_jax.cli import flag, parse_dataclass, parser_from_dataclass, run_or_exit_2
 from dnet_jax.data.split_files import BASE_URL, SHA256, SPLITS, download, verify
 
 
+@dataclasses.dataclass(frozen=True)
+class SplitsConfig:
+    """``python -m dnet_jax.splits``'s flags: exactly one of ``--download`` and ``--verify``."""
+
+    download: str | None = flag(None, "fetch the split files into this folder")
+    verify: str | None = flag(None, "check the split files in this folder against the pins")
+    split: tuple | None = flag(None, f"only these splits ({', '.join(SPLITS)})", nargs="+")
+    base_url: str = flag(BASE_URL, "where the split files are fetched from")
+    overwrite: bool = flag(False, "replace files that are already there")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m dnet_jax.splits", description=__doc__.split("\n")[0]
-    )
-    g = ap.add_mutually_exclusive_group(required=True)
-    g.add_argument("--download", metavar="DIR", help="fetch the split files into DIR")
-    g.add_argument("--verify", metavar="DIR", help="check the split files in DIR against the pins")
-    ap.add_argument(
-        "--split", nargs="+", default=None, help=f"only these splits ({', '.join(SPLITS)})"
-    )
-    ap.add_argument("--base_url", default=BASE_URL)
-    ap.add_argument("--overwrite", action="store_true")
-    a = ap.parse_args(argv)
+    p = parser_from_dataclass(SplitsConfig, "python -m dnet_jax.splits", __doc__.split("\n")[0])
+    a = parse_dataclass(SplitsConfig, p, argv)
+    if (a.download is None) == (a.verify is None):
+        p.error("give one of --download DIR and --verify DIR")
     return run_or_exit_2(lambda: _download(a) if a.download else _verify(a))
 
 

@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     test_imgs = np.stack([t["color_0"][0] for t in tb])
     test_gt = np.stack([t["depth_gt"] for t in tb])
 
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     lcfg = loss_config(cfg)
 
     @jax.jit

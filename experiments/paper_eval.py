@@ -168,10 +168,10 @@ def add_split_args(p: argparse.ArgumentParser, out_default: Path, side_by_side=F
     )
     p.add_argument("--png", action="store_true", help="read png images instead of jpg")
     p.add_argument(
-        "--height", type=int, default=0, help="network input height (default: the weights')"
+        "--height", type=int, default=None, help="network input height (default: the weights')"
     )
     p.add_argument(
-        "--width", type=int, default=0, help="network input width (default: the weights')"
+        "--width", type=int, default=None, help="network input width (default: the weights')"
     )
     p.add_argument("--batch_size", type=int, default=8)
     p.add_argument(

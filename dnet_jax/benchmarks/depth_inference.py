@@ -25,7 +25,7 @@ def scratch_config(**fields) -> Config:
 def depth_model(num_layers: int = 18, precision: str = "f32", conv: ConvBackend = XLA):
     """``(nets, variables)``: random-weight depth network of a scratch config, its convolutions
     computed by ``conv``."""
-    nets = Networks(scratch_config(num_layers=num_layers, precision=precision), conv)
+    nets = Networks(scratch_config(num_layers=num_layers, precision=precision).model, conv)
     return nets, jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
 
 
@@ -80,7 +80,7 @@ def depth_inference(
         compiled, compile_s = compile_timed(fwd, variables, x)
         flops = flops_of(compiled)
         if conv.onednn:  # XLA counts no flops in a custom call: count its own convolutions
-            xla_nets = Networks(nets.cfg)
+            xla_nets = Networks(nets.model)
             flops = flops_of(jax.jit(xla_nets.depth).lower(variables, x))
         runs[b] = (lambda c=compiled, x=x: c(variables, x)), max(3, repeats // max(1, b // 2))
         t = timed(*runs[b])

@@ -52,7 +52,7 @@ def plan(args) -> dict:
         "matmul_n": 1024 if q else 2048,
         "matmul_repeats": 5 if q else 10,
         "inference_hw": (192, 640),
-        "inference_batches": args.infer_batches or [1, 8] + ([64] if gpu else []),
+        "inference_batches": list(args.infer_batches or [1, 8] + ([64] if gpu else [])),
         "inference_repeats": 5 if q else 20,
         "layout_hw": (64, 192) if q else (192, 640),
         "layout_repeats": 5 if q else 20,

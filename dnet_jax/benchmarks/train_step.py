@@ -66,14 +66,14 @@ class TrainBench:
             dgc_loss_weight=dgc_loss_weight,
             precision=precision,
         )
-        self.nets = Networks(self.cfg, conv)
+        self.nets = Networks(self.cfg.model, conv)
         self.tx = make_optimizer(self.cfg, 1000)
         devices = jax.devices()
         n = max(d for d in range(1, len(devices) + 1) if batch % d == 0)
         self.mesh = make_mesh(devices[:n])
         variables = jax.tree_util.tree_map(np.asarray, self.nets.init(jax.random.PRNGKey(0)))
         self.state = replicate(create_state(variables, self.tx, 0), self.mesh)
-        self.fn = compile_train_step(self.nets, self.tx, self.mesh)
+        self.fn = compile_train_step(self.cfg, self.nets, self.tx, self.mesh)
         self.key = jax.random.PRNGKey(1)
         self.compiled = None
 

@@ -25,18 +25,18 @@ from dnet_jax.ops.conv import ConvBackend, parse_backend
 from dnet_jax.weights.checked import load_weights_checked
 
 
-def load_weights(folder: str, num_layers: int = 0, decoder: str = "") -> dict:
-    """``load_weights_checked`` of ``--load_weights_folder`` (``num_layers`` 0 and ``decoder`` ""
+def load_weights(folder: str, num_layers: int | None = None, decoder: str | None = None) -> dict:
+    """``load_weights_checked`` of ``--load_weights_folder`` (``num_layers`` and ``decoder`` None
     take the weights' own); a bad folder is an :class:`EvalError`."""
     try:
         return load_weights_checked(
-            folder, num_layers or None, {"dcp": True, "baseline": False}.get(decoder)
+            folder, num_layers, {"dcp": True, "baseline": False}.get(decoder)
         )
     except (FileNotFoundError, ValueError) as exc:
         raise EvalError(str(exc)) from None
 
 
-def input_size(height: int, width: int, meta: dict) -> tuple[int, int]:
+def input_size(height: int | None, width: int | None, meta: dict) -> tuple[int, int]:
     """(H, W) of the network input: the flags, else the weights', else 192×640; multiples of 32."""
     height = height or meta.get("height") or 192
     width = width or meta.get("width") or 640

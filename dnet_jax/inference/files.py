@@ -22,6 +22,7 @@ from dnet_jax.image_size import check_size
 from dnet_jax.inference.predictor import make_predictor
 from dnet_jax.inference.video import SequenceError, predict_sequence
 from dnet_jax.models import DepthNet
+from dnet_jax.inference.config import PredictConfig, PredictError, check_predict_config
 from dnet_jax.ops.conv import parse_backend
 from dnet_jax.weights.checked import load_weights_checked
 
@@ -36,10 +37,6 @@ SEQUENCE_FLAGS = (
     "s_max_deg",
     "temporal",
 )
-
-
-class PredictError(RuntimeError):
-    """Bad input to the predict command, said in one line."""
 
 
 def iter_frames(path: Path, skip_bad: bool, counter: dict):
@@ -106,16 +103,11 @@ def video_fps(path: Path) -> float:
     return 10.0
 
 
-def predict_path(args) -> int:
+def predict_path(args: PredictConfig) -> int:
     """Depth for ``args.image_path`` (an image, a folder of images or a video) into
     ``args.out_dir``: the flags of ``python -m dnet_jax.predict``, whose docstring lists the
     files written (docs/inference.md in full). Returns 0; bad input raises PredictError."""
-    if args.cam_height <= 0:
-        raise PredictError(f"--cam_height {args.cam_height} must be > 0 (metres)")
-    if args.batch_size < 1:
-        raise PredictError(f"--batch_size {args.batch_size} must be >= 1")
-    if args.temporal_window < 1:
-        raise PredictError(f"--temporal_window {args.temporal_window} must be >= 1")
+    check_predict_config(args)
     K_user = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     # The first frame is read before the network is built: a missing or unreadable input fails
     # in one line without the wait for the weights' initialisation and compilation.

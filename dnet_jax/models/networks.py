@@ -1,6 +1,7 @@
 """The depth and pose networks of one training config, applied as pure functions of their variables.
 
-``Networks(cfg, conv)`` holds the Flax modules, their convolutions computed by ``conv`` (a
+``Networks(model, conv)`` holds the Flax modules of a :class:`ModelConfig` (a training run's
+``Config.model``), their convolutions computed by ``conv`` (a
 :class:`~dnet_jax.ops.conv.ConvBackend`, XLA by default); ``init(key)`` gives the variables pytree
 
     {'params':      {'depth': {'encoder', 'decoder'}, 'pose': {...}[, 'metric': {'log_s'}]},
@@ -8,7 +9,7 @@
 
 (``'metric'``: a learned metric scale s = exp(log_s)), and ``forward`` maps a batch to
 disparities (scales 0..3) and target->source poses ``T_{t→t'}`` (B, F−1, 4, 4) in
-``cfg.loader_frame_ids[1:]`` order (posecnn's with unscaled translations). Which frames the pose
+``model.loader_frame_ids[1:]`` order (posecnn's with unscaled translations). Which frames the pose
 net sees, inversions and stereo: docs/training.md.
 """
 
@@ -17,7 +18,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dnet_jax.config import Config
 from dnet_jax.geometry import transformation_from_parameters
 from dnet_jax.models import (
     PRECISIONS,
@@ -28,29 +28,32 @@ from dnet_jax.models import (
     depth_forward,
     num_ch_enc,
 )
+from dnet_jax.models.config import ModelConfig
 from dnet_jax.ops.conv import XLA, ConvBackend
 
 
 class Networks:
-    """Flax modules for ``cfg`` and the pure forward pass of the whole model."""
+    """Flax modules for ``model`` and the pure forward pass of the whole model."""
 
-    def __init__(self, cfg: Config, conv: ConvBackend = XLA):
-        self.cfg, self.conv = cfg, conv
-        self.encoder = ResnetEncoder(cfg.num_layers, 1, conv)
-        self.decoder = DepthDecoder(num_ch_enc(cfg.num_layers), cfg.dcp, conv)
-        self.depth_net = DepthNet(cfg.num_layers, cfg.dcp, conv)  # encoder + decoder, inference
-        self.temporal = tuple(f for f in cfg.frame_ids if f != 0)
+    def __init__(self, model: ModelConfig, conv: ConvBackend = XLA):
+        if not isinstance(model, ModelConfig):
+            raise TypeError(f"Networks takes a ModelConfig (a Config's .model), got {model!r:.80}")
+        self.model, self.conv = model, conv
+        self.encoder = ResnetEncoder(model.num_layers, 1, conv)
+        self.decoder = DepthDecoder(num_ch_enc(model.num_layers), model.dcp, conv)
+        self.depth_net = DepthNet(model.num_layers, model.dcp, conv)  # encoder + decoder, inference
+        self.temporal = tuple(f for f in model.frame_ids if f != 0)
         self.pose = None
         if self.temporal:
-            n = cfg.num_pose_frames
-            frames_out = 2 if cfg.pose_model_type == "separate_resnet" and n == 2 else n - 1
-            self.pose = PoseNet(cfg.pose_model_type, cfg.num_layers, n, frames_out, conv)
-        self.compute_dtype = PRECISIONS[cfg.precision]
+            n = model.num_pose_frames
+            frames_out = 2 if model.pose_model_type == "separate_resnet" and n == 2 else n - 1
+            self.pose = PoseNet(model.pose_model_type, model.num_layers, n, frames_out, conv)
+        self.compute_dtype = PRECISIONS[model.precision]
 
     # ------------------------------------------------------------------------------------------
     def init(self, key, height: int | None = None, width: int | None = None) -> dict:
         """Random variables (jit-compiled init; the size only shapes the trace, not the weights)."""
-        h, w = height or min(self.cfg.height, 64), width or min(self.cfg.width, 64)
+        h, w = height or min(self.model.height, 64), width or min(self.model.width, 64)
         return jax.jit(self._init, static_argnums=(1, 2))(key, h, w)
 
     def _init(self, key, h: int, w: int) -> dict:
@@ -62,16 +65,16 @@ class Networks:
         params = {"depth": {"encoder": enc["params"], "decoder": dec["params"]}}
         stats = {"depth": {"encoder": enc["batch_stats"]}}
         if self.pose is not None:
-            if self.cfg.pose_model_type == "shared":
-                pin = [feats] * self.cfg.num_pose_frames
+            if self.model.pose_model_type == "shared":
+                pin = [feats] * self.model.num_pose_frames
             else:
-                pin = jnp.zeros((1, h, w, 3 * self.cfg.num_pose_frames), jnp.float32)
+                pin = jnp.zeros((1, h, w, 3 * self.model.num_pose_frames), jnp.float32)
             pv = self.pose.init(k_pose, pin, train=False)
             params["pose"] = pv["params"]
             stats["pose"] = pv.get("batch_stats", {})
         else:
             params["pose"], stats["pose"] = {}, {}
-        if self.cfg.learns_metric_scale:  # log s of the learned metric scale, s = 1 at init
+        if self.model.learns_metric_scale:  # log s of the learned metric scale, s = 1 at init
             params["metric"] = {"log_s": jnp.zeros((), jnp.float32)}
         return {"params": params, "batch_stats": stats}
 
@@ -95,7 +98,7 @@ class Networks:
         v = {"params": self._cast(params["pose"])}
         if stats["pose"]:
             v["batch_stats"] = stats["pose"]
-        gain = self.cfg.pose_translation_gain  # --pose_translation_gain (1: Monodepth2)
+        gain = self.model.pose_translation_gain  # --pose_translation_gain (1: Monodepth2)
         if train and stats["pose"]:
             (aa, t), upd = self.pose.apply(v, inputs, train=True, mutable=["batch_stats"])
             return aa, t * gain if gain != 1 else t, upd["batch_stats"]
@@ -121,14 +124,14 @@ class Networks:
           ``(disps, poses, new_stats)``: disps a tuple of 4 (B, H/2^s, W/2^s, 1) float32;
           poses (B, F−1, 4, 4) float32 target->source; new_stats the updated batch statistics.
         """
-        cfg = self.cfg
-        frames = cfg.loader_frame_ids
+        m = self.model
+        frames = m.loader_frame_ids
         colors = batch["color_aug"].astype(self.compute_dtype)
         b = colors.shape[0]
         new_stats = {"depth": {}, "pose": stats["pose"]}
         by_frame = {f: colors[:, i] for i, f in enumerate(frames)}
 
-        if cfg.pose_model_type == "shared" and self.temporal:
+        if m.pose_model_type == "shared" and self.temporal:
             # Monodepth2: every temporal frame goes through the depth encoder in one pass.
             tf = [f for f in frames if f != "s"]
             stacked = jnp.concatenate([by_frame[f] for f in tf], axis=0)
@@ -144,11 +147,11 @@ class Networks:
         poses = {}
         if self.temporal:
             pstats = stats
-            if cfg.pose_model_input == "all":
+            if m.pose_model_input == "all":
                 tf = [f for f in frames if f != "s"]
                 inputs = (
                     [feats_of[f] for f in tf]
-                    if cfg.pose_model_type == "shared"
+                    if m.pose_model_type == "shared"
                     else jnp.concatenate([by_frame[f] for f in tf], axis=-1)
                 )
                 aa, t, ps = self._pose(params, pstats, inputs, train)
@@ -160,7 +163,7 @@ class Networks:
             else:
                 for f in self.temporal:
                     pair = (f, 0) if f < 0 else (0, f)
-                    if cfg.pose_model_type == "shared":
+                    if m.pose_model_type == "shared":
                         inputs = [feats_of[pair[0]], feats_of[pair[1]]]
                     else:
                         inputs = jnp.concatenate([by_frame[pair[0]], by_frame[pair[1]]], axis=-1)

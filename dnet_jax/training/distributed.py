@@ -21,7 +21,7 @@ __all__ = ["initialize", "process_local"]
 
 
 def initialize(
-    coordinator_address: str = "",
+    coordinator_address: str | None = None,
     num_processes: int = 1,
     process_id: int = 0,
     cpu_collectives: str = "gloo",
@@ -29,7 +29,7 @@ def initialize(
     """Start ``jax.distributed`` when ``num_processes > 1`` (a no-op for one process).
 
     Args:
-      coordinator_address: ``host:port`` of process 0. Empty: let JAX detect the cluster
+      coordinator_address: ``host:port`` of process 0. None: let JAX detect the cluster
         (SLURM, Open MPI, TPU pods), which then also supplies the process count and id.
       num_processes, process_id: this job's size and this process's rank in [0, num_processes).
       cpu_collectives: ``jax_cpu_collectives_implementation`` to set first (``'gloo'``, ``'mpi'``).

@@ -124,7 +124,7 @@ def _run(cfg: Config, hooks: tuple[Hook, ...], conv: ConvBackend) -> dict:
     total_steps = cfg.steps or cfg.num_epochs * steps_per_epoch
     imagenet = imagenet_weights_path(cfg)  # cached or downloaded now; offline: one line, no init
 
-    nets = Networks(cfg, conv)
+    nets = Networks(cfg.model, conv)
     tx = make_optimizer(cfg, steps_per_epoch)
     mesh = make_mesh()
     variables = initial_variables(cfg, nets, jax.random.PRNGKey(cfg.seed), imagenet)
@@ -141,8 +141,8 @@ def _run(cfg: Config, hooks: tuple[Hook, ...], conv: ConvBackend) -> dict:
         print(f"resuming from step {start} ({ckpt.directory})")
     elif primary:
         (log_path / "opt.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
-    step_fn = compile_train_step(nets, tx, mesh)
-    eval_fn = compile_eval_step(nets, mesh)
+    step_fn = compile_train_step(cfg, nets, tx, mesh)
+    eval_fn = compile_eval_step(cfg, nets, mesh)
     log = RunLog(log_path, enabled=primary)
 
     def save(ctx: StepContext) -> None:

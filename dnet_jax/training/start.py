@@ -152,7 +152,7 @@ def load_parts(
 
 def _check_same_shapes(variables, cfg, ref=None):
     if ref is None:
-        ref = jax.eval_shape(lambda: Networks(cfg).init(jax.random.PRNGKey(0)))
+        ref = jax.eval_shape(lambda: Networks(cfg.model).init(jax.random.PRNGKey(0)))
     flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
     for path, a in jax.tree_util.tree_flatten_with_path(variables)[0]:
         r = flat_ref.get(path)

@@ -79,10 +79,12 @@ def dgc_loss_term(cfg: Config, disp0, K0, log_s=None):
     return l_dgc
 
 
-def objective(nets: Networks, params, stats, batch, key, train: bool = True, automask_on=None):
-    """Total loss of one batch; returns ``(loss, (aux, new_stats))``. ``automask_on``: a traced
-    bool that switches auto-masking's identity candidates off when False (the warm-up)."""
-    cfg = nets.cfg
+def objective(
+    cfg: Config, nets: Networks, params, stats, batch, key, train: bool = True, automask_on=None
+):
+    """Total loss of one batch under the run's ``cfg``; returns ``(loss, (aux, new_stats))``.
+    ``automask_on``: a traced bool that switches auto-masking's identity candidates off when
+    False (the warm-up)."""
     disps, poses, new_stats = nets.forward(params, stats, batch, train)
     scales = tuple(cfg.scales)
     colors = {s: batch[f"color_{s}"] for s in scales}
@@ -106,12 +108,12 @@ def objective(nets: Networks, params, stats, batch, key, train: bool = True, aut
     return loss, (aux, new_stats)
 
 
-def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
-    """One optimisation step. Pure; ``key`` seeds the auto-mask noise of this step."""
-    grad_fn = jax.value_and_grad(functools.partial(objective, nets), has_aux=True)
+def train_step(state: TrainState, batch: dict, key, *, cfg: Config, nets: Networks, tx):
+    """One optimisation step of the run ``cfg``. Pure; ``key`` seeds the auto-mask noise."""
+    grad_fn = jax.value_and_grad(functools.partial(objective, cfg, nets), has_aux=True)
     automask_on = None
-    warmup = nets.cfg.resolved_automask_warmup_steps
-    if warmup > 0 and not nets.cfg.disable_automasking:
+    warmup = cfg.resolved_automask_warmup_steps
+    if warmup > 0 and not cfg.disable_automasking:
         automask_on = state.step >= warmup
     (loss, (aux, new_stats)), grads = grad_fn(
         state.params, state.batch_stats, batch, key, True, automask_on
@@ -120,9 +122,9 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
         jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
     )
     if (
-        nets.cfg.pose_warmup_steps > 0
+        cfg.pose_warmup_steps > 0
     ):  # depth frozen: zero gradients (Adam's moments stay 0), stats kept
-        frozen = state.step < nets.cfg.pose_warmup_steps
+        frozen = state.step < cfg.pose_warmup_steps
         grads = {
             **grads,
             "depth": jax.tree_util.tree_map(lambda g: jnp.where(frozen, 0.0, g), grads["depth"]),
@@ -138,7 +140,7 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
 
     def apply(_):
         updates, new_opt = tx.update(grads, state.opt_state, state.params)
-        if nets.cfg.pose_warmup_steps > 0:  # the depth's Adam count starts after the warm-up
+        if cfg.pose_warmup_steps > 0:  # the depth's Adam count starts after the warm-up
             new_opt = hold_depth_optimizer(new_opt, state.opt_state, frozen)
         return jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates), new_stats, new_opt
 
@@ -164,9 +166,9 @@ def train_step(state: TrainState, batch: dict, key, *, nets: Networks, tx):
     return new_state, metrics
 
 
-def eval_step(state: TrainState, batch: dict, key, *, nets: Networks):
+def eval_step(state: TrainState, batch: dict, key, *, cfg: Config, nets: Networks):
     """Validation loss and scale-0 disparity with BatchNorm in inference mode."""
-    loss, (aux, _) = objective(nets, state.params, state.batch_stats, batch, key, train=False)
+    loss, (aux, _) = objective(cfg, nets, state.params, state.batch_stats, batch, key, train=False)
     out = {"loss": loss, "disp_0": aux["disp_0"]}
     if "automask" in aux:
         out["automask"] = aux["automask"]
@@ -196,18 +198,18 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
     }
 
 
-def compile_train_step(nets: Networks, tx, mesh: Mesh):
+def compile_train_step(cfg: Config, nets: Networks, tx, mesh: Mesh):
     """jit of ``train_step`` with the state donated, state replicated and batch sharded."""
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    fn = functools.partial(train_step, nets=nets, tx=tx)
+    fn = functools.partial(train_step, cfg=cfg, nets=nets, tx=tx)
     return jax.jit(
         fn, in_shardings=(repl, data, repl), out_shardings=(repl, repl), donate_argnums=0
     )
 
 
-def compile_eval_step(nets: Networks, mesh: Mesh):
+def compile_eval_step(cfg: Config, nets: Networks, mesh: Mesh):
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    fn = functools.partial(eval_step, nets=nets)
+    fn = functools.partial(eval_step, cfg=cfg, nets=nets)
     return jax.jit(fn, in_shardings=(repl, data, repl))
 
 

@@ -334,7 +334,7 @@ def jax_steps(args) -> int:
     batches = _load_or_make_batches(cfg, root, args.steps, work / "batches.npz")
     b, h, w = cfg.batch_size, cfg.height, cfg.width
 
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(cfg.seed)))
     torch_init = flax_to_torch(variables)
     np.savez(work / "init_torch.npz", **torch_init)
@@ -345,18 +345,18 @@ def jax_steps(args) -> int:
     tx = make_optimizer(cfg, steps_per_epoch)
     mesh = train_step.make_mesh(jax.devices()[:1])
     state = train_step.replicate(create_state(variables, tx, cfg.seed), mesh)
-    step_fn = train_step.compile_train_step(nets, tx, mesh)
+    step_fn = train_step.compile_train_step(cfg, nets, tx, mesh)
 
     def batch_at(k):
         return train_step.shard_batch(batches[k], mesh)
 
     # ---- step-0 diagnostics: forward pass, loss per scale, gradients of the production objective
-    warm = cfg.automask_warmup_steps
+    warm = cfg.resolved_automask_warmup_steps
     on0 = None if warm <= 0 else jnp.asarray(0 >= warm)
 
     def diag(params, stats, batch, key, on):
         def fn(p):
-            return train_step.objective(nets, p, stats, batch, key, True, on)
+            return train_step.objective(cfg, nets, p, stats, batch, key, True, on)
 
         (loss, (aux, _)), grads = jax.value_and_grad(fn, has_aux=True)(params)
         disps, poses, _ = nets.forward(params, stats, batch, True)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from _train_helpers import REPO, env_with_cache
-from dnet_jax.bench import main, parser
+from dnet_jax.bench import main, parse
 from dnet_jax.benchmarks import peer
 from dnet_jax.benchmarks.depth_inference import depth_model
 from dnet_jax.benchmarks.dgc_latency import road_depth
@@ -333,11 +333,11 @@ def test_peer_runs_as_a_module_from_the_repository_root(monkeypatch):
 
 
 def test_infer_batches_and_no_dgc_run(capsys):
-    assert plan(parser().parse_args(["--infer_batches", "2", "64"]))["inference_batches"] == [2, 64]
-    default = plan(parser().parse_args([]))["inference_batches"]
+    assert plan(parse(["--infer_batches", "2", "64"]))["inference_batches"] == [2, 64]
+    default = plan(parse([]))["inference_batches"]
     assert default == [1, 8] + ([64] if jax.default_backend() != "cpu" else [])
-    assert plan(parser().parse_args([]))["dgc_loss_weights"] == [0.0, 0.1]
-    assert plan(parser().parse_args(["--dgc_loss_weight", "0"]))["dgc_loss_weights"] == [0.0]
+    assert plan(parse([]))["dgc_loss_weights"] == [0.0, 0.1]
+    assert plan(parse(["--dgc_loss_weight", "0"]))["dgc_loss_weights"] == [0.0]
     assert main(["--infer_batches", "4", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --infer_batches") and "> 0" in err

@@ -313,7 +313,7 @@ def test_cli(tmp_path):
     assert bad.returncode == 2
     assert (
         bad.stderr.strip().startswith("error:")
-        and "frames >= 3" in bad.stderr
+        and "--frames 1 must be >= 3" in bad.stderr
         and "Traceback" not in bad.stderr
     )
 

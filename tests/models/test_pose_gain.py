@@ -15,13 +15,13 @@ from dnet_jax.models.networks import Networks
 @pytest.mark.slow  # compiles the objective twice
 def test_gain_scales_the_translation_only():
     cfg = Config(height=64, width=64, batch_size=2, weights_init="scratch")
-    base = Networks(cfg)
+    base = Networks(cfg.model)
     variables = base.init(jax.random.key(0))
     params, stats = variables["params"], variables["batch_stats"]
     rng = np.random.default_rng(0)
     batch = {"color_aug": rng.random((2, 3, 64, 64, 3)).astype(np.float32)}
     _, poses1, _ = base.forward(params, stats, batch, False)
-    gained = Networks(dataclasses.replace(cfg, pose_translation_gain=3.0))
+    gained = Networks(dataclasses.replace(cfg, pose_translation_gain=3.0).model)
     _, poses3, _ = gained.forward(params, stats, batch, False)
     poses1, poses3 = np.asarray(poses1), np.asarray(poses3)
     assert np.abs(poses1[..., :3, 3]).max() > 0

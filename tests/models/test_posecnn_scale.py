@@ -245,7 +245,7 @@ def test_objective_scales_posecnn_and_leaves_separate_resnet(data, pose_model_ty
     assert loss_config(cfg) == dataclasses.replace(
         CFG_OFF, scale_translation_by_inv_depth=(pose_model_type == "posecnn")
     )
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     variables = nets.init(jax.random.key(0))
     params, stats = variables["params"], variables["batch_stats"]
     batch = {k: jnp.asarray(v) for k, v in data["batch"].items()}
@@ -253,7 +253,7 @@ def test_objective_scales_posecnn_and_leaves_separate_resnet(data, pose_model_ty
     @jax.jit
     def run(params, stats, batch, key):
         disps, poses, _ = nets.forward(params, stats, batch, False)
-        _, (aux, _) = objective(nets, params, stats, batch, key, train=False)
+        _, (aux, _) = objective(cfg, nets, params, stats, batch, key, train=False)
         raw = None
         if pose_model_type == "posecnn":  # the pose net's own outputs, pairs in temporal order
             c = batch["color_aug"]

@@ -27,12 +27,12 @@ REL_TOL = 0.02
 
 def _run(precision: str, variables, batch):
     cfg = scratch_config(H, W, B, precision=precision, learning_rate=1e-3)
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     tx = make_optimizer(cfg, 100)
     mesh = make_mesh(jax.devices()[:1])
     state = replicate(create_state(variables, tx, 0), mesh)
     gb = shard_batch(batch, mesh)
-    step = compile_train_step(nets, tx, mesh)
+    step = compile_train_step(cfg, nets, tx, mesh)
     lowered = step.lower(state, gb, jax.random.PRNGKey(0))
     compiled = lowered.compile()
     losses = []
@@ -51,7 +51,7 @@ def _run(precision: str, variables, batch):
 @pytest.fixture(scope="module")
 def runs():
     cfg = scratch_config(H, W, B)
-    variables = jax.tree_util.tree_map(np.asarray, Networks(cfg).init(jax.random.PRNGKey(0)))
+    variables = jax.tree_util.tree_map(np.asarray, Networks(cfg.model).init(jax.random.PRNGKey(0)))
     batch = random_batch(B, H, W, seed=2)
     return {p: _run(p, variables, batch) for p in ("f32", "bf16")}
 

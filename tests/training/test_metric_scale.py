@@ -55,17 +55,19 @@ def two_steps():
     batch = random_batch(B, H, W, seed=1)
     key = jax.random.PRNGKey(3)
     mesh = make_mesh(jax.devices()[:1])
-    variables = jax.tree_util.tree_map(np.asarray, Networks(_cfg(0.0)).init(jax.random.PRNGKey(0)))
+    variables = jax.tree_util.tree_map(
+        np.asarray, Networks(_cfg(0.0).model).init(jax.random.PRNGKey(0))
+    )
     out = {}
     for w in (0.0, 1.0):
         cfg = _cfg(w, dgc_loss_method="paper")  # a random net's depth has no ground plane to fit
-        nets = Networks(cfg)
+        nets = Networks(cfg.model)
         v = variables
         if cfg.learns_metric_scale:
             v = {**variables, "params": {**variables["params"], "metric": {"log_s": np.float32(0)}}}
         tx = make_optimizer(cfg, 10)
         state = replicate(create_state(v, tx, 0), mesh)  # donated to the step
-        new, metrics = compile_train_step(nets, tx, mesh)(state, shard_batch(batch, mesh), key)
+        new, metrics = compile_train_step(cfg, nets, tx, mesh)(state, shard_batch(batch, mesh), key)
         out[w] = (cfg, nets, v, new, metrics)
     return batch, out
 
@@ -146,7 +148,7 @@ def test_learned_scale_converges_to_the_median_of_the_frames_scales():
 
 def test_predictor_reports_the_learned_metric_depth():
     cfg = _cfg(0.0)
-    v = Networks(cfg).init(jax.random.PRNGKey(0), H, W)
+    v = Networks(cfg.model).init(jax.random.PRNGKey(0), H, W)
     depth_vars = {"params": v["params"]["depth"], "batch_stats": v["batch_stats"]["depth"]}
     img = np.random.default_rng(0).random((1, H, W, 3)).astype(np.float32)
     weights = {"depth": depth_vars, "meta": {"num_layers": 18, "dcp": True, "metric_scale": 2.5}}

@@ -52,7 +52,7 @@ STEP_SCRIPT = textwrap.dedent(
     from dnet_jax.training.step import compile_eval_step, compile_train_step, make_mesh, replicate, shard_batch
     assert jax.process_count() == nproc and jax.device_count() == nproc, jax.devices()
     cfg = Config(height={H}, width={W}, batch_size={B}, weights_init="scratch", disable_automasking=True)
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     tx = grad_capturing(make_optimizer(cfg, 10))  # the step's own gradients: opt_state[0]
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     batch = random_batch({B}, {H}, {W}, seed=1)
@@ -62,8 +62,8 @@ STEP_SCRIPT = textwrap.dedent(
     gb = shard_batch(local, mesh)
     key = jax.random.PRNGKey(3)
     state = replicate(create_state(variables, tx, 0), mesh)
-    state, m = compile_train_step(nets, tx, mesh)(state, gb, key)
-    disp0 = compile_eval_step(nets, mesh)(state, gb, key)["disp_0"]  # sharded like the batch
+    state, m = compile_train_step(cfg, nets, tx, mesh)(state, gb, key)
+    disp0 = compile_eval_step(cfg, nets, mesh)(state, gb, key)["disp_0"]  # sharded like the batch
     flat = lambda t: np.concatenate([np.ravel(process_local(x)) for x in jax.tree_util.tree_leaves(t)])
     np.savez(out, loss=float(process_local(m["loss"])), grads=flat(state.opt_state[0]),
              params=flat(state.params), stats=flat(state.batch_stats), disp0=process_local(disp0), pid=pid)

@@ -30,7 +30,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     from dnet_jax.training.step import compile_train_step, make_mesh, replicate, shard_batch
     assert jax.device_count() == 2, jax.devices()
     cfg = Config(height=64, width=192, batch_size=4, weights_init="scratch", disable_automasking=True)
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     tx = grad_capturing(make_optimizer(cfg, 10))  # the step's own gradients: opt_state[0]
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     batch = random_batch(4, 64, 192, seed=1)
@@ -40,7 +40,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     for n in (1, 2):
         mesh = make_mesh(jax.devices()[:n])
         state = replicate(create_state(variables, tx, 0), mesh)
-        state, m = compile_train_step(nets, tx, mesh)(state, shard_batch(batch, mesh), key)
+        state, m = compile_train_step(cfg, nets, tx, mesh)(state, shard_batch(batch, mesh), key)
         out[n] = dict(loss=float(m["loss"]), grads=flat(state.opt_state[0]), params=flat(state.params),
                       stats=flat(state.batch_stats))
     a, b = out[1], out[2]
@@ -87,11 +87,11 @@ def test_two_devices_equal_one_device(tmp_path):
 @pytest.fixture(scope="module")
 def setup():
     cfg = Config(height=H, width=W, batch_size=B, weights_init="scratch")
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     tx = make_optimizer(cfg, 10)
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     mesh = make_mesh(jax.devices()[:1])
-    step = compile_train_step(nets, tx, mesh)
+    step = compile_train_step(cfg, nets, tx, mesh)
     return cfg, nets, tx, variables, mesh, step
 
 
@@ -99,11 +99,11 @@ def setup():
 def loss_of(setup):
     """``(loss, aux)`` of the objective (BatchNorm in training mode), jit-compiled once with the
     batch and key as arguments, for the tests that evaluate the loss outside the step."""
-    nets = setup[1]
+    cfg, nets = setup[0], setup[1]
 
     @jax.jit
     def fn(params, stats, batch, key):
-        loss, (aux, _) = objective(nets, params, stats, batch, key)
+        loss, (aux, _) = objective(cfg, nets, params, stats, batch, key)
         return loss, aux
 
     return fn
@@ -164,9 +164,10 @@ def test_automask_warmup_trains_without_identity_candidates_then_with_them(setup
     variables = jax.tree_util.tree_map(np.array, variables)
     variables["params"]["pose"]["decoder"]["pose_2"]["bias"][3:6] = (10.0, 5.0, -20.0)
     masked = float(loss_of(variables["params"], variables["batch_stats"], dev, key)[0])
-    plain_nets = Networks(cfg.replace(disable_automasking=True))
+    plain_cfg = cfg.replace(disable_automasking=True)
+    plain_nets = Networks(plain_cfg.model)
     plain = float(
-        jax.jit(lambda p, s: objective(plain_nets, p, s, dev, key)[0])(
+        jax.jit(lambda p, s: objective(plain_cfg, plain_nets, p, s, dev, key)[0])(
             variables["params"], variables["batch_stats"]
         )
     )
@@ -191,11 +192,11 @@ def test_pose_warmup_freezes_depth_then_releases_it():
         pose_warmup_steps=1,
         automask_warmup_steps=0,
     )
-    nets = Networks(cfg)
+    nets = Networks(cfg.model)
     tx = make_optimizer(cfg, 10)
     variables = jax.tree_util.tree_map(np.asarray, nets.init(jax.random.PRNGKey(0)))
     mesh = make_mesh(jax.devices()[:1])
-    step = compile_train_step(nets, tx, mesh)
+    step = compile_train_step(cfg, nets, tx, mesh)
     state = replicate(create_state(variables, tx, 0), mesh)
 
     def leaves(t):
