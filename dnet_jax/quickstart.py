@@ -33,12 +33,16 @@ from dnet_jax.inference.predictor import make_predictor
 from dnet_jax.training.run_log import colormap_disparity
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
+IMAGE_BATCH = 8  # frames per network and DGC call when looking for the depth image's frame
 
-def _evaluate(cfg: Config, out: Path, scaling: str, weights: Path | None, ext: Path | None):
+
+def _evaluate(
+    cfg: Config, out: Path, scaling: str, weights: Path | None, ext: Path | None, **flags
+):
     return ev.evaluate(
         ev.EvalConfig(
-            load_weights_folder=str(weights or ""),
-            ext_disp_to_eval=str(ext or ""),
+            load_weights_folder=None if weights is None else str(weights),
+            ext_disp_to_eval=None if ext is None else str(ext),
             data_path=str(cfg.resolved_data_path),
             splits_dir=str(cfg.resolved_splits_dir),
             eval_split="synthetic",
@@ -48,21 +52,26 @@ def _evaluate(cfg: Config, out: Path, scaling: str, weights: Path | None, ext: P
             quiet=True,
             batch_size=8,
             out_dir=str(out),
+            **flags,
         ),
         log=lambda _: None,
     )
 
 
 def scores(cfg: Config, weights: Path, out: Path) -> dict:
-    """abs_rel of ``weights`` (median- and DGC-scaled) and of a constant depth (median-scaled)."""
+    """abs_rel of ``weights`` (median- and DGC-scaled) and of a constant depth (median-scaled).
+    The network runs once: the DGC-scaled score reads the disparities the first pass saved."""
     lines = split_files.read_split(cfg.resolved_splits_dir, "synthetic", "test")
     n = len(lines)
-    median = _evaluate(cfg, out / "eval_median", "gt", weights, None)
-    dgc = _evaluate(cfg, out / "eval_dgc", "dgc", weights, None)
+    median = _evaluate(
+        cfg, out / "eval_median", "gt", weights, None, save_pred_disps=True, no_dgc_report=True
+    )
+    disps = out / "eval_median" / "disps_synthetic_split.npy"
+    dgc = _evaluate(cfg, out / "eval_dgc", "dgc", None, disps)
     with tempfile.TemporaryDirectory() as tmp:
         const = Path(tmp) / "constant.npy"
         np.save(const, np.full((n, cfg.height, cfg.width), 0.5, np.float32))
-        constant = _evaluate(cfg, out / "eval_constant", "gt", None, const)
+        constant = _evaluate(cfg, out / "eval_constant", "gt", None, const, no_dgc_report=True)
     return {
         "frames": n,
         "drives": len({line.split()[0] for line in lines}),
@@ -95,7 +104,8 @@ def _test_frames(cfg: Config) -> list[tuple[np.ndarray, float, str]]:
 def images(cfg: Config, weights: Path, out: Path) -> dict:
     """Write ``depth.png`` (the first test frame above its disparity) and ``depth_metric.png``
     (the depth in metres of the first test frame DGC gives a scale, else the first frame's
-    relative depth); returns their paths and that frame's DGC result."""
+    relative depth); returns their paths and that frame's DGC result. The frames go through the
+    network and DGC in batches of ``IMAGE_BATCH`` up to the first with a DGC scale."""
     import matplotlib  # a head-less backend set before pyplot loads, only when drawing
 
     matplotlib.use("Agg")
@@ -103,22 +113,29 @@ def images(cfg: Config, weights: Path, out: Path) -> dict:
 
     frames = _test_frames(cfg)
     h0, w0 = frames[0][0].shape[:2]
-    x = np.stack(
-        [resize_pyramid(f[0], cfg.height, cfg.width, 1, resize_filter="area")[0] for f in frames]
-    )
-    res = make_predictor(weights)(x)
+    predict = make_predictor(weights)
     up = lambda a: cv2.resize(a, (w0, h0), interpolation=cv2.INTER_LINEAR)  # noqa: E731
-    depth_rel = np.stack([up(d[..., 0]) for d in np.asarray(res["depth"])])
     # DGC as the evaluation's DGC-scaled score takes it: at the input's size, its settings
-    settings = EvalConfig()
-    K = intrinsics(h0, w0)
-    g = dgc.dgc_scale(depth_rel, K, frames[0][1], s_max_deg=settings.s_max_deg,
-                      min_ground_ratio=settings.dgc_min_ground_ratio)  # fmt: skip
-    valid = np.asarray(g.valid)
-    i = int(np.argmax(valid)) if valid.any() else 0  # the first frame with a DGC scale
-    disp = up(np.asarray(res["disp"])[0, ..., 0])
-    scale, ratio = float(g.scale[i]), float(g.ground_ratio[i])
-    depth = depth_rel[i] * (scale if valid[i] else 1.0)
+    settings, K = EvalConfig(), intrinsics(h0, w0)
+    disp = None
+    for start in range(0, len(frames), IMAGE_BATCH):  # up to the first frame with a DGC scale
+        chunk = frames[start : start + IMAGE_BATCH]
+        x = np.stack([resize_pyramid(f[0], cfg.height, cfg.width, 1, resize_filter="area")[0]
+                      for f in chunk])  # fmt: skip
+        res = predict(x)
+        disp = up(np.asarray(res["disp"])[0, ..., 0]) if disp is None else disp
+        depth_rel = np.stack([up(d[..., 0]) for d in np.asarray(res["depth"])])
+        h_r = np.array([f[1] for f in chunk], np.float32)  # each drive's camera height
+        g = dgc.dgc_scale(depth_rel, K, h_r, s_max_deg=settings.s_max_deg,
+                          min_ground_ratio=settings.dgc_min_ground_ratio)  # fmt: skip
+        valid = np.asarray(g.valid)
+        if valid.any() or start == 0:
+            k = int(np.argmax(valid)) if valid.any() else 0
+            i, ok = start + k, bool(valid[k])
+            scale, ratio, depth = float(g.scale[k]), float(g.ground_ratio[k]), depth_rel[k]
+        if valid.any():
+            break
+    depth = depth * (scale if ok else 1.0)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"depth_png": out / "depth.png", "depth_metric_png": out / "depth_metric.png"}
     stacked = np.concatenate([frames[0][0], (colormap_disparity(disp) * 255).astype(np.uint8)], 0)
@@ -130,20 +147,19 @@ def images(cfg: Config, weights: Path, out: Path) -> dict:
     name = frames[i][2]
     ax.set_title(
         f"{name}: DGC scale {scale:.2f}, ground {100 * ratio:.1f} %"
-        if valid[i]
+        if ok
         else f"{name}: relative depth (DGC invalid: ground {100 * ratio:.2f} %)",
         fontsize=8,
     )
-    label = "depth (m)" if valid[i] else "relative depth"
+    label = "depth (m)" if ok else "relative depth"
     fig.colorbar(shown, ax=ax, fraction=0.03).set_label(label)
     fig.savefig(paths["depth_metric_png"], bbox_inches="tight")
     plt.close(fig)
     return {
         **{k: str(v) for k, v in paths.items()},
         "metric_frame": name,
-        "dgc_valid": bool(valid[i]),
+        "dgc_valid": ok,
         "dgc_scale": scale,
-        "dgc_valid_frames": int(valid.sum()),
     }
 
 

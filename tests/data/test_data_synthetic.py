@@ -202,6 +202,12 @@ def test_determinism_and_seed(tmp_path):
     ta, tb = S.load_truth(a, rel, 1), S.load_truth(b, rel, 1)
     for k in ta:
         np.testing.assert_array_equal(ta[k], tb[k])
+    # two drives rendered by two worker processes: the same bytes as one after the other
+    one = S.generate(tmp_path / "one", seed=5, **dict(kw, drives=2))
+    two = S.generate(tmp_path / "two", seed=5, **dict(kw, drives=2, workers=2))
+    for d in (0, 1):
+        for name in ("image_02/data/0000000002.jpg", "velodyne_points/data/0000000001.bin"):
+            assert (one / _drive(d) / name).read_bytes() == (two / _drive(d) / name).read_bytes()
     assert (a / "2030_01_01/calib_cam_to_cam.txt").read_text() == (
         b / "2030_01_01/calib_cam_to_cam.txt"
     ).read_text()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import json
+import multiprocessing
 import os
 import shutil
 import sys
@@ -121,7 +122,7 @@ def generate(
 ) -> Path:
     """Write the dataset under ``out_dir`` (``docs/synthetic.md``) and return its path.
 
-    Drives render in parallel in ``workers`` threads (default: min(drives, cpu count)); the
+    Drives render in parallel in ``workers`` processes (default: min(drives, cpu count)); the
     result does not depend on it. The marker file is written last.
     """
     root = Path(out_dir)
@@ -149,15 +150,14 @@ def generate(
         shutil.rmtree(root / j.folder, ignore_errors=True)
     workers = min(drives, os.cpu_count() or 1) if workers is None else max(1, int(workers))
 
-    def render(j: Drive) -> dict:
-        c = calibs[j.index % 2]
-        return render_drive(root, j, c, seed, png, jpeg_quality, attitude_deg, grade_pct)
-
+    args = [(root, j, calibs[j.index % 2], seed, png, jpeg_quality, attitude_deg, grade_pct)
+            for j in jobs]  # fmt: skip
     if workers == 1:
-        infos = [render(j) for j in jobs]
-    else:
-        with cf.ThreadPoolExecutor(workers) as pool:
-            infos = list(pool.map(render, jobs))
+        infos = [render_drive(*a) for a in args]
+    else:  # processes: the renderer is numpy-bound Python, which threads serialise on the GIL
+        spawn = multiprocessing.get_context("spawn")  # no fork of a process that runs JAX
+        with cf.ProcessPoolExecutor(workers, mp_context=spawn) as pool:
+            infos = list(pool.map(render_drive, *zip(*args)))
     split_dir = root / "splits" / SPLIT_NAME
     split_dir.mkdir(parents=True, exist_ok=True)
     for name, ds in split_drives(drives, test_drives).items():
