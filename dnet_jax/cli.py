@@ -88,23 +88,33 @@ _BOUNDS = (("gt", ">", lambda x, b: x > b), ("ge", ">=", lambda x, b: x >= b),
            ("lt", "<", lambda x, b: x < b), ("le", "<=", lambda x, b: x <= b))  # fmt: skip
 
 
+def check_value(
+    cls, name: str, value, error: type[Exception] = ValueError, label: str = ""
+) -> None:
+    """``value`` against the range declared for the field ``name`` of the dataclass ``cls``
+    (each value of a tuple; ``None`` passes): finite and within it, else ``error`` with one line
+    naming ``label`` (default ``--<name>``). The Python API checks its options with it, against
+    the same declarations as the command's flags."""
+    m = next(f for f in dataclasses.fields(cls) if f.name == name).metadata
+    bounds = [(sym, b, ok) for key, sym, ok in _BOUNDS if (b := m.get(key)) is not None]
+    if not bounds or value is None:
+        return
+    label = label or f"--{name}"
+    for x in value if isinstance(value, tuple) else (value,):
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise error(f"{label} {x!r} must be a finite number")
+        for sym, b, ok in bounds:
+            if not ok(x, b):
+                need = " and ".join(f"{s} {v:g}" for s, v, _ in bounds)
+                raise error(f"{label} {x} must be {need}")
+
+
 def check_ranges(obj, error: type[Exception] = ValueError) -> None:
     """Each numeric :func:`flag` field of the dataclass ``obj`` with a declared range: every
     value (of a tuple too) finite and within it, else ``error("--<flag> <value> must be …")``,
     one line naming the flag. ``None`` (not given) passes."""
     for f in dataclasses.fields(obj):
-        m = f.metadata
-        bounds = [(sym, b, ok) for key, sym, ok in _BOUNDS if (b := m.get(key)) is not None]
-        value = getattr(obj, f.name)
-        if not bounds or value is None:
-            continue
-        for x in value if isinstance(value, tuple) else (value,):
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise error(f"--{f.name} {x!r} must be a finite number")
-            for sym, b, ok in bounds:
-                if not ok(x, b):
-                    need = " and ".join(f"{s} {v:g}" for s, v, _ in bounds)
-                    raise error(f"--{f.name} {x} must be {need}")
+        check_value(type(obj), f.name, getattr(obj, f.name), error)
 
 
 def run_or_exit_2(

@@ -154,18 +154,14 @@ class Config:
     dgc_loss_min_ground_ratio: float = flag(
         DEFAULT_MIN_GROUND_RATIO,
         "new: a frame enters the DGC loss only when its soft ground ratio reaches this "
-        "(default the paper's 1.03 %, as DGC scale recovery; a model trained from scratch "
-        "passes it only after ~1000 steps at 64x192, so 0 lets the loss act from step 0)",
+        "(default the paper's 1.03 %; docs/training.md says when to lower it)",
         ge=0,
         lt=1,
     )
     dgc_loss_target: str = flag(
         "scale",
-        "new: what the DGC loss trains: 'scale', a learned metric scale s of the model (metric "
-        "depth = s · D; the photometric loss is invariant to s, so the depth and pose nets "
-        "train exactly as without the loss and s converges to the training frames' median DGC "
-        "scale), or 'depth', the depth network itself (its outputs must then grow ~40x under "
-        "Adam's small steps, which costs the relative depth)",
+        "new: what the DGC loss trains: 'scale', a learned metric scale s of the model "
+        "(metric depth = s · D), or 'depth', the depth network itself (docs/training.md compares them)",
         choices=["scale", "depth"],
     )
     dgc_loss_method: str = flag(
@@ -191,10 +187,8 @@ class Config:
     )
     pose_translation_gain: float = flag(
         1.0,
-        "new: the pose network's translation is multiplied by this (Monodepth2: 1, its "
-        "decoder's 0.01 output factor included); a larger gain lets a monocular model's "
-        "translation, and so its depth, reach metric size with small weights, e.g. with "
-        "--dgc_loss_weight",
+        "new: the pose network's translation is multiplied by this (Monodepth2: 1; "
+        "docs/training.md says when a larger gain helps)",
         gt=0,
     )
     pose_warmup_steps: int = flag(

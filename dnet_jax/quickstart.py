@@ -25,7 +25,7 @@ import numpy as np
 from dnet_jax import dgc
 from dnet_jax.camera import intrinsics
 from dnet_jax.config import Config
-from dnet_jax.data import split_files, synthetic
+from dnet_jax.data import split_files, synthetic_kitti
 from dnet_jax.data.pipeline import resize_pyramid
 from dnet_jax.evaluation import depth as ev
 from dnet_jax.evaluation.config import EvalConfig
@@ -85,7 +85,7 @@ def scores(cfg: Config, weights: Path, out: Path) -> dict:
 def _test_frames(cfg: Config) -> list[tuple[np.ndarray, float, str]]:
     """The test split's frames: (RGB uint8 (H, W, 3), camera height h_R, "folder frame")."""
     root = cfg.resolved_data_path
-    marker = synthetic.read_marker(root) or {}
+    marker = synthetic_kitti.read_marker(root) or {}
     ext = ".png" if marker.get("png") else ".jpg"
     heights = {d["folder"]: d["camera_height"] for d in marker.get("drives_info", [])}
     frames = []

@@ -1,7 +1,7 @@
 """Procedural driving sequences written in the KITTI raw layout, with exact truth.
 
 ``python -m dnet_jax.synthetic --out DIR --drives N --frames M --height H --width W --seed S``
-writes the set of :func:`dnet_jax.data.synthetic.generate` (layout: ``docs/synthetic.md``).
+writes the set of :func:`dnet_jax.data.synthetic_kitti.generate` (layout: ``docs/synthetic.md``).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 from typing import Sequence
 
 from dnet_jax.cli import check_ranges, flag, parse_dataclass, parser_from_dataclass, run_or_exit_2
-from dnet_jax.data.synthetic import DEFAULTS, generate
+from dnet_jax.data.synthetic_kitti import DEFAULTS, generate
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from dnet_jax import losses
 from dnet_jax.config import Config
-from dnet_jax.data import synthetic
+from dnet_jax.data import synthetic_kitti
 from dnet_jax.geometry import disp_to_depth, transformation_from_parameters
 from dnet_jax.training.step import loss_config
 from experiments.datasets import triplets
@@ -60,7 +60,7 @@ def main(argv=None) -> None:
     ap.add_argument("--disp", type=float, default=0.5)
     args = ap.parse_args(argv)
     cfg = Config(height=64, width=192, weights_init="scratch").validate()
-    root = synthetic.ensure_dataset(cfg.resolved_data_path)
+    root = synthetic_kitti.ensure_dataset(cfg.resolved_data_path)
     ds = triplets(root, cfg.height, cfg.width, load_depth=False)
     idx = np.random.default_rng(0).choice(len(ds), args.samples, replace=False)
     samples = [ds.get(int(i)) for i in idx]

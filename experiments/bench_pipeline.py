@@ -20,7 +20,7 @@ from pathlib import Path
 
 from dnet_jax.benchmarks.input_pipeline import cpu_ms_per_sample, loader_samples_per_s
 from dnet_jax.data.split_files import read_split
-from dnet_jax.data.synthetic import ensure_dataset
+from dnet_jax.data.synthetic_kitti import ensure_dataset
 from experiments.datasets import triplets
 
 

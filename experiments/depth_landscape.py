@@ -31,7 +31,7 @@ import numpy as np
 
 from dnet_jax import losses
 from dnet_jax.config import Config, resolve_data_path
-from dnet_jax.data import split_files, synthetic
+from dnet_jax.data import split_files, synthetic_kitti
 from dnet_jax.training.step import loss_config
 from experiments.datasets import triplets
 
@@ -97,7 +97,7 @@ def truth_batch(root: Path, lines: Sequence[str], height: int, width: int, max_d
     depth, poses = [], []
     for line in lines:
         folder, frame, side = line.split()
-        t = {d: synthetic.load_truth(root, folder, int(frame) + d, side) for d in (0, -1, 1)}
+        t = {d: synthetic_kitti.load_truth(root, folder, int(frame) + d, side) for d in (0, -1, 1)}
         d0 = np.where(t[0]["depth"] > 0, t[0]["depth"], max_depth).astype(np.float32)
         depth.append(cv2.resize(d0, (width, height), interpolation=cv2.INTER_NEAREST))
         poses.append(np.stack([np.linalg.inv(t[d]["pose"]) @ t[0]["pose"] for d in (-1, 1)]))
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
     args = ap.parse_args(argv)
     cfg = Config(height=64, width=192, weights_init="scratch").validate()
-    root = synthetic.ensure_dataset(resolve_data_path(args.data_path))
+    root = synthetic_kitti.ensure_dataset(resolve_data_path(args.data_path))
     lines = split_files.read_split(root / "splits", args.split, "train")
     # frames with both neighbours in the drive (the loader's triplets)
     frames = {(ln.split()[0], int(ln.split()[1])) for ln in lines}

@@ -44,7 +44,7 @@ import numpy as np
 
 from dnet_jax import camera, dgc
 from dnet_jax import metrics as M
-from dnet_jax.data import synthetic
+from dnet_jax.data import synthetic_kitti
 from dnet_jax.evaluation.config import EvalConfig
 from dnet_jax.evaluation.disparity import load_ext_disps, resize_disp
 from dnet_jax.evaluation.scaling import drive_medians, fill_invalid, ratio_stats
@@ -195,7 +195,9 @@ def decompose(
         truths = []
         for line in chunk:
             folder, frame, *side = line.split()
-            truths.append(synthetic.load_truth(split.root, folder, int(frame), (side or ["l"])[0]))
+            truths.append(
+                synthetic_kitti.load_truth(split.root, folder, int(frame), (side or ["l"])[0])
+            )
         gts = [np.asarray(t["depth"], np.float64) for t in truths]
         shape = gts[0].shape
         preds = []
@@ -385,7 +387,7 @@ def exact_disparities(split: EvalSplit) -> list[np.ndarray]:
     farthest depth."""
     out = []
     for folder, frame in split.frames:
-        d = np.asarray(synthetic.load_truth(split.root, folder, frame)["depth"], np.float64)
+        d = np.asarray(synthetic_kitti.load_truth(split.root, folder, frame)["depth"], np.float64)
         with np.errstate(divide="ignore"):
             out.append(np.where(d > 0, EXACT_SCALE / d, EXACT_SCALE / SKY_DEPTH).astype(np.float32))
     return out

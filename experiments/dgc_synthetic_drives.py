@@ -23,7 +23,7 @@ import numpy as np
 from dnet_jax import dgc
 from dnet_jax.dgc.scale_filter import smooth_scales
 from dnet_jax.config import resolve_data_path
-from dnet_jax.data import synthetic
+from dnet_jax.data import synthetic_kitti
 
 METHODS = ("paper", "robust")
 
@@ -44,7 +44,7 @@ def _errors(e: np.ndarray) -> dict:
 
 def drive_frames(root: Path, folder: str, frames: int, noise: float, rng) -> tuple:
     """(depth (T, H, W) with noise, K (3, 3), camera heights (T,), truth road ratios (T,))."""
-    truth = [synthetic.load_truth(root, folder, f) for f in range(frames)]
+    truth = [synthetic_kitti.load_truth(root, folder, f) for f in range(frames)]
     depth = np.stack([np.where(t["depth"] > 0, t["depth"], 1e3) for t in truth])
     depth = depth * (1.0 + noise * rng.standard_normal(depth.shape))
     heights = np.array([float(t["camera_height"]) for t in truth])
@@ -76,7 +76,7 @@ def score_drive(depth, K, heights, c: float, method: str, batch: int = 8) -> dic
 
 
 def run(root: Path, noise: float, seed: int) -> dict:
-    marker = synthetic.read_marker(root)
+    marker = synthetic_kitti.read_marker(root)
     if marker is None:
         raise SystemExit(f"error: --data_path {root}: no complete synthetic set there")
     rng = np.random.default_rng(seed)

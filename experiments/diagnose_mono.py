@@ -41,7 +41,7 @@ from dnet_jax import losses
 from dnet_jax.training import loop, start
 from dnet_jax.training.hooks import Hook, every
 from dnet_jax.config import Config
-from dnet_jax.data import split_files, synthetic
+from dnet_jax.data import split_files, synthetic_kitti
 from dnet_jax.models.networks import Networks
 from dnet_jax.training.step import (
     device_batch,
@@ -55,8 +55,8 @@ PROBE = 32
 def _truth_translation(root: Path, line: str) -> np.ndarray:
     """t of T_{0→+1} (target camera coordinates -> source camera coordinates), metres."""
     folder, frame, side = line.split()
-    p0 = synthetic.load_truth(root, folder, int(frame), side)["pose"]
-    p1 = synthetic.load_truth(root, folder, int(frame) + 1, side)["pose"]
+    p0 = synthetic_kitti.load_truth(root, folder, int(frame), side)["pose"]
+    p1 = synthetic_kitti.load_truth(root, folder, int(frame) + 1, side)["pose"]
     return (np.linalg.inv(p1) @ p0)[:3, 3]
 
 
@@ -64,7 +64,7 @@ def _filtered_splits(root: Path, exclude_jam: bool, tmp: Path) -> Path:
     src = root / "splits"
     if not exclude_jam:
         return src
-    info = json.loads((root / synthetic.MARKER).read_text())["drives_info"]
+    info = json.loads((root / synthetic_kitti.MARKER).read_text())["drives_info"]
     jam = {d["folder"] for d in info if d["jam"]}
     out = tmp / "splits"
     (out / "synthetic").mkdir(parents=True)
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
         **{k: v for k, v in base.items() if getattr(cfg, k) == getattr(Config(), k)}
     ).validate()
     root = cfg.resolved_data_path
-    synthetic.ensure_dataset(root)
+    synthetic_kitti.ensure_dataset(root)
     tmp = Path(tempfile.mkdtemp())
     cfg = cfg.replace(
         splits_dir=str(_filtered_splits(root, args.drives_exclude_jam, tmp)), log_dir=str(tmp)

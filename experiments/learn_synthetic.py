@@ -32,7 +32,7 @@ import numpy as np
 from dnet_jax.evaluation import depth as ev
 from dnet_jax.training.loop import run as train_run
 from dnet_jax.config import DEFAULT_DATA_ROOT, Config
-from dnet_jax.data import split_files, synthetic
+from dnet_jax.data import split_files, synthetic_kitti
 from experiments import paper_eval as PE
 
 KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
@@ -186,7 +186,10 @@ def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> di
     for scaling in ("gt", "dgc"):
         rows = _per_frame_rows(args.out_dir / f"eval{tag}_{scaling}_model")
         ratio = np.array(
-            [float(synthetic.load_truth(root, *r["name"].split())["ground_ratio"]) for r in rows]
+            [
+                float(synthetic_kitti.load_truth(root, *r["name"].split())["ground_ratio"])
+                for r in rows
+            ]
         )
         absrel = np.array([r["abs_rel"] for r in rows])
         sel = ratio >= min_ratio
@@ -202,7 +205,7 @@ def _ground_breakdown(args, root: Path, tag: str, min_ratio: float = 0.10) -> di
 def _all_drives_split(root: Path, out: Path) -> Path:
     """A splits folder whose ``synthetic/test_files.txt`` lists every frame of every drive of
     ``root`` (for a model trained on another seed's set, all of them are held out)."""
-    marker = synthetic.read_marker(root)
+    marker = synthetic_kitti.read_marker(root)
     d = out / "synthetic"
     d.mkdir(parents=True, exist_ok=True)
     lines = [f"{i['folder']} {k} l" for i in marker["drives_info"] for k in range(marker["frames"])]
@@ -216,7 +219,7 @@ def _drive_breakdown(args, root: Path, tag: str) -> dict:
     evaluations' per_frame.csv: ``gt`` median-scaled per frame, ``gt_drive`` one median scale per
     drive (the best any one-scale-per-drive method can do: it bounds how scale-consistent the
     depth is), ``dgc`` DGC per frame, ``dgc_drive`` the drive's median DGC scale."""
-    jam = {i["folder"]: bool(i["jam"]) for i in synthetic.read_marker(root)["drives_info"]}
+    jam = {i["folder"]: bool(i["jam"]) for i in synthetic_kitti.read_marker(root)["drives_info"]}
     rows = {
         s: _per_frame_rows(args.out_dir / f"eval{tag}_{s}_model")
         for s in ("gt", "gt_drive", "dgc", "dgc_drive")
@@ -364,14 +367,14 @@ def main(argv=None) -> int:
     if args.drives:
         default_set = args.data_path
         args.data_path = DEFAULT_DATA_ROOT.parent / f"synthetic_d{args.drives}_s{args.data_seed}"
-        synthetic.ensure_dataset(args.data_path, drives=args.drives, seed=args.data_seed)
+        synthetic_kitti.ensure_dataset(args.data_path, drives=args.drives, seed=args.data_seed)
         if (
             args.data_seed != 0 or args.drives < 8
         ):  # seed 0's drives would overlap the default set's
             extra_sets["default_test"] = default_set
     for root in [args.data_path, *extra_sets.values()]:
-        if synthetic.read_marker(root) is None:
-            synthetic.generate(root)
+        if synthetic_kitti.read_marker(root) is None:
+            synthetic_kitti.generate(root)
 
     result = {"settings": {k: str(v) for k, v in vars(args).items()}}
     result["train"] = (

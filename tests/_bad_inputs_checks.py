@@ -73,11 +73,13 @@ def equals_masked_truth(w: World, argv, out, err):
 
 
 def gt_with(w: World, value) -> Path:
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     splits = w.splits("gt")
     gt = [
-        synthetic.load_truth(w.syn, ln.split()[0], int(ln.split()[1]))["depth"].astype(np.float32)
+        synthetic_kitti.load_truth(w.syn, ln.split()[0], int(ln.split()[1]))["depth"].astype(
+            np.float32
+        )
         for ln in w.lines("test")
     ]
     gt[0][30:40, 40:100] = value

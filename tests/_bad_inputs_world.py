@@ -168,11 +168,11 @@ def _truncate(path: Path, frac: float = 0.5) -> None:
 
 class World:
     def __init__(self, root: Path, fixtures: Path | None):
-        from dnet_jax.data import synthetic
+        from dnet_jax.data import synthetic_kitti
 
         self.root, self.fixtures = root, fixtures
         self.syn = root / "syn"
-        synthetic.ensure_dataset(self.syn, drives=2, frames=4, height=H, width=W, workers=1)
+        synthetic_kitti.ensure_dataset(self.syn, drives=2, frames=4, height=H, width=W, workers=1)
         self.n = 0
 
     def tmp(self, name: str) -> Path:

@@ -3,7 +3,7 @@
 import numpy as np
 
 from dnet_jax import camera
-from dnet_jax.data import pipeline, synthetic
+from dnet_jax.data import pipeline, synthetic_kitti
 
 
 def test_intrinsics_at_192x640_by_hand():
@@ -23,7 +23,9 @@ def test_every_user_reads_the_same_K():
     )
     # the synthetic set's own camera at its 188x620: 0.58 · 620, 1.92 · 188, (310, 94)
     np.testing.assert_allclose(
-        synthetic.intrinsics(188, 620), [[359.6, 0, 310], [0, 360.96, 94], [0, 0, 1]], rtol=1e-7
+        synthetic_kitti.intrinsics(188, 620),
+        [[359.6, 0, 310], [0, 360.96, 94], [0, 0, 1]],
+        rtol=1e-7,
     )
     K = camera.intrinsics(375, 1242, np.array([[0.5, 0, 0.25], [0, 1.5, 0.75], [0, 0, 1]]))
     np.testing.assert_allclose(K, [[621, 0, 310.5], [0, 562.5, 281.25], [0, 0, 1]], rtol=1e-7)

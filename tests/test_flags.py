@@ -97,3 +97,21 @@ def test_a_value_outside_its_range_is_one_line_naming_the_flag(
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1, err
     assert needle in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize(
+    "kw,needle",
+    [
+        (dict(s_max_deg=90.0), "s_max_deg 90.0 must be > 0 and < 90"),
+        (dict(min_depth=0.0), "min_depth 0.0 must be > 0"),
+        (dict(max_depth=math.nan), "max_depth nan must be a finite number"),
+        (dict(min_ground_ratio=1.0), "min_ground_ratio 1.0 must be >= 0 and < 1"),
+        (dict(min_depth=5.0, max_depth=1.0), "min_depth 5.0 must be < max_depth 1.0"),
+    ],
+)
+def test_the_predictor_checks_its_options_against_the_flags_declarations(kw, needle):
+    from dnet_jax.inference.predictor import Predictor
+
+    with pytest.raises(ValueError) as e:
+        Predictor({"params": {}, "batch_stats": {}}, **kw)
+    assert str(e.value) == needle

@@ -14,7 +14,7 @@ from dnet_jax.benchmarks.train_step import TrainBench
 from dnet_jax.data.kitti import KITTIRAWDataset
 from dnet_jax.data.pipeline import Loader
 from dnet_jax.data.split_files import read_split
-from dnet_jax.data.synthetic import ensure_dataset
+from dnet_jax.data.synthetic_kitti import ensure_dataset
 
 NATIVE_HW = (375, 1242)
 # The samples a train step consumes: frames t, t−1, t+1, 4 scales, training augmentation.

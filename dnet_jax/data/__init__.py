@@ -5,7 +5,7 @@
   :mod:`~dnet_jax.data.images` -- calibration files, velodyne depth maps, image files;
 * :mod:`~dnet_jax.data.pipeline` -- Monodepth2's augmentation and the threaded :class:`Loader`;
 * :mod:`~dnet_jax.data.split_files` -- split files (read, or fetch with sha256 pins);
-* :mod:`~dnet_jax.data.synthetic` -- procedural KITTI-format driving data with exact truth;
+* :mod:`~dnet_jax.data.synthetic_kitti` -- procedural KITTI-format driving data with exact truth;
 * :mod:`~dnet_jax.data.gt_depths` -- ``gt_depths.npz`` for a test split.
 
 Names below are imported lazily: importing one module does not load the others (cv2, PIL).

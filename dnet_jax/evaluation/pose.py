@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from dnet_jax.data import kitti, synthetic
+from dnet_jax.data import kitti, synthetic_kitti
 from dnet_jax.evaluation.config import EvalError, PoseEvalConfig, check_pose_config
 from dnet_jax.evaluation.network import input_size, load_weights, predict_local_poses
 from dnet_jax.evaluation.results import print_pose_results, write_pose_results
@@ -33,7 +33,7 @@ def ground_truth_local_poses(split: EvalSplit, pairs: list[tuple[str, int]]) -> 
         def G(folder, frame):
             if (folder, frame) not in cache:
                 try:
-                    truth = synthetic.load_truth(split.root, folder, frame)
+                    truth = synthetic_kitti.load_truth(split.root, folder, frame)
                 except FileNotFoundError as exc:
                     raise EvalError(str(exc)) from None
                 cache[(folder, frame)] = truth["pose"].astype(np.float64)

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from dnet_jax.config import resolve_data_path
-from dnet_jax.data import gt_depths, kitti, split_files, synthetic
+from dnet_jax.data import gt_depths, kitti, split_files, synthetic_kitti
 from dnet_jax.data.calibration import calib_matrix, read_calib_file
 from dnet_jax.data.images import read_image
 from dnet_jax.evaluation.kitti_benchmark import BenchmarkImages
@@ -127,7 +127,7 @@ class EvalSplit:
         root = resolve_data_path(data_path)
         is_synthetic = eval_split in SYNTHETIC_SPLITS
         if is_synthetic and not data_path:
-            synthetic.prepare(root, default=True, log=log)
+            synthetic_kitti.prepare(root, default=True, log=log)
         folder = split_files.resolve_splits_dir(splits_dir, is_synthetic, root)
         name = name or eval_split
         return cls(name, root, folder, read_split_lines(split_files.eval_split_file(folder, name)))
@@ -164,7 +164,7 @@ class EvalSplit:
         cls = kitti.KITTIOdomDataset if self.odometry else kitti.KITTIRAWDataset
         png = png or self.odometry
         if self.synthetic and not png:
-            png = bool((synthetic.read_marker(self.root) or {}).get("png", False))
+            png = bool((synthetic_kitti.read_marker(self.root) or {}).get("png", False))
         try:
             with warnings.catch_warnings():  # the last frame of a run has no +1 neighbour
                 warnings.simplefilter("ignore")
@@ -209,7 +209,7 @@ class EvalSplit:
         parts = line.split()
         side = parts[2] if len(parts) > 2 else "l"
         try:
-            t = synthetic.load_truth(self.root, parts[0], int(parts[1]), side)
+            t = synthetic_kitti.load_truth(self.root, parts[0], int(parts[1]), side)
         except FileNotFoundError as exc:
             raise EvalError(str(exc)) from None
         return np.asarray(t["depth"], np.float32)
@@ -232,7 +232,7 @@ class EvalSplit:
                 masks.append(load_object_mask(Path(mask_dir).expanduser(), folder, frame))
                 continue
             try:
-                masks.append(synthetic.load_object_mask(self.root, folder, frame) > 0)
+                masks.append(synthetic_kitti.load_object_mask(self.root, folder, frame) > 0)
             except FileNotFoundError as exc:
                 raise EvalError(f"{exc} (--eval_object on the synthetic split)") from None
         return masks

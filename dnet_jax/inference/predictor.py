@@ -24,6 +24,8 @@ import numpy as np
 
 from dnet_jax import dgc
 from dnet_jax.models import PRECISIONS, DepthNet, cast_params, relative_depth
+from dnet_jax.cli import check_value
+from dnet_jax.inference.config import PredictConfig
 from dnet_jax.ops.conv import ConvBackend, parse_backend
 from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
@@ -70,6 +72,16 @@ class Predictor:
         precision: str = "f32",
         conv_backend: str | ConvBackend = "xla",
     ):
+        for name, value in (
+            ("min_depth", min_depth),
+            ("max_depth", max_depth),
+            ("s_max_deg", s_max_deg),
+            ("dgc_min_ground_ratio", min_ground_ratio),
+        ):
+            key = "min_ground_ratio" if name == "dgc_min_ground_ratio" else name
+            check_value(PredictConfig, name, value, label=key)  # predict's declared ranges
+        if not min_depth < max_depth:
+            raise ValueError(f"min_depth {min_depth} must be < max_depth {max_depth}")
         if dgc_method not in dgc.METHODS:
             raise ValueError(f"dgc_method must be one of {dgc.METHODS}, got {dgc_method!r}")
         if precision not in PRECISIONS:

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 from dnet_jax.config import Config
-from dnet_jax.data import kitti, split_files, synthetic
+from dnet_jax.data import kitti, split_files, synthetic_kitti
 from dnet_jax.models.networks import Networks
 from dnet_jax.weights.checked import load_weights_checked
 from dnet_jax.weights import from_torch, torch_pickle
@@ -24,7 +24,7 @@ def build_datasets(cfg: Config):
     """Train and val datasets of ``cfg`` (the synthetic set is generated when absent)."""
     root = cfg.resolved_data_path
     if cfg.dataset == "synthetic":
-        synthetic.prepare(root, default=not cfg.data_path)
+        synthetic_kitti.prepare(root, default=not cfg.data_path)
     if not root.exists():
         raise TrainError(f"--data_path {root} does not exist")
     train_files = split_files.read_split(cfg.resolved_splits_dir, cfg.resolved_split, "train")

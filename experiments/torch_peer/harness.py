@@ -240,7 +240,7 @@ class BatchFile:
 def _load_or_make_batches(cfg, root: Path, n: int, path: Path) -> BatchFile:
     """``n`` batches of dnet_jax's training loader, saved once to ``path`` and read back from it."""
     from dnet_jax.training import start as dtrain
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
     from dnet_jax.data.pipeline import Loader
     from dnet_jax.training.step import device_batch
 
@@ -256,7 +256,7 @@ def _load_or_make_batches(cfg, root: Path, n: int, path: Path) -> BatchFile:
         bf = BatchFile(path)
         if {k: bf.meta.get(k) for k in meta} == meta:
             return bf
-    synthetic.ensure_dataset(root)
+    synthetic_kitti.ensure_dataset(root)
     train_set, _ = dtrain.build_datasets(cfg)
     batches: list[dict] = []
     epoch = 0
@@ -1004,12 +1004,12 @@ def _forced_branch_grads(model_init64, batch, noise64, on, terms32, model, param
 def jax_loader(args) -> int:
     """The dnet_jax half of ``loader``: its samples for the chosen lines, plus raw frames."""
     from dnet_jax.config import DEFAULT_DATA_ROOT
-    from dnet_jax.data import kitti, synthetic
+    from dnet_jax.data import kitti, synthetic_kitti
     from dnet_jax.data.pipeline import apply_jitter, sample_jitter
     from experiments.datasets import triplets
 
     root = Path(args.data_path).expanduser() if args.data_path else DEFAULT_DATA_ROOT
-    synthetic.ensure_dataset(root)
+    synthetic_kitti.ensure_dataset(root)
     ds = triplets(
         root,
         args.height,

@@ -2,13 +2,13 @@
 
 import pytest
 
-from dnet_jax.data import synthetic
+from dnet_jax.data import synthetic_kitti
 
 
 @pytest.fixture(scope="session")
 def synthetic_set(tmp_path_factory):
     """``synthetic_set(seed, **kw)``: the root of a synthetic set of 2 drives of 5 frames at
-    64x192 (``kw`` overrides these or adds :func:`synthetic.generate` arguments), made on the
+    64x192 (``kw`` overrides these or adds :func:`synthetic_kitti.generate` arguments), made on the
     first call with these arguments; tests must not modify it."""
     made = {}
 
@@ -16,7 +16,7 @@ def synthetic_set(tmp_path_factory):
         args = {**dict(drives=2, frames=5, height=64, width=192, workers=1), **kw, "seed": seed}
         key = tuple(sorted(args.items()))
         if key not in made:
-            made[key] = synthetic.generate(tmp_path_factory.mktemp("syn"), **args)
+            made[key] = synthetic_kitti.generate(tmp_path_factory.mktemp("syn"), **args)
         return made[key]
 
     return make

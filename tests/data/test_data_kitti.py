@@ -11,7 +11,7 @@ import pytest
 
 from dnet_jax.data import calibration, images, velodyne
 from dnet_jax.data import kitti as Kt
-from dnet_jax.data import synthetic as S
+from dnet_jax.data import synthetic_kitti as S
 from dnet_jax.data.gt_depths import export
 from dnet_jax.data.pipeline import Loader
 

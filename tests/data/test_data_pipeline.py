@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from dnet_jax.data import synthetic as S
+from dnet_jax.data import synthetic_kitti as S
 from dnet_jax.data.kitti import KITTIRAWDataset
 from dnet_jax.data.pipeline import Jitter, Loader, apply_jitter, sample_jitter, scaled_intrinsics
 
@@ -279,7 +279,7 @@ def test_data_side_never_imports_jax():
 
     code = (
         "import sys, dnet_jax.data.kitti, dnet_jax.data.pipeline, dnet_jax.data.split_files, "
-        "dnet_jax.data.synthetic, dnet_jax.data.gt_depths, dnet_jax.synthetic, dnet_jax.splits, "
+        "dnet_jax.data.synthetic_kitti, dnet_jax.data.gt_depths, dnet_jax.synthetic, dnet_jax.splits, "
         "dnet_jax.export_gt; print('jax' in sys.modules)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

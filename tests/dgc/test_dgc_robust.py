@@ -197,11 +197,11 @@ def test_no_road_in_a_jam_is_flagged_on_rendered_frames(tmp_path):
     """On the synthetic test drive (a jam) with exact depth: every frame whose truth has ≥ 5 %
     road gets the true scale within 1 %, and a frame with no road in view (the truck ahead
     fills it: a false plane on the cars' bonnets would pass the ratio gate) is invalid."""
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
-    root = synthetic.generate(tmp_path, drives=2, frames=8, height=64, width=192, workers=1)
+    root = synthetic_kitti.generate(tmp_path, drives=2, frames=8, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
-    truth = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
+    truth = [synthetic_kitti.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
     depth = np.stack([np.where(t["depth"] > 0, t["depth"], 1e3) for t in truth])
     c = np.linspace(0.3, 3.0, len(truth))  # an unknown scale per frame
     h_r = np.array([float(t["camera_height"]) for t in truth])

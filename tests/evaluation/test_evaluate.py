@@ -374,13 +374,13 @@ def test_eval_eigen_to_benchmark_reindexes(eigen_split, capsys):
 
 @pytest.fixture(scope="module")
 def syn(tmp_path_factory):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     root = tmp_path_factory.mktemp("synthetic")
-    synthetic.ensure_dataset(root, drives=2, frames=4, height=64, width=192, workers=1)
+    synthetic_kitti.ensure_dataset(root, drives=2, frames=4, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().split()
     lines = [" ".join(lines[i : i + 3]) for i in range(0, len(lines), 3)]
-    truth = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
+    truth = [synthetic_kitti.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
     return {"root": root, "lines": lines, "truth": truth}
 
 
@@ -441,10 +441,10 @@ def test_synthetic_perfect_prediction_dgc_scaling(syn, tmp_path):
 
 
 def test_synthetic_object_metrics_use_only_masked_pixels(syn, tmp_path):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     masks = [
-        synthetic.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
+        synthetic_kitti.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
         for ln in syn["lines"]
     ]
     assert sum(m.sum() for m in masks) > 0

@@ -155,10 +155,10 @@ def test_load_kitti_poses(tmp_path):
 
 @pytest.fixture(scope="module")
 def syn_and_weights(tmp_path_factory, random_weights_saver):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     root = tmp_path_factory.mktemp("syn")
-    synthetic.generate(root, drives=1, frames=6, height=64, width=192, workers=1)
+    synthetic_kitti.generate(root, drives=1, frames=6, height=64, width=192, workers=1)
     path = tmp_path_factory.mktemp("w") / "weights"
     random_weights_saver(path, with_pose=True)
     return root, path
@@ -195,10 +195,10 @@ def test_cli_synthetic_with_dgc(syn_and_weights, tmp_path, capsys):
     assert poses.shape == (5, 4, 4)
     np.testing.assert_allclose(poses[:, 3], np.tile([0, 0, 0, 1], (5, 1)), atol=1e-6)
     # recompute the aligned ATE from the saved poses and the dataset's truth
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     folder = (root / "splits" / "synthetic" / "test_files.txt").read_text().split()[0]
-    G = np.stack([synthetic.load_truth(root, folder, f)["pose"] for f in range(6)])
+    G = np.stack([synthetic_kitti.load_truth(root, folder, f)["pose"] for f in range(6)])
     ates = [
         _ate_numpy(
             _positions(T.local_poses(G)[i : i + 4]),
@@ -225,10 +225,10 @@ def test_cli_learned_metric_scale_scales_translations(
     assert "Metric trajectory error (learned scale" in capsys.readouterr().out
     res = json.loads((out / "pose_metrics.json").read_text())
     assert res["metric_scale_source"] == "learned" and res["learned_metric_scale"] == s
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     folder = (root / "splits" / "synthetic" / "test_files.txt").read_text().split()[0]
-    G = np.stack([synthetic.load_truth(root, folder, f)["pose"] for f in range(6)])
+    G = np.stack([synthetic_kitti.load_truth(root, folder, f)["pose"] for f in range(6)])
     poses = np.load(out / "poses.npy").astype(np.float64)
     scaled = poses.copy()
     scaled[:, :3, 3] *= s

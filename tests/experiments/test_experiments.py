@@ -28,12 +28,12 @@ EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 def syn(tmp_path_factory):
     """2 drives x 8 frames at 64x192; test = the last drive. Prediction = exact depth x c_i, with a
     vertical tilt on odd frames (so DGC's scale is off there) and sky far away."""
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     root = tmp_path_factory.mktemp("syn")
-    synthetic.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
+    synthetic_kitti.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
-    frames = [synthetic.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
+    frames = [synthetic_kitti.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
     truth = [t["depth"] for t in frames]
     rng = np.random.default_rng(0)
     c = rng.uniform(0.2, 5.0, len(truth))
@@ -182,7 +182,7 @@ def test_bad_inputs_one_line_exit_2(syn, tmp_path, capsys):
 
 
 def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     out = tmp_path / "abs"
     assert _run(table_absolute.main, syn, out, ext_disp_to_eval=syn["disps"]) == 0
@@ -204,7 +204,7 @@ def test_table_absolute_and_object_on_near_exact_depth(syn, tmp_path):
     lines = (syn["root"] / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
     masks = np.stack(
         [
-            synthetic.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
+            synthetic_kitti.load_object_mask(syn["root"], ln.split()[0], int(ln.split()[1])) > 0
             for ln in lines
         ]
     )

@@ -86,10 +86,10 @@ def test_predictor_precision_and_backend_are_checked():
 
 @pytest.fixture(scope="module")
 def syn(tmp_path_factory):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     root = tmp_path_factory.mktemp("synthetic")
-    synthetic.ensure_dataset(root, drives=2, frames=4, height=64, width=192, workers=1)
+    synthetic_kitti.ensure_dataset(root, drives=2, frames=4, height=64, width=192, workers=1)
     return root
 
 

@@ -100,9 +100,11 @@ def test_export_round_trip(predictor):
 
 def test_predict_cli_on_synthetic_image(tmp_path, capsys):
     from dnet_jax import predict
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
-    root = synthetic.generate(tmp_path / "syn", drives=1, frames=3, height=96, width=320, seed=5)
+    root = synthetic_kitti.generate(
+        tmp_path / "syn", drives=1, frames=3, height=96, width=320, seed=5
+    )
     img = sorted(root.glob("*/*/image_02/data/*.jpg"))[0]
     out_dir = tmp_path / "out"
     rc = predict.main(

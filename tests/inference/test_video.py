@@ -15,7 +15,7 @@ from dnet_jax import predict
 from dnet_jax.inference import video
 from dnet_jax.camera import intrinsics
 from dnet_jax.data import planar_scene as ps
-from dnet_jax.data import synthetic
+from dnet_jax.data import synthetic_kitti
 from dnet_jax.data.intrinsics_file import parse_intrinsics
 
 NET_H, NET_W = 64, 192
@@ -27,12 +27,14 @@ REL = 5.0  # the oracle's depth is the truth divided by this: DGC must find 5
 def drive(tmp_path_factory):
     """A short synthetic drive written as an mp4, with its exact depths."""
     tmp = tmp_path_factory.mktemp("video")
-    root = synthetic.generate(tmp / "syn", drives=1, frames=FRAMES, height=96, width=320, seed=3)
+    root = synthetic_kitti.generate(
+        tmp / "syn", drives=1, frames=FRAMES, height=96, width=320, seed=3
+    )
     folder = next(p for p in root.glob("*/*") if (p / "image_02").is_dir())
     rel = folder.relative_to(root).as_posix()
     images = sorted((folder / "image_02" / "data").glob("*.jpg"))
     rgb = [cv2.imread(str(p))[..., ::-1] for p in images]
-    truths = [synthetic.load_truth(root, rel, i) for i in range(len(images))]
+    truths = [synthetic_kitti.load_truth(root, rel, i) for i in range(len(images))]
     truth = [t["depth"] for t in truths]
     ground = [float(t["ground_ratio"]) for t in truths]
     path = tmp / "drive.mp4"

@@ -277,10 +277,10 @@ def test_train_cli_runs_on_onednn_and_matches_xla(onednn_ready, tmp_path):
     on the synthetic set, against the same two steps with XLA's convolutions. The last loss is
     taken after one Adam step, where a near-zero gradient's sign can differ by rounding and move
     that parameter by 2·lr, so the two are held to 1e-3 of each other."""
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     data = tmp_path / "syn"
-    synthetic.generate(data, drives=2, frames=6, height=96, width=320, seed=3)
+    synthetic_kitti.generate(data, drives=2, frames=6, height=96, width=320, seed=3)
     losses = {}
     for be in ("xla", "onednn"):
         args = tiny_train_args(

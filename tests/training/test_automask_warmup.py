@@ -17,7 +17,7 @@ import pytest
 
 from dnet_jax import losses
 from dnet_jax.data import kitti
-from dnet_jax.data import synthetic as S
+from dnet_jax.data import synthetic_kitti as S
 from experiments.automask_landscape import directional_loss
 
 H, W = 64, 192

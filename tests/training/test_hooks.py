@@ -20,12 +20,12 @@ def test_every_is_due_at_the_multiples_and_the_last_step():
 
 @pytest.mark.slow  # two short in-process training runs
 def test_a_hook_sees_each_due_step_and_leaves_training_unchanged(tmp_path):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
     from dnet_jax.training import loop
     from dnet_jax.weights.store import load_weights
 
     root = tmp_path / "syn"
-    synthetic.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
+    synthetic_kitti.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
     flags = {**TINY_TRAIN, **POSECNN_S0, "scales": (0,)}
     base = dict(data_path=str(root), steps=4, log_frequency=1000, save_frequency=1000, **flags)
     seen = []

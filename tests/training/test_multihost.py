@@ -204,10 +204,10 @@ def test_train_cli_two_processes_only_process0_writes(env, tmp_path):
     Without strace, the files themselves must show one writer (no per-process checkpoint files
     of process 1, one events file per mode, one metrics line per logged step)."""
     import shutil
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     data = tmp_path / "data"
-    synthetic.generate(data, drives=3, frames=6, height=96, width=320, seed=3)
+    synthetic_kitti.generate(data, drives=3, frames=6, height=96, width=320, seed=3)
     port = free_port()
     logs = tmp_path / "logs"
 

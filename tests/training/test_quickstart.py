@@ -14,7 +14,7 @@ import pytest
 
 from _train_helpers import env_with_cache, run_module
 from dnet_jax.config import PRESETS, Config, ConfigError
-from dnet_jax.data import synthetic
+from dnet_jax.data import synthetic_kitti
 
 pytestmark = pytest.mark.slow  # trains the quickstart in a child process
 
@@ -24,7 +24,7 @@ NATIVE = (96, 320)
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("syn")
-    synthetic.generate(root, drives=3, frames=4, height=NATIVE[0], width=NATIVE[1], seed=5)
+    synthetic_kitti.generate(root, drives=3, frames=4, height=NATIVE[0], width=NATIVE[1], seed=5)
     logs = tmp_path_factory.mktemp("runs")
     args = ["-m", "dnet_jax.train", "--preset", "quickstart", "--data_path", str(root)]
     args += ["--log_dir", str(logs), "--steps", "2", "--batch_size", "2", "--num_workers", "1"]

@@ -255,10 +255,10 @@ sys.exit(main(sys.argv[1:]))
 @pytest.mark.slow
 def test_train_disk_full_one_line_then_resume(tmp_path, tmp_path_factory):
     import os
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     data = tmp_path / "syn"
-    synthetic.generate(data, drives=3, frames=6, height=96, width=320, seed=3)
+    synthetic_kitti.generate(data, drives=3, frames=6, height=96, width=320, seed=3)
     cache = (
         os.environ.get("DNET_JAX_TEST_XLA_CACHE")
         or tmp_path_factory.getbasetemp() / "reliability_xla_cache"

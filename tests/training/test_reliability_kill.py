@@ -213,10 +213,10 @@ def choose(
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     root = tmp_path_factory.mktemp("syn_kill")
-    synthetic.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
+    synthetic_kitti.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
     return root
 
 

@@ -22,10 +22,10 @@ H, W = 64, 192
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
     root = tmp_path_factory.mktemp("syn")
-    synthetic.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
+    synthetic_kitti.generate(root, drives=3, frames=6, height=96, width=320, seed=3)
     return root
 
 

@@ -231,9 +231,9 @@ def test_default_weights_init_pretrained_for_kitti_scratch_for_synthetic(refused
 def test_train_offline_exits_2_with_one_line(refused_url, monkeypatch, tmp_path, capsys):
     """``--dataset kitti`` (pretrained by default) with no file and no network: exit 2 at start-up,
     before any network is built, with one line naming --imagenet_weights."""
-    from dnet_jax.data import synthetic
+    from dnet_jax.data import synthetic_kitti
 
-    data = synthetic.generate(
+    data = synthetic_kitti.generate(
         tmp_path / "kitti_like", drives=2, frames=4, height=64, width=192, seed=3, workers=1
     )
     monkeypatch.setenv(IMAGENET_URL_ENV, refused_url)

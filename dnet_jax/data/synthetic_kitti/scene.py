@@ -9,7 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
-from dnet_jax.data.synthetic.textures import (
+from dnet_jax.data.synthetic_kitti.textures import (
     Texture,
     facade_texture,
     fence_texture,

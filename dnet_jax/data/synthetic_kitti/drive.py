@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dnet_jax.data.synthetic.render import box_rects, cast, lidar_rects, rotate, shade
-from dnet_jax.data.synthetic.rig import (
+from dnet_jax.data.synthetic_kitti.render import box_rects, cast, lidar_rects, rotate, shade
+from dnet_jax.data.synthetic_kitti.rig import (
     CAM_T,
     LIDAR_ELEV_DEG,
     LIDAR_MAX_RANGE,
@@ -23,7 +23,7 @@ from dnet_jax.data.synthetic.rig import (
     rot_z,
     trajectory,
 )
-from dnet_jax.data.synthetic.scene import BOX, GROUND, SKY, Boxes, make_scene
+from dnet_jax.data.synthetic_kitti.scene import BOX, GROUND, SKY, Boxes, make_scene
 
 
 @dataclass

@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from dnet_jax.data.synthetic.drive import Drive, date_name, drive_folder, render_drive
-from dnet_jax.data.synthetic.rig import date_calib, write_date_calib
+from dnet_jax.data.synthetic_kitti.drive import Drive, date_name, drive_folder, render_drive
+from dnet_jax.data.synthetic_kitti.rig import date_calib, write_date_calib
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
 VERSION = 2

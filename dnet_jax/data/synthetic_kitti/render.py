@@ -10,9 +10,9 @@ from typing import Sequence
 
 import numpy as np
 
-from dnet_jax.data.synthetic.rig import LIDAR_MAX_RANGE
-from dnet_jax.data.synthetic.scene import BODY, BOX, GLASS, GROUND, SKY, WALL, Boxes, Scene
-from dnet_jax.data.synthetic.textures import remap
+from dnet_jax.data.synthetic_kitti.rig import LIDAR_MAX_RANGE
+from dnet_jax.data.synthetic_kitti.scene import BODY, BOX, GLASS, GROUND, SKY, WALL, Boxes, Scene
+from dnet_jax.data.synthetic_kitti.textures import remap
 
 _EDGES = np.array(
     [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6), (5, 7), (6, 7)]

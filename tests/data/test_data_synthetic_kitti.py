@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dnet_jax.data import synthetic as S
+from dnet_jax.data import synthetic_kitti as S
 
 H, W, FRAMES = 64, 192, 5
 
