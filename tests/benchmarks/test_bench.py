@@ -340,4 +340,4 @@ def test_infer_batches_and_no_dgc_run(capsys):
     assert plan(parse(["--dgc_loss_weight", "0"]))["dgc_loss_weights"] == [0.0]
     assert main(["--infer_batches", "4", "0"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: --infer_batches") and "> 0" in err
+    assert err.count("\n") == 1 and err.startswith("error: --infer_batches 0 must be >= 1")
