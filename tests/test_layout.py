@@ -1,6 +1,6 @@
-"""The package's layout rules: no module of the package or of the tests over 600 lines;
-``main()`` only in the top-level command modules, each at most 150 lines; ``tests/`` mirrors the
-package's subpackages, both ways."""
+"""The package's layout rules: no module of the package, of the tests or of ``experiments/``
+over 600 lines; ``main()`` only in the top-level command modules, each at most 150 lines;
+``tests/`` mirrors the package's subpackages, both ways."""
 
 from __future__ import annotations
 
@@ -19,7 +19,11 @@ def _defines_main(path: Path) -> bool:
 
 
 def test_no_module_over_600_lines():
-    files = [*PKG.rglob("*.py"), *(REPO / "tests").rglob("*.py")]
+    files = [
+        *PKG.rglob("*.py"),
+        *(REPO / "tests").rglob("*.py"),
+        *(REPO / "experiments").rglob("*.py"),
+    ]
     long = {str(p.relative_to(REPO)): n for p in files
             if (n := len(p.read_text().splitlines())) > 600}  # fmt: skip
     assert not long, long
