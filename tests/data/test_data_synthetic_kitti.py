@@ -231,14 +231,14 @@ def test_camera_height_per_drive(tmp_path):
 
 
 def test_ground_ratio_spans_the_robustness_range(tmp_path):
-    """Jam frames (truck close ahead) leave < 1 % ground; open road shows > 30 %."""
-    r = S.generate(tmp_path, drives=3, frames=9, height=36, width=120, seed=0, workers=2)
+    """Jam frames (truck close ahead) leave little ground (< 5 %); open road shows > 30 %."""
+    r = S.generate(tmp_path, drives=6, frames=9, height=36, width=120, seed=0, workers=2)
     ratios = [
         x
         for i in json.loads((r / S.MARKER).read_text())["drives_info"]
         for x in (i["ground_ratio_min"], i["ground_ratio_max"])
     ]
-    assert min(ratios) < 0.01
+    assert min(ratios) < 0.05
     assert max(ratios) > 0.30
 
 
@@ -390,3 +390,39 @@ def test_grade_breaks_the_road_ahead(root, synthetic_set):
             past += int((Pw[2] > z_b + 1).sum())
             assert abs(float(t["camera_height"]) + pose[1, 3]) < 1e-9
     assert past > 100  # the graded piece is in view, not only the level one
+
+
+def test_jam_traffic_never_drives_backwards():
+    """A jam's truck and van drive ahead of the camera as traffic does: in the world their rear
+    never moves backwards (the gap closes slower than the rig drives), and it stays >= 3 m ahead
+    of the camera (a roof camera's bonnet and a queue's gap), over many drawn drives."""
+    from dnet_jax.data.synthetic_kitti.drive import Drive, drive_layout
+    from dnet_jax.data.synthetic_kitti.scene import jam_gap
+
+    frames = 40
+    for seed in (0, 5):
+        for d in range(12):
+            drive = Drive(d, "", "", 1.65, frames, True)
+            _, _, poses, _, scene, _ = drive_layout(drive, seed)
+            rig_z = np.array([p[2] for p, _ in poses])
+            gap = np.array([jam_gap(scene.jam, f) for f in range(frames)])
+            for g in (gap, gap * scene.jam["van_ratio"] + 1.0):  # the truck's, the van's
+                world_z = rig_z + g
+                assert np.diff(world_z).min() > 0.0, (seed, d)
+                assert g.min() >= 3.0, (seed, d)
+            assert gap.max() - gap.min() > 1.0  # the queue does move
+
+
+def test_jam_truck_is_rendered_at_least_3_m_ahead(root):
+    """In the rendered truth the jam drive's truck and van are nowhere nearer than 3 m."""
+    info = json.loads((root / _drive(0) / "truth" / "drive.json").read_text())
+    assert info["jam"]
+    ids = [i["id"] for i in info["instances"] if i["kind"] in ("truck", "van")]
+    seen = 0
+    for f in range(FRAMES):
+        t = np.load(root / _drive(0) / f"truth/image_02/{f:010d}.npz")
+        on = np.isin(t["instance"], ids)
+        seen += int(on.sum())
+        if on.any():
+            assert t["depth"][on].min() >= 3.0
+    assert seen > 0

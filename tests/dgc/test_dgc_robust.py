@@ -194,12 +194,18 @@ def test_robust_loss_value_and_gradient_along_the_scale():
 
 
 def test_no_road_in_a_jam_is_flagged_on_rendered_frames(tmp_path):
-    """On the synthetic test drive (a jam) with exact depth: every frame whose truth has ≥ 5 %
-    road gets the true scale within 1 %, and a frame with no road in view (the truck ahead
-    fills it: a false plane on the cars' bonnets would pass the ratio gate) is invalid."""
+    """On a rendered jam drive with exact depth: every frame given a scale has the true one within
+    1 %, every frame whose truth has ≥ 5 % road gets one, and a frame with no road in view (the
+    truck ahead fills it: a false plane on the cars' bonnets would pass the ratio gate) is
+    invalid. The truck crowds the camera here (``_jam_scene``), nearer than the default jam's."""
+    from _jam_scene import crowding_jam
+
     from dnet_jax.data import synthetic_kitti
 
-    root = synthetic_kitti.generate(tmp_path, drives=2, frames=8, height=64, width=192, workers=1)
+    with crowding_jam():
+        root = synthetic_kitti.generate(
+            tmp_path, drives=2, frames=8, height=64, width=192, workers=1
+        )
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
     truth = [synthetic_kitti.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
     depth = np.stack([np.where(t["depth"] > 0, t["depth"], 1e3) for t in truth])
@@ -209,7 +215,7 @@ def test_no_road_in_a_jam_is_flagged_on_rendered_frames(tmp_path):
     road = np.array([float(t["ground_ratio"]) for t in truth])
     assert (road >= 0.05).sum() >= 4 and (road == 0).sum() >= 1
     valid = np.asarray(r.valid)
-    assert valid[road >= 0.05].all()
-    np.testing.assert_allclose(np.asarray(r.scale)[road >= 0.05], c[road >= 0.05], rtol=0.01)
+    assert valid[road >= 0.05].all(), (np.round(road, 3), np.asarray(r.reason))
+    np.testing.assert_allclose(np.asarray(r.scale)[valid], c[valid], rtol=0.01)
     assert not valid[road == 0].any(), np.asarray(r.scale)[road == 0]
     assert np.all(np.asarray(r.reason)[road == 0] & dgc.REASON_IMPLAUSIBLE_PLANE)

@@ -14,6 +14,7 @@ import pytest
 from experiments import (
     dgc_gap,
     fig_ground_ratio,
+    jam_motion,
     paper_eval,
     table_absolute,
     table_dgc_better,
@@ -30,8 +31,11 @@ def syn(tmp_path_factory):
     vertical tilt on odd frames (so DGC's scale is off there) and sky far away."""
     from dnet_jax.data import synthetic_kitti
 
+    from _jam_scene import crowding_jam
+
     root = tmp_path_factory.mktemp("syn")
-    synthetic_kitti.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
+    with crowding_jam():  # the test drive's truck fills some frames and is gone in others
+        synthetic_kitti.generate(root, drives=2, frames=8, height=64, width=192, workers=1)
     lines = (root / "splits" / "synthetic" / "test_files.txt").read_text().splitlines()
     frames = [synthetic_kitti.load_truth(root, ln.split()[0], int(ln.split()[1])) for ln in lines]
     truth = [t["depth"] for t in frames]
@@ -258,6 +262,27 @@ def test_dgc_gap_on_exact_depth(syn, tmp_path):
     assert s["road_geometry"]["road_gt_scale_over_gt_scale_median"] == pytest.approx(1.0, abs=1e-6)
 
 
+def test_jam_motion_on_exact_depth(tmp_path):
+    """On the truth's own depth of the default jam the model's depth on its vehicles is theirs
+    (ratio 1), and the static-world equivalent of their motion D'/D = -a/b is never in (0, 1]:
+    the queue closes in slower than the camera drives (D'/D > 1) or opens up (D'/D < 0), as
+    traffic does."""
+    from dnet_jax.data import synthetic_kitti
+
+    root = synthetic_kitti.generate(tmp_path / "set", drives=2, frames=6, height=64, width=192)
+    argv = ["--data_path", str(root), "--out_dir", str(tmp_path), "--quiet", "--exact"]
+    assert jam_motion.main(argv) == 0
+    rows = json.loads((tmp_path / "jam_motion.json").read_text())["per_frame"]
+    assert len(rows) >= 4 and all(r["cover"] > 0 for r in rows)
+    for r in rows:
+        assert r["pred_over_true"] == pytest.approx(1.0, rel=1e-4)
+        assert r["frame_scale_over_drive"] == pytest.approx(1.0, rel=1e-4)
+    k = [r[f"static_equivalent_{s}"] for r in rows for s in ("prev", "next")]
+    k = np.array([v for v in k if v is not None])
+    assert len(k) >= 4 and not np.any((k > 0) & (k <= 1.0)), k
+    assert jam_motion.static_equivalent(1.0, -0.5) == 2.0  # closing at half the camera's speed
+
+
 def test_dgc_gap_sees_a_tilted_road(syn, tmp_path):
     """The fixture's odd frames scale the exact depth by a factor linear in the row: their road
     is no longer a plane through the truth's, and the decomposition says so; the even frames
@@ -347,7 +372,15 @@ def test_torch_peer_imports_no_jax_and_siblings_by_package():
     none imports jax or dnet_jax at its top level, and the experiments import each other as
     ``experiments.<name>``, never through a changed ``sys.path``."""
     peer = sorted((EXPERIMENTS / "torch_peer").glob("*.py"))
-    assert {p.stem for p in peer} >= {"__init__", "bench_peer", "dnet_torch", "harness"}
+    assert {p.stem for p in peer} >= {
+        "__init__",
+        "bench_peer",
+        "dnet_torch",
+        "harness",
+        "harness_jax",
+        "harness_loader",
+        "harness_steps",
+    }
     for path in peer:
         bad = [m for m in _top_level_imports(path) if m.split(".")[0] in ("jax", "dnet_jax")]
         assert not bad, (path.name, bad)

@@ -34,6 +34,7 @@ from dnet_jax.data.synthetic_kitti.rig import (
     intrinsics,
 )
 from dnet_jax.data.synthetic_kitti.truth import (
+    load_drive_info,
     load_object_mask,
     load_truth,
     object_mask_path,
@@ -56,6 +57,7 @@ __all__ = [
     "generate",
     "intrinsics",
     "jam_drives",
+    "load_drive_info",
     "load_object_mask",
     "load_truth",
     "object_mask_path",

@@ -21,7 +21,7 @@ from dnet_jax.data.synthetic_kitti.drive import Drive, date_name, drive_folder, 
 from dnet_jax.data.synthetic_kitti.rig import date_calib, write_date_calib
 from dnet_jax.camera import KITTI_CAMERA_HEIGHT
 
-VERSION = 2
+VERSION = 3
 MARKER = "synthetic_dataset.json"
 SPLIT_NAME = "synthetic"
 JAM_SPLIT_NAME = "synthetic_jam"  # the traffic-jam stress drive, an evaluation split of its own

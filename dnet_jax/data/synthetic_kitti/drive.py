@@ -23,7 +23,14 @@ from dnet_jax.data.synthetic_kitti.rig import (
     rot_z,
     trajectory,
 )
-from dnet_jax.data.synthetic_kitti.scene import BOX, GROUND, SKY, Boxes, make_scene
+from dnet_jax.data.synthetic_kitti.scene import (
+    BOX,
+    GROUND,
+    SKY,
+    Boxes,
+    jam_timing,
+    make_scene,
+)
 
 
 @dataclass
@@ -57,6 +64,30 @@ def save_npz(path: Path, level: int = 1, **arrays) -> None:
                 np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
+def drive_layout(drive: Drive, seed: int, attitude_deg: float = 0.0, grade_pct: float = 0.0):
+    """Everything drive ``drive`` draws before rendering, in its fixed order from
+    ``default_rng([seed, drive.index])``: returns ``(rng, road_half, poses, (pitch, roll),
+    scene, (z_b, g))`` with ``poses`` the rig's per-frame (centre (3,), R (3, 3)) and ``rng``
+    left where the renderer goes on drawing (the scans' reflectance noise)."""
+    rng = np.random.default_rng([seed, drive.index])
+    road_half = rng.uniform(5.5, 7.5)
+    lane_x = road_half * rng.uniform(0.3, 0.4)
+    poses = trajectory(rng, drive.frames, lane_x, drive.camera_height)
+    pitch, roll = attitude(seed, drive.index, attitude_deg)
+    if pitch or roll:
+        A = rot_x(np.deg2rad(pitch)) @ rot_z(np.deg2rad(roll))
+        poses = [(p, R @ A.T) for p, R in poses]
+    z_end = poses[-1][0][2]
+    scene = make_scene(rng, -40.0, z_end + 160.0, drive.jam, lane_x, road_half)
+    z_b, g = grade(seed, drive.index, grade_pct, z_end)
+    if g:
+        scene.grade = (z_b, g)
+        scene.boxes = scene.on_ground(scene.boxes)
+    if scene.jam is not None:
+        jam_timing(rng, scene.jam, drive.frames)
+    return rng, road_half, poses, (pitch, roll), scene, (z_b, g)
+
+
 def render_drive(
     root: Path,
     drive: Drive,
@@ -72,24 +103,10 @@ def render_drive(
     axis (``attitude``): the road's normal in the camera frame is ``R_x(p) R_z(r) (0, 1, 0)``,
     the convention of ``dnet_jax.dgc.ground_plane``. With ``grade_pct`` the road ahead of the
     drive breaks into a grade (``rig.grade``); the rig stays on the level piece."""
-    rng = np.random.default_rng([seed, drive.index])
+    rng, road_half, poses, (pitch, roll), scene, (z_b, g) = drive_layout(
+        drive, seed, attitude_deg, grade_pct
+    )
     h, w = calib.height, calib.width
-    road_half = rng.uniform(5.5, 7.5)
-    lane_x = road_half * rng.uniform(0.3, 0.4)
-    poses = trajectory(rng, drive.frames, lane_x, drive.camera_height)
-    pitch, roll = attitude(seed, drive.index, attitude_deg)
-    if pitch or roll:
-        A = rot_x(np.deg2rad(pitch)) @ rot_z(np.deg2rad(roll))
-        poses = [(p, R @ A.T) for p, R in poses]
-    z_end = poses[-1][0][2]
-    scene = make_scene(rng, -40.0, z_end + 160.0, drive.jam, lane_x, road_half)
-    z_b, g = grade(seed, drive.index, grade_pct, z_end)
-    if g:
-        scene.grade = (z_b, g)
-        scene.boxes = scene.on_ground(scene.boxes)
-    if scene.jam is not None:
-        scene.jam["centre"] = float(rng.uniform(0.35, 0.65) * (drive.frames - 1))
-        scene.jam["width"] = float(max(2.0, drive.frames * rng.uniform(0.12, 0.2)))
     K = calib.K
     cam_d = [
         ((np.arange(w) - K[0, 2]) / K[0, 0])[None, :],

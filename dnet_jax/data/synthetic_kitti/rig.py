@@ -132,15 +132,20 @@ def write_date_calib(date_dir: Path, c: DateCalib) -> None:
     )
 
 
+RIG_SPEED = (0.85, 1.15)  # metres a frame, the range of a drive's mean speed
+RIG_SPEED_WOBBLE = 0.08  # the speed's relative sinusoidal wobble within a drive
+RIG_MIN_SPEED = RIG_SPEED[0] * (1 - RIG_SPEED_WOBBLE)  # the slowest any drive goes
+
+
 def trajectory(
     rng, frames: int, lane_x: float, height: float
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per frame the rig centre (3,) and its camera-to-world R (3, 3): ~1 m a frame along z at
     ``height`` above the ground in lane ``x = lane_x``, with speed wobble, sway, yaw and pitch."""
-    v0 = rng.uniform(0.85, 1.15)
+    v0 = rng.uniform(*RIG_SPEED)
     ph = rng.uniform(0, 2 * np.pi, 4)
     f = np.arange(frames)
-    speed = v0 * (1 + 0.08 * np.sin(2 * np.pi * f / rng.uniform(15, 30) + ph[0]))
+    speed = v0 * (1 + RIG_SPEED_WOBBLE * np.sin(2 * np.pi * f / rng.uniform(15, 30) + ph[0]))
     z = np.concatenate([[0.0], np.cumsum(speed[:-1])])
     x = lane_x + 0.25 * np.sin(2 * np.pi * f / rng.uniform(20, 40) + ph[1])
     yaw = np.deg2rad(1.5) * np.sin(2 * np.pi * f / rng.uniform(12, 30) + ph[2])

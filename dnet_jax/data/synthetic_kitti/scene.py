@@ -9,6 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
+from dnet_jax.data.synthetic_kitti.rig import RIG_MIN_SPEED
 from dnet_jax.data.synthetic_kitti.textures import (
     Texture,
     facade_texture,
@@ -96,13 +97,11 @@ class Scene:
         return Boxes(boxes.lo + dy, boxes.hi + dy, boxes.inst, boxes.albedo, boxes.mat)
 
     def dynamic_boxes(self, rig_z: float, frame: int) -> Boxes | None:
-        """The jam's truck and van at this frame (they drive with the camera)."""
+        """The jam's truck and van at this frame (they drive ahead of the camera)."""
         if self.jam is None:
             return None
         j = self.jam
-        gap = j["gap_min"] + (j["gap_max"] - j["gap_min"]) * (
-            1 - np.exp(-(((frame - j["centre"]) / j["width"]) ** 2))
-        )
+        gap = jam_gap(j, frame)
         parts = []
         for v, g in ((j["truck"], gap), (j["van"], gap * j["van_ratio"] + 1.0)):
             z0 = rig_z + g
@@ -110,6 +109,35 @@ class Scene:
             hi = v["hi"] + np.array([0, 0, z0])
             parts.append(Boxes(lo, hi, v["inst"], v["albedo"], v["mat"]))
         return self.on_ground(Boxes.concat(parts))
+
+
+# The jam's truck: its rear's distance ahead of the camera (metres). Closest: the ego car's bonnet
+# (a roof camera sits ~1.5-2 m behind the bumper) and a queue's gap of 1-3 m, as near as KITTI's
+# nearest objects; nearer is also below a Monodepth2 depth range's floor (min_depth 0.1 units,
+# ~3 m at a median scale of ~30 m a unit). Farthest: the queue opening up.
+JAM_GAP_MIN = (3.0, 4.5)
+JAM_GAP_MAX = (14.0, 24.0)
+# The fastest the gap closes, as a fraction of the rig's slowest speed: < 1, so that the truck
+# and the van never drive backwards (a jam's traffic slows, stops and pulls away).
+JAM_CLOSING = (0.5, 0.95)
+_MAX_SLOPE = float(np.sqrt(2.0 / np.e))  # max |d/dx (1 - exp(-x^2))|
+
+
+def jam_gap(jam: dict, frame: float) -> float:
+    """The truck's gap at ``frame``: g(f) = g_min + (g_max - g_min) (1 - exp(-((f - c) / w)^2)),
+    closest at frame c; the van's is ``ratio · g + 1``."""
+    x = (frame - jam["centre"]) / jam["width"]
+    return jam["gap_min"] + (jam["gap_max"] - jam["gap_min"]) * (1 - np.exp(-(x**2)))
+
+
+def jam_timing(rng: np.random.Generator, jam: dict, frames: int) -> None:
+    """Sets the jam's closest frame c (35-65 % of the drive) and its width w so that the gap
+    closes at most at ``JAM_CLOSING`` of the rig's slowest speed, for the truck and for the van
+    (whose gap changes ``van_ratio`` times as fast): |dg/df| <= (g_max - g_min) sqrt(2/e) / w."""
+    jam["centre"] = float(rng.uniform(0.35, 0.65) * (frames - 1))
+    rate = rng.uniform(*JAM_CLOSING) * RIG_MIN_SPEED
+    fastest = (jam["gap_max"] - jam["gap_min"]) * _MAX_SLOPE * max(1.0, jam["van_ratio"])
+    jam["width"] = float(fastest / rate)
 
 
 def _car(
@@ -303,8 +331,8 @@ def make_scene(
         jam_spec = dict(
             truck=truck,
             van=van,
-            gap_min=rng.uniform(1.0, 1.4),
-            gap_max=rng.uniform(25, 40),
+            gap_min=rng.uniform(*JAM_GAP_MIN),
+            gap_max=rng.uniform(*JAM_GAP_MAX),
             centre=None,
             width=None,
             van_ratio=rng.uniform(0.8, 1.1),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -38,3 +39,11 @@ def load_object_mask(root: str | os.PathLike, folder: str, frame: int) -> np.nda
     if m is None:
         raise FileNotFoundError(f"object mask {p} does not exist or does not decode")
     return m.astype(np.int32)
+
+
+def load_drive_info(root: str | os.PathLike, folder: str) -> dict:
+    """A drive's ``truth/drive.json``: its parameters and ``instances`` (id, kind, parked)."""
+    p = Path(root) / folder / "truth" / "drive.json"
+    if not p.is_file():
+        raise FileNotFoundError(f"synthetic drive record {p} does not exist")
+    return json.loads(p.read_text())
