@@ -26,10 +26,13 @@ REL = 5.0  # the oracle's depth is the truth divided by this: DGC must find 5
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
     """A short synthetic drive written as an mp4, with its exact depths."""
+    from _jam_scene import crowding_jam
+
     tmp = tmp_path_factory.mktemp("video")
-    root = synthetic_kitti.generate(
-        tmp / "syn", drives=1, frames=FRAMES, height=96, width=320, seed=3
-    )
+    with crowding_jam():  # its jam's truck hides the road in a few frames, not in most
+        root = synthetic_kitti.generate(
+            tmp / "syn", drives=1, frames=FRAMES, height=96, width=320, seed=3, workers=1
+        )
     folder = next(p for p in root.glob("*/*") if (p / "image_02").is_dir())
     rel = folder.relative_to(root).as_posix()
     images = sorted((folder / "image_02" / "data").glob("*.jpg"))
