@@ -415,12 +415,12 @@ def test_jam_traffic_never_drives_backwards():
 
 def test_jam_truck_is_rendered_at_least_3_m_ahead(root):
     """In the rendered truth the jam drive's truck and van are nowhere nearer than 3 m."""
-    info = json.loads((root / _drive(0) / "truth" / "drive.json").read_text())
+    info = S.load_drive_info(root, _drive(0))
     assert info["jam"]
     ids = [i["id"] for i in info["instances"] if i["kind"] in ("truck", "van")]
     seen = 0
     for f in range(FRAMES):
-        t = np.load(root / _drive(0) / f"truth/image_02/{f:010d}.npz")
+        t = S.load_truth(root, _drive(0), f)
         on = np.isin(t["instance"], ids)
         seen += int(on.sum())
         if on.any():
