@@ -92,6 +92,12 @@ class Config:
         "kitti_odom, area for synthetic)",
         choices=["area", "lanczos"],
     )
+    dynamic_mask_dir: str | None = flag(
+        None,
+        "new: folder of dynamic-object masks, <dir>/<folder>/image_0{2,3}/%010d.png (nonzero: a "
+        "moving object's pixel); their pixels are left out of the photometric loss "
+        "(dnet_jax.data.dynamic_masks; the synthetic set's: python -m experiments.dynamic_masks)",
+    )
     # --- model --------------------------------------------------------------------------------
     num_layers: int = flag(18, "number of resnet layers", choices=[18, 34, 50, 101, 152])
     weights_init: str | None = flag(

@@ -286,9 +286,10 @@ def scale_pose_translations(poses, depth, scaled: Sequence[bool]):
     return poses.at[..., :3, 3].multiply(factor[..., None])
 
 
-def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=None):
+def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=None, static=None):
     """Warp every source with ``disp`` and take the auto-masked minimum PE; all at one resolution.
 
+    ``L_p = mean_{b,u} e`` or, with ``static`` weights m (B, H, W, 1), ``Σ m e / max(Σ m, 1)``.
     Returns ``(L_p scalar, automask (B,H,W,1), warped (B,F-1,H,W,3))``.
     """
     _, depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)
@@ -313,7 +314,10 @@ def _photometric_at(disp, colors, poses, K, key, cfg: LossConfig, automask_on=No
     min_error, automask, _ = min_reprojection(
         reproj, identity, key, cfg.avg_reprojection, automask_on
     )
-    return jnp.mean(min_error), automask, warped
+    if static is None:
+        return jnp.mean(min_error), automask, warped
+    static = jnp.asarray(static, min_error.dtype)
+    return jnp.sum(static * min_error) / jnp.maximum(jnp.sum(static), 1.0), automask, warped
 
 
 def total_loss(
@@ -324,6 +328,7 @@ def total_loss(
     key=None,
     config: LossConfig | None = None,
     automask_on=None,
+    static=None,
     **overrides: Any,
 ):
     """Multi-scale self-supervised loss; jit with ``config`` static. Derivation: docs/training.md.
@@ -342,6 +347,9 @@ def total_loss(
       key: ``jax.random`` key for the auto-mask noise; None only with ``disable_automasking``.
       config, overrides: a :class:`LossConfig`, and keyword replacements of its fields.
       automask_on: optional traced bool; False turns the identity candidates off.
+      static: optional per scale (like ``disps``) (B, H/2^s, W/2^s, 1) weights in [0, 1] of the
+        target's static pixels (``data.dynamic_masks``): L_{p,s} is their weighted mean
+        ``Σ m e / max(Σ m, 1)``; with ``full_res_multiscale`` scale 0's serves every scale.
     Returns:
       ``(loss, aux)``: float32 scalar; aux ``photometric``, ``smoothness``, ``per_scale`` (N,),
       ``automask`` (B, H, W, 1) at scale 0, and ``warped`` (B, F−1, H, W, 3) with ``return_warped``.
@@ -362,6 +370,14 @@ def total_loss(
     else:
         K0 = as_4x4(K)
         Ks = [scale_intrinsics(K0, 1.0 / 2**s, 1.0 / 2**s) for s in cfg.scales]
+    if static is not None:
+        static = [jnp.asarray(m) for m in _per_scale("static", static, cfg.scales)]
+        for s, m, d in zip(cfg.scales, static, disps):
+            if m.shape != d.shape:
+                raise ValueError(
+                    f"total_loss: static at scale {s} must be {d.shape} like the disparity, "
+                    f"got {m.shape}"
+                )
     keys = jax.random.split(key, len(cfg.scales)) if key is not None else [None] * len(cfg.scales)
     i0 = cfg.scales.index(0) if 0 in cfg.scales else None
 
@@ -372,13 +388,15 @@ def total_loss(
         w_s = 1.0 / 2**s
         if cfg.full_res_multiscale:
             disp_full = upsample_bilinear(disps[i], *full_hw)
+            m = None if static is None else static[i0]
             lp, mask, warp = _photometric_at(
-                disp_full, colors[i0], poses, Ks[i0], keys[i], cfg, automask_on
+                disp_full, colors[i0], poses, Ks[i0], keys[i], cfg, automask_on, m
             )
             v_s = 1.0
         else:
+            m = None if static is None else static[i]
             lp, mask, warp = _photometric_at(
-                disps[i], colors[i], poses, Ks[i], keys[i], cfg, automask_on
+                disps[i], colors[i], poses, Ks[i], keys[i], cfg, automask_on, m
             )
             v_s = w_s
         ls = smoothness(disps[i], colors[i][:, 0])

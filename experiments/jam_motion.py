@@ -36,7 +36,6 @@ from experiments import paper_eval as PE
 
 NAME = "jam_motion"
 MIN_PIXELS = 20  # a vehicle covering fewer pixels of a frame is not measured there
-MOVING_KINDS = ("truck", "van")
 
 
 def static_equivalent(a: float, b: float) -> float:
@@ -48,7 +47,7 @@ def drive_records(split: EvalSplit, disps: list[np.ndarray], idx: list[int]) -> 
     """The records of one drive's frames ``idx`` (indices into ``split.frames``, in order)."""
     folder = split.frames[idx[0]][0]
     info = synthetic_kitti.load_drive_info(split.root, folder)
-    ids = [i["id"] for i in info["instances"] if i["kind"] in MOVING_KINDS]
+    ids = synthetic_kitti.moving_instance_ids(info)
     if not ids:
         return []
     truth = [synthetic_kitti.load_truth(split.root, *split.frames[i]) for i in idx]

@@ -4,7 +4,9 @@ depth maps: :mod:`~dnet_jax.data.velodyne`, image files: :mod:`~dnet_jax.data.im
 A split line ``folder frame side`` (l = image_02, r = image_03) gives one sample of the frames
 ``frame + i``, i in ``frame_ids`` (``'s'``: the other camera). Sample dict (numpy, F frames):
 ``color_aug`` (F, H, W, 3), ``color_{s}`` (F, H/2^s, W/2^s, 3), ``K_{s}`` (4, 4),
-``stereo_T`` (4, 4), ``depth_gt`` (Hg, Wg) with ``load_depth`` (0 = no data), ``index`` int64.
+``stereo_T`` (4, 4), ``depth_gt`` (Hg, Wg) with ``load_depth`` (0 = no data), ``index`` int64,
+and with ``dynamic_mask_dir`` ``static_{s}`` (H/2^s, W/2^s, 1), the target frame's static weight
+(:mod:`~dnet_jax.data.dynamic_masks`).
 Missing files are checked once by :meth:`KITTIDataset.check_files` (raise, or drop with
 ``skip_bad``). Directory layout, ``depth_gt`` sources, missing and corrupt files: docs/data.md.
 """
@@ -28,6 +30,7 @@ from dnet_jax.data.calibration import (
     read_calib_file,
     velo_to_image,
 )
+from dnet_jax.data import dynamic_masks
 from dnet_jax.data.images import CorruptImageError, DirIndex, MissingFrameError, read_image
 from dnet_jax.data.pipeline import (
     MONODEPTH2_K,
@@ -132,8 +135,14 @@ class KITTIDataset:
         gt_shape: tuple[int, int] | None = FULL_RES_SHAPE,
         vel_depth: bool = False,
         resize_filter: str = "area",
+        dynamic_mask_dir: str | os.PathLike | None = None,
     ):
         self.data_path = Path(data_path)
+        self.dynamic_mask_dir = None if dynamic_mask_dir is None else Path(dynamic_mask_dir)
+        if self.dynamic_mask_dir is not None and not self.dynamic_mask_dir.is_dir():
+            raise FileNotFoundError(
+                f"--dynamic_mask_dir {self.dynamic_mask_dir} is not a directory"
+            )
         if not self.data_path.is_dir():
             raise FileNotFoundError(f"data_path {self.data_path} is not a directory")
         if height < 1 or width < 1 or num_scales < 1:
@@ -196,6 +205,11 @@ class KITTIDataset:
     def _read_depth(self, folder: str, frame: int, side: str, path: str) -> np.ndarray:
         raise NotImplementedError
 
+    def mask_path(self, folder: str, frame: int, side: str) -> Path:
+        """The dynamic mask of a frame (:func:`dynamic_masks.mask_path`; odometry sequences use
+        their sequence folder name as the folder)."""
+        return dynamic_masks.mask_path(self.dynamic_mask_dir, folder, frame, side)
+
     # ---- file checks ---------------------------------------------------------------------
     def _side(self, side: str | None) -> str:
         if side is None:
@@ -213,6 +227,8 @@ class KITTIDataset:
                 required.append(self.image_path(folder, frame, OTHER_SIDE[side]))
             if self.load_depth:
                 required.append(self.depth_path(folder, frame, side))
+            if self.dynamic_mask_dir is not None:
+                required.append(str(self.mask_path(folder, frame, side)))
             absent = next((p for p in required if self._files.resolve(p) is None), None)
             if absent is not None:
                 report.missing.append((line, absent))
@@ -311,6 +327,13 @@ class KITTIDataset:
         for s, K in enumerate(Ks):
             out[f"K_{s}"] = K
         out["stereo_T"] = stereo_transform(side, flip, "s" in self.frame_ids)
+        if self.dynamic_mask_dir is not None:
+            dynamic = dynamic_masks.read_mask(self.mask_path(folder, frame, side))
+            pyramid = dynamic_masks.static_pyramid(
+                dynamic, self.height, self.width, self.num_scales, flip
+            )
+            for s, m in enumerate(pyramid):
+                out[f"static_{s}"] = m
         if self.load_depth:
             p = self.depth_path(folder, frame, side)
             real = self._files.resolve(p)

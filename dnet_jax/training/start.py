@@ -43,6 +43,7 @@ def build_datasets(cfg: Config):
         img_ext=ext,
         use_calib_intrinsics=cfg.use_calib_intrinsics,
         resize_filter=cfg.resolved_resize_filter,
+        dynamic_mask_dir=cfg.dynamic_mask_dir and Path(cfg.dynamic_mask_dir).expanduser(),
     )
     made = []
     for name, files, kw in (

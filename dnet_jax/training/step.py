@@ -26,7 +26,7 @@ from dnet_jax.geometry import disp_to_depth
 from dnet_jax.models.networks import Networks
 from dnet_jax.training.state import TrainState, hold_depth_optimizer
 
-DEVICE_KEYS_PREFIX = ("color", "K_", "stereo_T")
+DEVICE_KEYS_PREFIX = ("color", "K_", "stereo_T", "static_")
 
 
 def loss_config(cfg: Config) -> "losses.LossConfig":
@@ -89,6 +89,7 @@ def objective(
     scales = tuple(cfg.scales)
     colors = {s: batch[f"color_{s}"] for s in scales}
     Ks = {s: batch[f"K_{s}"] for s in scales}
+    static = {s: batch[f"static_{s}"] for s in scales} if "static_0" in batch else None
     loss, aux = losses.total_loss(
         {s: disps[s] for s in scales},
         colors,
@@ -97,6 +98,7 @@ def objective(
         key,
         loss_config(cfg),
         automask_on=automask_on,
+        static=static,
     )
     aux = dict(aux)
     if cfg.dgc_loss_weight > 0:

@@ -135,3 +135,16 @@ def test_unwritable_log_dir_fails_at_start(env, tmp_path, data_root):
     r = run_module(train_args(data_root, blocker, "x", 1), env, timeout=300)
     assert r.returncode == 2
     assert "--log_dir" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_dynamic_mask_dir_errors_name_the_flag_and_the_file(env, tmp_path, data_root):
+    """A --dynamic_mask_dir that is no folder, or that lacks a training frame's mask: exit 2 with
+    one line naming the flag or the missing file, before any step."""
+    args = train_args(data_root, tmp_path / "runs", "m", 1)
+    r = run_module(args + ["--dynamic_mask_dir", str(tmp_path / "none")], env, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: --dynamic_mask_dir")
+    (tmp_path / "empty").mkdir()
+    r = run_module(args + ["--dynamic_mask_dir", str(tmp_path / "empty")], env, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "missing files" in r.stderr and "image_02/0000000001.png" in r.stderr

@@ -8,7 +8,8 @@ Numpy and cv2 only. The files, truth keys, calibration and splits: ``docs/synthe
 * :mod:`~dnet_jax.data.synthetic_kitti.rig` -- camera rig, KITTI calibration files, lidar beams;
 * :mod:`~dnet_jax.data.synthetic_kitti.drive` -- one drive's images, scans, truth and masks on disk;
 * :mod:`~dnet_jax.data.synthetic_kitti.dataset` -- :func:`generate`, :func:`ensure_dataset`, splits;
-* :mod:`~dnet_jax.data.synthetic_kitti.truth` -- :func:`load_truth`, :func:`load_object_mask`.
+* :mod:`~dnet_jax.data.synthetic_kitti.truth` -- :func:`load_truth`, :func:`load_object_mask`,
+  :func:`load_moving_mask`.
 """
 
 from dnet_jax.data.synthetic_kitti.dataset import (
@@ -34,9 +35,12 @@ from dnet_jax.data.synthetic_kitti.rig import (
     intrinsics,
 )
 from dnet_jax.data.synthetic_kitti.truth import (
+    MOVING_KINDS,
     load_drive_info,
+    load_moving_mask,
     load_object_mask,
     load_truth,
+    moving_instance_ids,
     object_mask_path,
     truth_path,
 )
@@ -47,6 +51,7 @@ __all__ = [
     "DEFAULTS",
     "JAM_SPLIT_NAME",
     "MARKER",
+    "MOVING_KINDS",
     "SPLIT_NAME",
     "VERSION",
     "DateCalib",
@@ -58,8 +63,10 @@ __all__ = [
     "intrinsics",
     "jam_drives",
     "load_drive_info",
+    "load_moving_mask",
     "load_object_mask",
     "load_truth",
+    "moving_instance_ids",
     "object_mask_path",
     "prepare",
     "read_marker",

@@ -47,3 +47,23 @@ def load_drive_info(root: str | os.PathLike, folder: str) -> dict:
     if not p.is_file():
         raise FileNotFoundError(f"synthetic drive record {p} does not exist")
     return json.loads(p.read_text())
+
+
+# The kinds of vehicle that move: the jam's truck and van (``scene.dynamic_boxes``); parked cars
+# and the cars stopped in the opposite lane stand still.
+MOVING_KINDS = ("truck", "van")
+
+
+def moving_instance_ids(info: dict) -> list[int]:
+    """The instance ids of a drive's moving vehicles, from its ``truth/drive.json`` record."""
+    return [int(i["id"]) for i in info["instances"] if i["kind"] in MOVING_KINDS]
+
+
+def load_moving_mask(
+    root: str | os.PathLike, folder: str, frame: int, side: str = "l", ids=None
+) -> np.ndarray:
+    """(H, W) bool: the pixels of camera ``side`` that show a moving vehicle at ``frame``
+    (``ids``: :func:`moving_instance_ids` of the drive, read from its record when None)."""
+    if ids is None:
+        ids = moving_instance_ids(load_drive_info(root, folder))
+    return np.isin(load_truth(root, folder, frame, side)["instance"], np.asarray(ids, np.int32))
