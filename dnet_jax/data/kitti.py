@@ -206,8 +206,8 @@ class KITTIDataset:
         raise NotImplementedError
 
     def mask_path(self, folder: str, frame: int, side: str) -> Path:
-        """The dynamic mask of a frame (:func:`dynamic_masks.mask_path`; odometry sequences use
-        their sequence folder name as the folder)."""
+        """The dynamic mask of a frame (:func:`dynamic_masks.mask_path`, ``folder`` as the split
+        line gives it)."""
         return dynamic_masks.mask_path(self.dynamic_mask_dir, folder, frame, side)
 
     # ---- file checks ---------------------------------------------------------------------
