@@ -7,8 +7,8 @@ frame of every training sample brings a mask, and L_p,s becomes the mean over it
 (``losses.total_loss``'s ``static``).
 
 Layout: ``DIR/<folder>/image_0{2,3}/%010d.png``, the KITTI raw drive folder of the split line and
-its camera (l = 02, r = 03), one 8- or 16-bit single-channel PNG per frame at any size; nonzero
-marks a dynamic pixel (a segmenter's vehicle instances can be written as they are). For the
+its camera (l = 02, r = 03), one 8- or 16-bit single-channel PNG per frame at the image's
+size; nonzero marks a dynamic pixel (a segmenter's vehicle instances can be written as they are). For the
 synthetic set, ``python -m experiments.dynamic_masks`` writes the exact masks of its moving
 vehicles (``synthetic_kitti.load_moving_mask``).
 """
@@ -45,7 +45,9 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
         )
     if m.ndim != 2:
         raise MissingFrameError(
-            f"dynamic mask {path} has shape {m.shape}; it must be a single-channel PNG", str(path)
+            f"dynamic mask {path} has shape {m.shape}; it must be a single-channel PNG "
+            f"(check --dynamic_mask_dir)",
+            str(path),
         )
     return m != 0
 

@@ -328,7 +328,14 @@ class KITTIDataset:
             out[f"K_{s}"] = K
         out["stereo_T"] = stereo_transform(side, flip, "s" in self.frame_ids)
         if self.dynamic_mask_dir is not None:
-            dynamic = dynamic_masks.read_mask(self.mask_path(folder, frame, side))
+            p = str(self.mask_path(folder, frame, side))
+            dynamic = dynamic_masks.read_mask(self._files.resolve(p) or p)
+            if dynamic.shape != tuple(native_hw):
+                raise CorruptImageError(
+                    f"dynamic mask {p} is {dynamic.shape[0]}x{dynamic.shape[1]}, its image "
+                    f"{native_hw[0]}x{native_hw[1]} (check --dynamic_mask_dir)",
+                    p,
+                )
             pyramid = dynamic_masks.static_pyramid(
                 dynamic, self.height, self.width, self.num_scales, flip
             )

@@ -10,7 +10,8 @@ from dnet_jax import losses
 
 from dnet_jax.data import dynamic_masks as DM
 from dnet_jax.data import kitti, synthetic_kitti
-from dnet_jax.data.images import MissingFrameError
+from dnet_jax.data.images import CorruptImageError, MissingFrameError
+from dnet_jax.training.step import device_batch
 from experiments import dynamic_masks as write
 
 JAM = "2030_01_01/2030_01_01_drive_0001_sync"  # drive 1 of every set is a jam drive
@@ -82,6 +83,23 @@ def test_bad_mask_input_is_named(masked_set, tmp_path):
         DM.read_mask(colour)
     with pytest.raises(MissingFrameError, match="does not exist"):
         DM.read_mask(tmp_path / "absent.png")
+    # a mask of another size than its image (a segmenter's crop): named with both sizes
+    small = tmp_path / "small"
+    p = DM.mask_path(small, JAM, 2, "l")
+    p.parent.mkdir(parents=True)
+    cv2.imwrite(str(p), np.zeros((32, 96), np.uint8))
+    ds = kitti.KITTIRAWDataset(root, [f"{JAM} 2 l"], 64, 192, dynamic_mask_dir=small)
+    with pytest.raises(CorruptImageError, match=r"0000000002.png is 32x96, its image 64x192"):
+        ds.get(0)
+
+
+def test_the_train_step_receives_the_static_weights():
+    """The batch the step consumes keeps every ``static_{s}``, as float32."""
+    batch = {"color_0": np.zeros((1, 3, 4, 4, 3)), "static_0": np.ones((1, 4, 4, 1), bool),
+             "static_3": np.ones((1, 1, 1, 1)), "index": np.zeros(1), "depth_gt": np.zeros(1)}  # fmt: skip
+    out = device_batch(batch)
+    assert set(out) == {"color_0", "static_0", "static_3"}
+    assert out["static_0"].dtype == np.float32
 
 
 # ---------------------------------------------------------------------------------------------
