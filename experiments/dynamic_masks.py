@@ -42,12 +42,12 @@ def write_masks(root: Path, out: Path) -> dict:
         info = synthetic_kitti.load_drive_info(root, folder)
         ids = synthetic_kitti.moving_instance_ids(info)
         covered = []
-        for side in ("l", "r"):
-            cam_dir = root / folder / "truth" / f"image_0{2 if side == 'l' else 3}"
+        for side, cam in (("l", 2), ("r", 3)):
+            cam_dir = synthetic_kitti.truth_path(root, folder, 0, side).parent
             for npz in sorted(cam_dir.glob("*.npz")):
                 frame = int(npz.stem)
                 m = synthetic_kitti.load_moving_mask(root, folder, frame, side, ids)
-                p = dynamic_masks.mask_path(out, folder, frame, side)
+                p = dynamic_masks.mask_path(out, folder, frame, cam)
                 p.parent.mkdir(parents=True, exist_ok=True)
                 if not cv2.imwrite(str(p), m.astype(np.uint8) * 255):
                     raise OSError(f"cannot write {p}")

@@ -7,9 +7,9 @@ frame of every training sample brings a mask, and L_p,s becomes the mean over it
 (``losses.total_loss``'s ``static``).
 
 Layout: ``DIR/<folder>/image_0{2,3}/%010d.png``, the KITTI raw drive folder of the split line and
-its camera (l = 02, r = 03), one 8- or 16-bit single-channel PNG per frame at the image's
-size; nonzero marks a dynamic pixel (a segmenter's vehicle instances can be written as they are). For the
-synthetic set, ``python -m experiments.dynamic_masks`` writes the exact masks of its moving
+its camera (l = 02, r = 03), one 8- or 16-bit single-channel PNG per frame at the image's size;
+nonzero marks a dynamic pixel (a segmenter's vehicle instances can be written as they are). For
+the synthetic set, ``python -m experiments.dynamic_masks`` writes the exact masks of its moving
 vehicles (``synthetic_kitti.load_moving_mask``).
 """
 
@@ -25,9 +25,8 @@ from dnet_jax.data.images import MissingFrameError
 from dnet_jax.data.pipeline import scale_shape
 
 
-def mask_path(mask_dir: str | os.PathLike, folder: str, frame: int, side: str) -> Path:
-    """``mask_dir/<folder>/image_0{2,3}/%010d.png`` of camera ``side`` (l or r)."""
-    cam = {"l": 2, "r": 3}[side]
+def mask_path(mask_dir: str | os.PathLike, folder: str, frame: int, cam: int) -> Path:
+    """``mask_dir/<folder>/image_0{cam}/%010d.png``, ``cam`` 2 (left) or 3 (right)."""
     return Path(mask_dir) / folder / f"image_0{cam}" / f"{int(frame):010d}.png"
 
 

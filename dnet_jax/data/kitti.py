@@ -208,7 +208,7 @@ class KITTIDataset:
     def mask_path(self, folder: str, frame: int, side: str) -> Path:
         """The dynamic mask of a frame (:func:`dynamic_masks.mask_path`, ``folder`` as the split
         line gives it)."""
-        return dynamic_masks.mask_path(self.dynamic_mask_dir, folder, frame, side)
+        return dynamic_masks.mask_path(self.dynamic_mask_dir, folder, frame, SIDE_TO_CAM[side])
 
     # ---- file checks ---------------------------------------------------------------------
     def _side(self, side: str | None) -> str:

@@ -85,7 +85,7 @@ def test_bad_mask_input_is_named(masked_set, tmp_path):
         DM.read_mask(tmp_path / "absent.png")
     # a mask of another size than its image (a segmenter's crop): named with both sizes
     small = tmp_path / "small"
-    p = DM.mask_path(small, JAM, 2, "l")
+    p = DM.mask_path(small, JAM, 2, cam=2)
     p.parent.mkdir(parents=True)
     cv2.imwrite(str(p), np.zeros((32, 96), np.uint8))
     ds = kitti.KITTIRAWDataset(root, [f"{JAM} 2 l"], 64, 192, dynamic_mask_dir=small)
