@@ -49,6 +49,13 @@ class SyntheticConfig:
         ge=0,
         le=15,
     )
+    parked_trucks: float = flag(
+        0.0,
+        "in the training drives, trucks and vans parked in the kerb gaps, each place with this "
+        "probability",
+        ge=0,
+        le=1,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -65,6 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             workers=a.workers,
             attitude_deg=a.attitude_deg,
             grade_pct=a.grade_pct,
+            parked_trucks=a.parked_trucks,
             test_drives=a.test_drives,
         )
         print(f"wrote synthetic dataset to {generate(a.out, *size, **rig)}")

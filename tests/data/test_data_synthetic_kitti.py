@@ -417,7 +417,7 @@ def test_jam_truck_is_rendered_at_least_3_m_ahead(root):
     """In the rendered truth the jam drive's truck and van are nowhere nearer than 3 m."""
     info = S.load_drive_info(root, _drive(0))
     assert info["jam"]
-    ids = [i["id"] for i in info["instances"] if i["kind"] in ("truck", "van")]
+    ids = [i["id"] for i in info["instances"] if i["kind"] in ("truck", "van") and not i["parked"]]
     seen = 0
     for f in range(FRAMES):
         t = S.load_truth(root, _drive(0), f)
@@ -426,3 +426,76 @@ def test_jam_truck_is_rendered_at_least_3_m_ahead(root):
         if on.any():
             assert t["depth"][on].min() >= 3.0
     assert seen > 0
+
+
+def test_parked_trucks_fill_kerb_gaps_only():
+    """``scene.parked_trucks``: nothing at share 0; at share 1 every vehicle lies in a kerb gap,
+    >= 1 m from the parked cars' intervals and from each other, inside the road at its kerb."""
+    from dnet_jax.data.synthetic_kitti.scene import parked_trucks
+
+    taken = {-1: [(0.0, 4.5), (20.0, 24.0)], 1: [(10.0, 14.0)]}
+    rng = np.random.default_rng(0)
+    assert parked_trucks(rng, taken, -10.0, 60.0, 6.0, 0.0, 1) == ([], [])
+    boxes, records = parked_trucks(np.random.default_rng(1), taken, -10.0, 60.0, 6.0, 1.0, 7)
+    assert len(boxes) >= 6 and [r["id"] for r in records] == list(range(7, 7 + len(boxes)))
+    assert all(r["parked"] and r["kind"] in ("truck", "van") for r in records)
+    spans = {-1: [], 1: []}
+    for b in boxes:
+        x0, x1 = b["lo"][:, 0].min(), b["hi"][:, 0].max()
+        side = 1 if x0 > 0 else -1
+        assert 6.0 - 2.7 <= min(abs(x0), abs(x1)) and max(abs(x0), abs(x1)) <= 6.0 - 0.05 + 1e-9
+        assert (b["lo"][:, 1] >= -3.9).all() and np.allclose(b["hi"][:, 1].max(), 0.0, atol=0.16)
+        spans[side].append((b["lo"][:, 2].min(), b["hi"][:, 2].max()))
+    for side, sp in spans.items():
+        for i, (z0, z1) in enumerate(sp):
+            assert -10.0 + 1.0 <= z0 and z1 + 1.0 <= 60.0
+            for a0, a1 in taken[side] + sp[:i]:
+                assert z1 + 1.0 <= a0 or a1 + 1.0 <= z0, (side, (z0, z1), (a0, a1))
+
+
+def test_parked_trucks_only_in_the_training_drives(root, synthetic_set):
+    """``parked_trucks``: the held-out drive is byte for byte the set without them; in the
+    training drive the records and the truth are those without them plus still trucks and vans:
+    their pixels only hide what was behind them (depth no larger, elsewhere equal), their world
+    points stand at the kerb (|x| within the road's half-width) on the road, the same place in
+    every frame, and they are not moving (the dynamic masks' ids stay the jam's two)."""
+    varied, marker = _rig_variant(root, synthetic_set, "parked_trucks", 1.0)
+    train, test = S.split_drives(2)["train"], S.split_drives(2)["test"]
+    assert train == [0] and test == [1]
+    for f in sorted((root / _drive(1)).rglob("*")):
+        if f.is_file():
+            assert f.read_bytes() == (varied / f.relative_to(root)).read_bytes(), f
+    assert [i["parked_trucks_vans"] for i in marker["drives_info"]][1] == 0
+    old, new = S.load_drive_info(root, _drive(0)), S.load_drive_info(varied, _drive(0))
+    n = len(old["instances"])
+    assert new["instances"][:n] == old["instances"] and len(new["instances"]) > n
+    added = {i["id"] for i in new["instances"][n:]}
+    assert all(i["parked"] and i["kind"] in ("truck", "van") for i in new["instances"][n:])
+    assert S.moving_instance_ids(new) == S.moving_instance_ids(old) and len(added) > 0
+    half = new["road_half_width"]
+    world = {}
+    for f in range(FRAMES):
+        a, b = S.load_truth(root, _drive(0), f), S.load_truth(varied, _drive(0), f)
+        on = np.isin(b["instance"], list(added))
+        np.testing.assert_array_equal(b["depth"][~on], a["depth"][~on])
+        np.testing.assert_array_equal(b["instance"][~on], a["instance"][~on])
+        da = np.where(a["depth"][on] > 0, a["depth"][on], np.inf)  # sky: infinitely far
+        assert (b["depth"][on] <= da + 1e-4).all()
+        v, u = np.nonzero(on)
+        K, pose = b["K"][:3, :3], b["pose"]
+        z = b["depth"][v, u].astype(np.float64)
+        P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 0)
+        Pw = pose[:3, :3] @ P + pose[:3, 3:4]
+        assert (np.abs(Pw[0]) <= half - 0.05 + 0.02).all() and (np.abs(Pw[0]) >= half - 2.7).all()
+        assert (Pw[1] <= 0.02).all() and (Pw[1] >= -3.92).all()
+        for i in np.unique(b["instance"][on]):
+            world.setdefault(int(i), []).append(Pw[:, b["instance"][v, u] == i])
+    assert world  # some are in view
+    for i, pts in world.items():  # standing still: one box's extent over all its frames
+        allp = np.concatenate(pts, 1)
+        assert np.ptp(allp[2]) <= 10.0 + 0.05 and np.ptp(allp[0]) <= 2.55 + 0.05, i
+
+
+def test_parked_trucks_out_of_range_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="parked_trucks must be in"):
+        S.generate(tmp_path, drives=2, frames=3, height=16, width=48, parked_trucks=1.5)

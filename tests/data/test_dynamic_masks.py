@@ -30,7 +30,9 @@ def test_written_masks_are_the_moving_vehicles_of_the_truth(masked_set):
     and van pixels (instance kinds from drive.json), elsewhere empty."""
     root, out, shares = masked_set
     info = synthetic_kitti.load_drive_info(root, JAM)
-    moving = {i["id"] for i in info["instances"] if i["kind"] in ("truck", "van")}
+    moving = {
+        i["id"] for i in info["instances"] if i["kind"] in ("truck", "van") and not i["parked"]
+    }
     assert moving and shares[JAM]["moving_share_mean"] > 0.01
     assert all(v["frames"] == 10 for v in shares.values())  # 5 frames x 2 cameras
     for side, cam in (("l", 2), ("r", 3)):

@@ -119,8 +119,14 @@ def generate(
     workers: int | None = None,
     attitude_deg: float = 0.0,
     grade_pct: float = 0.0,
+    parked_trucks: float = 0.0,
 ) -> Path:
     """Write the dataset under ``out_dir`` (``docs/synthetic.md``) and return its path.
+
+    With ``parked_trucks`` p > 0 the training drives (only: the validation, test and jam drives
+    stay as without it) also hold trucks and vans parked in their kerb gaps, each place with
+    probability p (``scene.parked_trucks``): the kinds of the jam's moving vehicles, standing
+    still, as KITTI's moving vehicles' kinds are also parked.
 
     Drives render in parallel in ``workers`` processes (default: min(drives, cpu count)); the
     result does not depend on it. The marker file is written last.
@@ -131,8 +137,14 @@ def generate(
         raise ValueError(f"attitude_deg must be in [0, 10] degrees, got {attitude_deg}")
     if not 0.0 <= grade_pct <= 15.0:
         raise ValueError(f"grade_pct must be in [0, 15] %, got {grade_pct}")
+    if not 0.0 <= parked_trucks <= 1.0:
+        raise ValueError(f"parked_trucks must be in [0, 1], got {parked_trucks}")
     # only when set: a level set keeps the marker (and cache) it always had
-    for name, v in (("attitude_deg", attitude_deg), ("grade_pct", grade_pct)):
+    for name, v in (
+        ("attitude_deg", attitude_deg),
+        ("grade_pct", grade_pct),
+        ("parked_trucks", parked_trucks),
+    ):
         if v > 0:
             params[name] = float(v)
     root.mkdir(parents=True, exist_ok=True)
@@ -142,8 +154,18 @@ def generate(
     for d in range(min(2, drives)):
         calibs[d] = date_calib(seed, d, height, width)
         write_date_calib(root / date_name(d), calibs[d])
+    s = split_drives(drives, test_drives)
+    train = set(s["train"]) - set(s["test"])
     jobs = [
-        Drive(d, date_name(d % 2), drive_folder(d), params["camera_height"][d], frames, d in jam)
+        Drive(
+            d,
+            date_name(d % 2),
+            drive_folder(d),
+            params["camera_height"][d],
+            frames,
+            d in jam,
+            parked_trucks if d in train else 0.0,
+        )
         for d in range(drives)
     ]
     for j in jobs:
@@ -184,6 +206,9 @@ def generate(
                 camera_roll_deg=i["camera_roll_deg"],
                 ground_ratio_min=min(i["ground_ratio"]),
                 ground_ratio_max=max(i["ground_ratio"]),
+                parked_trucks_vans=sum(
+                    1 for r in i["instances"] if r["parked"] and r["kind"] != "car"
+                ),
                 **{k: i[k] for k in ("road_grade_pct", "grade_break_z") if k in i},
             )
             for i in infos

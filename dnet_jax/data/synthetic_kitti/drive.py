@@ -35,7 +35,8 @@ from dnet_jax.data.synthetic_kitti.scene import (
 
 @dataclass
 class Drive:
-    """What one drive renders: index, date folder, drive folder, camera height, frames, jam."""
+    """What one drive renders: index, date folder, drive folder, camera height, frames, jam,
+    and the probability of a parked truck or van in a kerb gap (``scene.parked_trucks``)."""
 
     index: int
     date: str
@@ -43,6 +44,12 @@ class Drive:
     camera_height: float
     frames: int
     jam: bool
+    truck_share: float = 0.0
+
+
+# The random stream of the parked trucks and vans, ``default_rng([seed, index, TRUCK_STREAM])``:
+# apart from the main stream, so that a drive without them is drawn as it always was.
+TRUCK_STREAM = 1
 
 
 def date_name(index: int) -> str:
@@ -78,7 +85,16 @@ def drive_layout(drive: Drive, seed: int, attitude_deg: float = 0.0, grade_pct: 
         A = rot_x(np.deg2rad(pitch)) @ rot_z(np.deg2rad(roll))
         poses = [(p, R @ A.T) for p, R in poses]
     z_end = poses[-1][0][2]
-    scene = make_scene(rng, -40.0, z_end + 160.0, drive.jam, lane_x, road_half)
+    scene = make_scene(
+        rng,
+        -40.0,
+        z_end + 160.0,
+        drive.jam,
+        lane_x,
+        road_half,
+        drive.truck_share,
+        np.random.default_rng([seed, drive.index, TRUCK_STREAM]),
+    )
     z_b, g = grade(seed, drive.index, grade_pct, z_end)
     if g:
         scene.grade = (z_b, g)
@@ -187,6 +203,7 @@ def render_drive(
         camera_roll_deg=roll,
         frames=drive.frames,
         jam=drive.jam,
+        parked_truck_share=drive.truck_share,
         instances=scene.instances,
         ground_ratio=ratios,
         road_half_width=road_half,

@@ -180,6 +180,72 @@ def _car(
     ), L
 
 
+def _truck(rng, x_centre: float, z0: float, inst: int) -> dict:
+    """A box truck, its rear at z0: the cargo box (y from −h to −0.45) over a dark chassis
+    (width 2.4–2.55, height 3.4–3.9, length 7–10 m). Arrays of :class:`Boxes` fields."""
+    tw, th, tl = rng.uniform(2.4, 2.55), rng.uniform(3.4, 3.9), rng.uniform(7, 10)
+    tcol = palette(rng, [0.75, 0.75, 0.72], 0.2)
+    x = x_centre
+    return dict(
+        lo=np.array([[x - tw / 2, -th, z0], [x - tw / 2 + 0.15, -0.45, z0 + 0.3]]),
+        hi=np.array([[x + tw / 2, -0.45, z0 + tl], [x + tw / 2 - 0.15, 0.0, z0 + tl - 0.5]]),
+        inst=np.array([inst, inst]),
+        albedo=np.stack([tcol, np.full(3, 0.08, np.float32)]),
+        mat=np.array([BODY, DARK]),
+    )
+
+
+def _van(rng, x_centre: float, z0: float, inst: int) -> dict:
+    """A van, one box from z0 (width 1.9–2.1, height 2.3–2.8, length 4.8–6 m)."""
+    vw, vh, vl = rng.uniform(1.9, 2.1), rng.uniform(2.3, 2.8), rng.uniform(4.8, 6)
+    vcol = palette(rng, [0.8, 0.8, 0.85], 0.15)
+    return dict(
+        lo=np.array([[x_centre - vw / 2, -vh, z0]]),
+        hi=np.array([[x_centre + vw / 2, -0.15, z0 + vl]]),
+        inst=np.array([inst]),
+        albedo=vcol[None],
+        mat=np.array([BODY]),
+    )
+
+
+def parked_trucks(
+    rng: np.random.Generator,
+    taken: dict[int, list[tuple[float, float]]],
+    z_from: float,
+    z_to: float,
+    road_half: float,
+    share: float,
+    first_id: int,
+) -> tuple[list[dict], list[dict]]:
+    """Trucks and vans parked along both kerbs, in the gaps the parked cars leave: each gap of
+    a kerb (``taken[side]``: the (z_start, z_end) of its cars) is walked from its start, and at
+    every place with room for the vehicle and 1 m to either side a truck or a van (1:1) parks
+    with probability ``share``, its outer side within 5 cm of the kerb (on the right kerb the rig
+    comes up behind it and sees its rear as it sees the jam's truck's). Returns (box dicts,
+    instance records) with ids from ``first_id``."""
+    boxes, records = [], []
+    inst = first_id
+    for side in (-1, 1):
+        edges = sorted(taken.get(side, []))
+        gaps = zip([z_from] + [e for _, e in edges], [s for s, _ in edges] + [z_to])
+        for g0, g1 in gaps:
+            z = g0 + 1.0
+            while z < g1:
+                kind = "truck" if rng.random() < 0.5 else "van"
+                if rng.random() >= share:
+                    z += rng.uniform(4.0, 12.0)
+                    continue
+                make, half_w = (_truck, 1.25) if kind == "truck" else (_van, 1.0)
+                box = make(rng, side * (road_half - 0.1 - half_w), z, inst)
+                if box["hi"][:, 2].max() + 1.0 > g1:
+                    break
+                boxes.append(box)
+                records.append({"id": inst, "kind": kind, "parked": True})
+                inst += 1
+                z = box["hi"][:, 2].max() + 1.0 + rng.uniform(0.8, 3.0)
+    return boxes, records
+
+
 def _segments(
     rng, z_from, z_to, kinds_p, length_range, height_range
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,8 +259,18 @@ def _segments(
 
 
 def make_scene(
-    rng: np.random.Generator, z_from: float, z_to: float, jam: bool, lane_x: float, road_half: float
+    rng: np.random.Generator,
+    z_from: float,
+    z_to: float,
+    jam: bool,
+    lane_x: float,
+    road_half: float,
+    truck_share: float = 0.0,
+    truck_rng: np.random.Generator | None = None,
 ) -> Scene:
+    """The scene, drawn from ``rng``; with ``truck_share`` > 0 also trucks and vans parked in the
+    parked cars' gaps (:func:`parked_trucks`), drawn from ``truck_rng`` so that everything
+    else is drawn as without them."""
     sidewalk = rng.uniform(1.8, 3.5)
     wall_x = road_half + sidewalk
     back_off = rng.uniform(8.0, 18.0)
@@ -250,6 +326,7 @@ def make_scene(
 
     parts, instances = [], []
     inst = 0
+    taken: dict[int, list[tuple[float, float]]] = {-1: [], 1: []}
     for side in (-1, 1):  # parked cars along both kerbs, density varying per drive and side
         density = rng.uniform(0.1, 0.75)
         z = z_from + rng.uniform(0, 6)
@@ -259,6 +336,7 @@ def make_scene(
                 box, L = _car(rng, side * (road_half - 1.15), z, inst, facing=side)
                 parts.append(box)
                 instances.append({"id": inst, "kind": "car", "parked": True})
+                taken[side].append((z, z + L))
                 z += L + rng.uniform(0.8, 3.0)
             else:
                 z += rng.uniform(3.0, 12.0)
@@ -309,25 +387,8 @@ def make_scene(
             {"id": t_id, "kind": "truck", "parked": False},
             {"id": v_id, "kind": "van", "parked": False},
         ]
-        tw, th, tl = rng.uniform(2.4, 2.55), rng.uniform(3.4, 3.9), rng.uniform(7, 10)
-        tcol = palette(rng, [0.75, 0.75, 0.72], 0.2)
-        truck = dict(
-            lo=np.array([[lane_x - tw / 2, -th, 0.0], [lane_x - tw / 2 + 0.15, -0.45, 0.3]]),
-            hi=np.array([[lane_x + tw / 2, -0.45, tl], [lane_x + tw / 2 - 0.15, 0.0, tl - 0.5]]),
-            inst=np.array([t_id, t_id]),
-            albedo=np.stack([tcol, np.full(3, 0.08, np.float32)]),
-            mat=np.array([BODY, DARK]),
-        )
-        vw, vh, vl = rng.uniform(1.9, 2.1), rng.uniform(2.3, 2.8), rng.uniform(4.8, 6)
-        vcol = palette(rng, [0.8, 0.8, 0.85], 0.15)
-        vx = -lane_x
-        van = dict(
-            lo=np.array([[vx - vw / 2, -vh, 0.0]]),
-            hi=np.array([[vx + vw / 2, -0.15, vl]]),
-            inst=np.array([v_id]),
-            albedo=vcol[None],
-            mat=np.array([BODY]),
-        )
+        truck = _truck(rng, lane_x, 0.0, t_id)
+        van = _van(rng, -lane_x, 0.0, v_id)
         jam_spec = dict(
             truck=truck,
             van=van,
@@ -337,6 +398,14 @@ def make_scene(
             width=None,
             van_ratio=rng.uniform(0.8, 1.1),
         )
+    if truck_share > 0:
+        first = max([i["id"] for i in instances], default=0) + 1
+        extra, records = parked_trucks(
+            truck_rng, taken, z_from, z_to, road_half, truck_share, first
+        )
+        if extra:
+            boxes = Boxes.concat([boxes, *(Boxes(**d) for d in extra)])
+            instances += records
 
     sun_el, sun_az = np.deg2rad(rng.uniform(25, 65)), rng.uniform(-np.pi, np.pi)
     sun = np.array(

@@ -49,14 +49,17 @@ def load_drive_info(root: str | os.PathLike, folder: str) -> dict:
     return json.loads(p.read_text())
 
 
-# The kinds of vehicle that move: the jam's truck and van (``scene.dynamic_boxes``); parked cars
-# and the cars stopped in the opposite lane stand still.
+# The kinds of vehicle that move: the jam's truck and van (``scene.dynamic_boxes``), the ones not
+# parked; parked cars, trucks and vans and the cars stopped in the opposite lane stand still.
 MOVING_KINDS = ("truck", "van")
 
 
 def moving_instance_ids(info: dict) -> list[int]:
-    """The instance ids of a drive's moving vehicles, from its ``truth/drive.json`` record."""
-    return [int(i["id"]) for i in info["instances"] if i["kind"] in MOVING_KINDS]
+    """The instance ids of a drive's moving vehicles (a kind of :data:`MOVING_KINDS`, not
+    parked), from its ``truth/drive.json`` record."""
+    return [
+        int(i["id"]) for i in info["instances"] if i["kind"] in MOVING_KINDS and not i["parked"]
+    ]
 
 
 def load_moving_mask(
