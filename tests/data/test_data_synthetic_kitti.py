@@ -430,7 +430,8 @@ def test_jam_truck_is_rendered_at_least_3_m_ahead(root):
 
 def test_parked_trucks_fill_kerb_gaps_only():
     """``scene.parked_trucks``: nothing at share 0; at share 1 every vehicle lies in a kerb gap,
-    >= 1 m from the parked cars' intervals and from each other, inside the road at its kerb."""
+    >= 1 m from the parked cars' intervals and from each other, inside the road at its kerb, and
+    its inner side no nearer the centre than ``lane_clear`` (which leaves some out)."""
     from dnet_jax.data.synthetic_kitti.scene import parked_trucks
 
     taken = {-1: [(0.0, 4.5), (20.0, 24.0)], 1: [(10.0, 14.0)]}
@@ -451,15 +452,26 @@ def test_parked_trucks_fill_kerb_gaps_only():
             assert -10.0 + 1.0 <= z0 and z1 + 1.0 <= 60.0
             for a0, a1 in taken[side] + sp[:i]:
                 assert z1 + 1.0 <= a0 or a1 + 1.0 <= z0, (side, (z0, z1), (a0, a1))
+    inner = [min(abs(b["lo"][:, 0]).min(), abs(b["hi"][:, 0]).min()) for b in boxes]
+    clear = float(np.median(inner))  # between the trucks' inner sides and the vans'
+    kept, _ = parked_trucks(np.random.default_rng(1), taken, -10.0, 60.0, 6.0, 1.0, 7, clear)
+    kept_inner = [min(abs(b["lo"][:, 0]).min(), abs(b["hi"][:, 0]).min()) for b in kept]
+    assert 0 < len(kept) < len(boxes) and min(kept_inner) >= clear
+    assert sorted(kept_inner) == sorted(i for i in inner if i >= clear)  # the others as before
 
 
-def test_parked_trucks_only_in_the_training_drives(root, synthetic_set):
+def test_parked_trucks_only_in_the_training_drives(synthetic_set):
     """``parked_trucks``: the held-out drive is byte for byte the set without them; in the
     training drive the records and the truth are those without them plus still trucks and vans:
     their pixels only hide what was behind them (depth no larger, elsewhere equal), their world
     points stand at the kerb (|x| within the road's half-width) on the road, the same place in
-    every frame, and they are not moving (the dynamic masks' ids stay the jam's two)."""
-    varied, marker = _rig_variant(root, synthetic_set, "parked_trucks", 1.0)
+    every frame, and they are not moving (the dynamic masks' ids stay the jam's two). Seed 4:
+    some are in view of the 5 frames."""
+    root = synthetic_set(seed=4, frames=FRAMES, height=H, width=W)
+    assert "parked_trucks" not in S.read_marker(root)
+    varied = synthetic_set(seed=4, frames=FRAMES, height=H, width=W, parked_trucks=1.0)
+    marker = S.read_marker(varied)
+    assert marker["parked_trucks"] == 1.0
     train, test = S.split_drives(2)["train"], S.split_drives(2)["test"]
     assert train == [0] and test == [1]
     for f in sorted((root / _drive(1)).rglob("*")):
@@ -490,10 +502,13 @@ def test_parked_trucks_only_in_the_training_drives(root, synthetic_set):
         assert (Pw[1] <= 0.02).all() and (Pw[1] >= -3.92).all()
         for i in np.unique(b["instance"][on]):
             world.setdefault(int(i), []).append(Pw[:, b["instance"][v, u] == i])
-    assert world  # some are in view
-    for i, pts in world.items():  # standing still: one box's extent over all its frames
+    assert sum(np.concatenate(p, 1).shape[1] for p in world.values()) > 500  # some in view
+    for i, pts in world.items():  # standing still: every frame's points on one box's faces
         allp = np.concatenate(pts, 1)
-        assert np.ptp(allp[2]) <= 10.0 + 0.05 and np.ptp(allp[0]) <= 2.55 + 0.05, i
+        lo, hi = allp.min(1, keepdims=True), allp.max(1, keepdims=True)
+        body = allp[:, allp[1] < -0.46]  # above the chassis (an inset box below the body)
+        d_face = np.minimum(np.abs(body - lo), np.abs(body - hi)).min(0)
+        assert d_face.max(initial=0.0) < 0.02, (i, d_face.max())
 
 
 def test_parked_trucks_out_of_range_is_refused(tmp_path):

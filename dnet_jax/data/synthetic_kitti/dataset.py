@@ -123,10 +123,10 @@ def generate(
 ) -> Path:
     """Write the dataset under ``out_dir`` (``docs/synthetic.md``) and return its path.
 
-    With ``parked_trucks`` p > 0 the training drives (only: the validation, test and jam drives
-    stay as without it) also hold trucks and vans parked in their kerb gaps, each place with
-    probability p (``scene.parked_trucks``): the kinds of the jam's moving vehicles, standing
-    still, as KITTI's moving vehicles' kinds are also parked.
+    With ``parked_trucks`` p > 0 the training drives (only: the validation, test and stress
+    drives stay as without it, where they are not training drives too) also hold trucks and
+    vans parked in their kerb gaps, each place with probability p (``scene.parked_trucks``):
+    the kinds of the jam's moving vehicles, standing still, as KITTI's are also parked.
 
     Drives render in parallel in ``workers`` processes (default: min(drives, cpu count)); the
     result does not depend on it. The marker file is written last.

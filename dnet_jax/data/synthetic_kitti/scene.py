@@ -24,6 +24,9 @@ SKY, GROUND, WALL, BOX = 0, 1, 2, 3
 BODY, GLASS, POLE, DARK = 0, 1, 2, 3  # box materials
 FACADE, FENCE, BACKDROP = 0, 1, 2  # wall kinds
 VEHICLE_KINDS = ("car", "truck", "van")
+# How far from a traffic lane's centre (|x| = lane_x) its vehicles reach: the jam's truck 1.275 m
+# (half its widest), the opposite lane's stopped cars 0.3 + 0.95 m (their offset and half-width).
+LANE_REACH = 1.3
 
 
 @dataclass
@@ -216,13 +219,16 @@ def parked_trucks(
     road_half: float,
     share: float,
     first_id: int,
+    lane_clear: float = 0.0,
 ) -> tuple[list[dict], list[dict]]:
     """Trucks and vans parked along both kerbs, in the gaps the parked cars leave: each gap of
     a kerb (``taken[side]``: the (z_start, z_end) of its cars) is walked from its start, and at
     every place with room for the vehicle and 1 m to either side a truck or a van (1:1) parks
-    with probability ``share``, its outer side within 5 cm of the kerb (on the right kerb the rig
-    comes up behind it and sees its rear as it sees the jam's truck's). Returns (box dicts,
-    instance records) with ids from ``first_id``."""
+    with probability ``share``, its outer side 5-15 cm from the kerb (on the right kerb the rig
+    comes up behind it and sees its rear as it sees the jam's truck's). One whose inner side
+    would come nearer the road's centre than ``lane_clear`` (|x|: the traffic lanes' reach) is
+    left out, its place kept empty. Returns (box dicts, instance records) with ids from
+    ``first_id``."""
     boxes, records = [], []
     inst = first_id
     for side in (-1, 1):
@@ -239,9 +245,11 @@ def parked_trucks(
                 box = make(rng, side * (road_half - 0.1 - half_w), z, inst)
                 if box["hi"][:, 2].max() + 1.0 > g1:
                     break
-                boxes.append(box)
-                records.append({"id": inst, "kind": kind, "parked": True})
-                inst += 1
+                inner = min(np.abs(box["lo"][:, 0]).min(), np.abs(box["hi"][:, 0]).min())
+                if inner >= lane_clear:
+                    boxes.append(box)
+                    records.append({"id": inst, "kind": kind, "parked": True})
+                    inst += 1
                 z = box["hi"][:, 2].max() + 1.0 + rng.uniform(0.8, 3.0)
     return boxes, records
 
@@ -400,8 +408,9 @@ def make_scene(
         )
     if truck_share > 0:
         first = max([i["id"] for i in instances], default=0) + 1
+        clear = lane_x + LANE_REACH
         extra, records = parked_trucks(
-            truck_rng, taken, z_from, z_to, road_half, truck_share, first
+            truck_rng, taken, z_from, z_to, road_half, truck_share, first, clear
         )
         if extra:
             boxes = Boxes.concat([boxes, *(Boxes(**d) for d in extra)])
